@@ -1,0 +1,1 @@
+"""Pure geometry over tensors: camera model, rotations, rigid fits."""
