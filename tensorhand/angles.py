@@ -1,0 +1,262 @@
+"""Joint angles by the three methods of SPEC §4.6, batched over frames.
+
+* :func:`pos_angles` — segment vectors from mean marker positions in the
+  reference frame;
+* :func:`orient_x_angles` — segment vectors from the proximal markers'
+  x-axes in the reference frame;
+* :func:`orient_mat_angles` — per camera, the relative rotation of the two
+  segments' proximal markers, decomposed as YZX Euler angles, then combined
+  over cameras.
+
+All three return degrees in the reported convention.
+
+Convention (SPEC §2, §4.6): flexion positive (the distal segment bends
+toward the palm), radial deviation positive (toward the thumb side), for both
+hands. Last axis of every angle tensor = DOF ``(flex_ext, rad_uln,
+self_rot)``; vector methods leave ``self_rot`` NaN (not measurable).
+Orient-mat: ``J = R_prxᵀ R_dis = R_y(β) R_z(γ) R_x(α)`` with β = flex_ext,
+γ = rad_uln, α = self_rot. Left hands (``handedness_sign = −1``) have
+marker y-axes pointing ulnarly: rad_uln and self_rot are negated, and the
+hand frame of the vector methods is mirrored (z = −unit(V_plane × V_x)) so
+that z stays dorsal.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ._checks import check_shape
+from .layout import LayoutIndices
+
+__all__ = [
+    "yzx_angles",
+    "signed_vector_angle",
+    "hand_frame",
+    "vector_method_angles",
+    "pos_angles",
+    "orient_x_angles",
+    "project_to_so3",
+    "orient_mat_angles",
+    "zero_reference",
+    "ORIENT_MAT_VARIANTS",
+    "VECTOR_VARIANTS",
+]
+
+VECTOR_VARIANTS = ("paper", "projected")
+ORIENT_MAT_VARIANTS = ("mean", "rotavg", "median")
+
+
+def _unit(v: torch.Tensor) -> torch.Tensor:
+    return v / torch.linalg.norm(v, dim=-1, keepdim=True)
+
+
+def yzx_angles(J: torch.Tensor) -> torch.Tensor:
+    """Decompose ``J = R_y(β) R_z(γ) R_x(α)``.
+
+    Args:
+        J: (..., 3, 3) rotations.
+
+    Returns:
+        (..., 3) radians ``(β, γ, α)``: β = atan2(−J₂₀, J₀₀),
+        γ = asin(J₁₀), α = atan2(−J₁₂, J₁₁).
+    """
+    check_shape(J, "* 3 3", "J")
+    beta = torch.atan2(-J[..., 2, 0], J[..., 0, 0])
+    gamma = torch.asin(J[..., 1, 0].clamp(-1.0, 1.0))
+    alpha = torch.atan2(-J[..., 1, 2], J[..., 1, 1])
+    return torch.stack([beta, gamma, alpha], -1)
+
+
+def signed_vector_angle(
+    v_prx: torch.Tensor, v_dis: torch.Tensor, v_ref: torch.Tensor, projected: bool = False
+) -> torch.Tensor:
+    """The paper's Eq. 3: ``sign((V_prx × V_dis)·V_ref) · arccos(V_prx·V_dis)``.
+
+    Args:
+        v_prx, v_dis: (..., 3) segment vectors (any length).
+        v_ref: (..., 3) unit reference axis (y of CS_hand for flexion, z for
+            deviation).
+        projected: first project both vectors onto the plane normal to
+            ``v_ref`` (separates the DOFs at 2-DOF joints).
+
+    Returns:
+        (...) radians. Note: with ``projected=False`` the magnitude is the full
+        3-D angle between the vectors whatever the DOF (the paper's method).
+    """
+    check_shape(v_prx, "* 3", "v_prx")
+    if projected:
+        v_prx = v_prx - (v_prx * v_ref).sum(-1, keepdim=True) * v_ref
+        v_dis = v_dis - (v_dis * v_ref).sum(-1, keepdim=True) * v_ref
+    a, b = _unit(v_prx), _unit(v_dis)
+    mag = torch.arccos((a * b).sum(-1).clamp(-1.0, 1.0))
+    sgn = torch.sign((torch.linalg.cross(a, b, dim=-1) * v_ref).sum(-1))
+    return sgn * mag
+
+
+def hand_frame(v_x: torch.Tensor, v_plane: torch.Tensor, handedness_sign: float = 1.0) -> torch.Tensor:
+    """CS_hand: x = unit(V_x), z = ± unit(V_plane × V_x), y = z × x.
+
+    Args:
+        v_x: (..., 3) segment vector of the x segment (MC3).
+        v_plane: (..., 3) segment vector of the plane segment (MC4).
+        handedness_sign: +1 right hand, −1 left (keeps z dorsal).
+
+    Returns:
+        (..., 3, 3) with rows x, y, z.
+    """
+    x = _unit(v_x)
+    z = handedness_sign * _unit(torch.linalg.cross(v_plane, v_x, dim=-1))
+    y = torch.linalg.cross(z, x, dim=-1)
+    return torch.stack([x, y, z], -2)
+
+
+def vector_method_angles(seg_vectors: torch.Tensor, idx: LayoutIndices, variant: str = "paper") -> torch.Tensor:
+    """Joint angles from segment vectors (the common core of pos and orient-x).
+
+    Args:
+        seg_vectors: (F, S, 3) segment vectors in the reference frame, NaN
+            where not measured.
+        idx: the layout resolved to marker slots (segment / joint indices).
+        variant: ``"paper"`` (Eq. 3) or ``"projected"``.
+
+    Returns:
+        (F, J, 3) degrees; ``self_rot`` is NaN.
+    """
+    check_shape(seg_vectors, "F S 3", "seg_vectors")
+    if variant not in VECTOR_VARIANTS:
+        raise ValueError(f"vector-method variant must be one of {VECTOR_VARIANTS}, got {variant!r}")
+    hf = hand_frame(seg_vectors[:, idx.hand_x], seg_vectors[:, idx.hand_plane], idx.handedness_sign)  # (F, 3, 3)
+    jp = torch.as_tensor(idx.joint_prox, device=seg_vectors.device)
+    jd = torch.as_tensor(idx.joint_dist, device=seg_vectors.device)
+    vp, vd = seg_vectors[:, jp], seg_vectors[:, jd]  # (F, J, 3)
+    proj = variant == "projected"
+    flex = signed_vector_angle(vp, vd, hf[:, None, 1].expand_as(vp), proj)
+    dev = signed_vector_angle(vp, vd, hf[:, None, 2].expand_as(vp), proj) * idx.handedness_sign
+    return torch.rad2deg(torch.stack([flex, dev, torch.full_like(flex, float("nan"))], -1))
+
+
+def pos_angles(positions: torch.Tensor, idx: LayoutIndices, variant: str = "paper") -> torch.Tensor:
+    """pos-based angles (SPEC §4.6).
+
+    Args:
+        positions: (F, M, 3) mean marker positions P̄ in the reference frame
+            (mm), NaN where no registered camera sees the marker.
+        idx: layout indices.
+        variant: ``"paper"`` or ``"projected"``.
+
+    Returns:
+        (F, J, 3) degrees.
+    """
+    check_shape(positions, "F M 3", "positions")
+    sp = torch.as_tensor(idx.seg_prox, device=positions.device)
+    sd = torch.as_tensor(idx.seg_dist, device=positions.device)
+    return vector_method_angles(positions[:, sd] - positions[:, sp], idx, variant)
+
+
+def orient_x_angles(x_axes: torch.Tensor, idx: LayoutIndices, variant: str = "paper") -> torch.Tensor:
+    """orient-x-based angles (SPEC §4.6).
+
+    Args:
+        x_axes: (F, M, 3) camera-averaged marker x-axes OX in the reference
+            frame (unit), NaN where not measured. Only the segments'
+            proximal markers are used.
+        idx: layout indices.
+        variant: ``"paper"`` or ``"projected"``.
+
+    Returns:
+        (F, J, 3) degrees.
+    """
+    check_shape(x_axes, "F M 3", "x_axes")
+    sp = torch.as_tensor(idx.seg_prox, device=x_axes.device)
+    return vector_method_angles(x_axes[:, sp], idx, variant)
+
+
+def project_to_so3(A: torch.Tensor) -> torch.Tensor:
+    """Nearest rotation (Frobenius) to each matrix: ``U diag(1, 1, det) Vᵀ``.
+
+    Args:
+        A: (..., 3, 3).
+
+    Returns:
+        (..., 3, 3) rotations (NaN in, NaN out).
+    """
+    finite = torch.isfinite(A).all(-1).all(-1)
+    A0 = torch.where(finite[..., None, None], A, torch.eye(3, dtype=A.dtype, device=A.device).expand_as(A))
+    U, _, Vh = torch.linalg.svd(A0)
+    d = torch.sign(torch.linalg.det(U @ Vh))
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1))
+    R = U @ D @ Vh
+    return torch.where(finite[..., None, None], R, torch.full_like(R, float("nan")))
+
+
+def orient_mat_angles(
+    R: torch.Tensor, valid: torch.Tensor, idx: LayoutIndices, variant: str = "mean"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """orient-mat-based angles (SPEC §4.6), per camera then combined.
+
+    Args:
+        R: (F, C, M, 3, 3) selected marker→camera rotations.
+        valid: bool (F, C, M) visible and decided.
+        idx: layout indices.
+        variant: ``"mean"`` (the paper: mean of the per-camera angles),
+            ``"median"`` (per-DOF median over cameras) or ``"rotavg"``
+            (mean of J over cameras projected to SO(3), then decomposed).
+
+    Returns:
+        angles: (F, J, 3) degrees, NaN where no camera sees both markers.
+        n_cameras: int (F, J) cameras that contributed.
+    """
+    s = check_shape(R, "F C M 3 3", "R")
+    check_shape(valid, "F C M", "valid", s)
+    if variant not in ORIENT_MAT_VARIANTS:
+        raise ValueError(f"orient-mat variant must be one of {ORIENT_MAT_VARIANTS}, got {variant!r}")
+    dev = R.device
+    sp = torch.as_tensor(idx.seg_prox, device=dev)
+    mp = sp[torch.as_tensor(idx.joint_prox, device=dev)]  # (J,) marker slots
+    md = sp[torch.as_tensor(idx.joint_dist, device=dev)]
+    J = R[:, :, mp].transpose(-1, -2) @ R[:, :, md]  # (F, C, J, 3, 3)
+    ok = valid[:, :, mp] & valid[:, :, md]  # (F, C, J)
+    n = ok.sum(1)
+    flip = torch.tensor([1.0, idx.handedness_sign, idx.handedness_sign], dtype=R.dtype, device=dev)
+    nan = torch.tensor(float("nan"), dtype=R.dtype, device=dev)
+    if variant == "rotavg":
+        Jm = torch.where(ok[..., None, None], J, torch.zeros_like(J)).sum(1) / n[..., None, None]
+        ang = yzx_angles(project_to_so3(Jm))
+    else:
+        a = torch.where(ok[..., None], yzx_angles(J), nan)  # (F, C, J, 3)
+        ang = a.nanmean(1) if variant == "mean" else a.nanmedian(1).values
+        ang = torch.where((n > 0)[..., None], ang, nan)
+    return torch.rad2deg(ang) * flip, n
+
+
+def zero_reference(angles: torch.Tensor, mode: str | tuple[int, int] = "first") -> tuple[torch.Tensor, torch.Tensor]:
+    """Angles relative to the resting pose.
+
+    Args:
+        angles: (F, ...) absolute angles (deg), NaN where not measured.
+        mode: ``"first"`` — subtract each series' value at its first
+            measured frame (the default resting pose); ``"absolute"`` — leave
+            as is; ``(f0, f1)`` — subtract the mean over frames f0..f1
+            (inclusive).
+
+    Returns:
+        (relative angles, reference frame per series (first measured frame;
+        −1 if never measured, or for window/absolute modes the window start
+        / −1)).
+    """
+    F = angles.shape[0]
+    if mode == "absolute":
+        return angles, torch.full(angles.shape[1:], -1, dtype=torch.long, device=angles.device)
+    if isinstance(mode, (tuple, list)):
+        f0, f1 = int(mode[0]), int(mode[1])
+        if not 0 <= f0 <= f1 < F:
+            raise ValueError(f"zero window {mode} outside the session's frames 0..{F - 1}")
+        ref = angles[f0 : f1 + 1].nanmean(0)
+        return angles - ref, torch.full(angles.shape[1:], f0, dtype=torch.long, device=angles.device)
+    if mode != "first":
+        raise ValueError(f"zero mode must be 'first', 'absolute' or (f0, f1), got {mode!r}")
+    finite = torch.isfinite(angles)
+    has = finite.any(0)
+    first = torch.where(has, finite.to(torch.int8).argmax(0), torch.full_like(has, -1, dtype=torch.long))
+    ref = torch.take_along_dim(angles, first.clamp(min=0)[None], dim=0)[0]
+    return angles - ref, first

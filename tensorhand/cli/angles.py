@@ -1,0 +1,90 @@
+"""``tensorhand angles DETECTIONS.npz --rig RIG.json --out DIR``."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from ..engine import METHODS, EngineOptions, run_engine
+from ..errors import InputError
+from ..io import load_detections, load_rig
+from ..io.outputs import write_outputs
+from ..layout import load_layout
+from ..selection import load_overrides
+
+
+def parse_zero(text: str):
+    if text in ("first", "absolute"):
+        return text
+    try:
+        a, b = (int(x) for x in text.split(":"))
+    except ValueError:
+        raise InputError(f"--zero: expected 'first', 'absolute' or F0:F1 (a frame window), got {text!r}") from None
+    return (a, b)
+
+
+def parse_variants(items: list[str]) -> dict[str, str]:
+    out = {}
+    for it in items:
+        if "=" not in it:
+            raise InputError(f"--variant: expected METHOD=VARIANT (e.g. pos=projected), got {it!r}")
+        k, v = it.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def add_engine_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--layout", default="right_hand", help="bundled layout name or YAML path (default right_hand)")
+    p.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of pos,orient_x,orient_mat")
+    p.add_argument("--variant", action="append", default=[], metavar="METHOD=VARIANT",
+                   help="pos/orient_x: paper|projected; orient_mat: mean|rotavg|median (repeatable)")
+    p.add_argument("--zero", default="first", help="resting pose: first (default), absolute, or F0:F1")
+    p.add_argument("--overrides", type=Path, help="manual-override CSV: camera,marker,first_frame,last_frame,u")
+    p.add_argument("--delta", type=int, default=15, help="Algorithm 2 half window in frames (default 15)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu (default), cuda, cuda:1, …")
+    p.add_argument("--chunk-frames", type=int, default=2048, help="frames per chunk (memory bound)")
+
+
+def engine_options(args: argparse.Namespace) -> EngineOptions:
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    return EngineOptions(
+        methods=methods, variants=parse_variants(args.variant), zero=parse_zero(args.zero),
+        overrides=load_overrides(args.overrides) if args.overrides else (), delta=args.delta,
+        device=args.device, chunk_frames=args.chunk_frames, progress=True,
+    )
+
+
+def _device_check(device: str) -> None:
+    import torch
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"--device {device}: CUDA is not available in this torch build/machine")
+
+
+def run(args: argparse.Namespace) -> int:
+    _device_check(args.device)
+    det = load_detections(args.detections)
+    rig = load_rig(args.rig)
+    layout = load_layout(args.layout)
+    t0 = time.perf_counter()
+    res = run_engine(det, rig, layout, engine_options(args), source=str(args.detections))
+    paths = write_outputs(args.out, res, csv=not args.no_csv)
+    rep = res.selection_report
+    d = rep["decided"]
+    print(f"{det.shape[0]} frames, {len(det.camera_names)} cameras, {rep['n_visible']} visible entries: "
+          f"{d['across_cameras']} by Algorithm 1, {d['along_time']} by Algorithm 2, {d['override']} overridden, "
+          f"{d['undecided']} undecided ({100 * rep['undecided_fraction']:.2f} %) in {time.perf_counter() - t0:.1f} s")
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("angles", help="joint angles from detections.npz + rig.json",
+                       description="Poses, solution selection and joint angles (SPEC §4.2, §4.5, §4.6).")
+    p.add_argument("detections", type=Path, help="detections.npz")
+    p.add_argument("--rig", type=Path, required=True, help="rig.json")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--no-csv", action="store_true", help="write angles.parquet only")
+    add_engine_options(p)
+    p.set_defaults(func=run)

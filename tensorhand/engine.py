@@ -1,0 +1,327 @@
+"""The core engine: marker corners in, joint angles out (SPEC §3–§6).
+
+Orchestration only: it validates the inputs against each other, moves them
+to the device, and strings the pure stages together —
+:mod:`tensorhand.pose` → :mod:`tensorhand.selection` →
+:mod:`tensorhand.angles` — processing frames in chunks where a stage's
+memory grows faster than linearly (Algorithm 1's angle table). No Python
+loop over frames, cameras or markers.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+import pandas as pd
+import torch
+
+from . import angles as A
+from .errors import InputError
+from .intercalib import to_reference
+from .io.detections import Detections
+from .io.rig import Rig
+from .layout import DOFS, HandLayout, LayoutIndices
+from .pose import PoseSolutions, solve_marker_poses
+from .selection import (
+    STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_TIME, Override, apply_overrides, normals_in_reference,
+    select_across_cameras, select_along_time, selection_report,
+)
+
+__all__ = ["EngineOptions", "EngineResult", "SessionTensors", "prepare", "run_engine", "METHODS"]
+
+METHODS = ("pos", "orient_x", "orient_mat")
+DEFAULT_VARIANTS = {"pos": "paper", "orient_x": "paper", "orient_mat": "mean"}
+
+
+@dataclass
+class EngineOptions:
+    """How to run the engine.
+
+    Attributes:
+        methods: which of ``pos``, ``orient_x``, ``orient_mat`` to compute.
+        variants: per method, ``paper``/``projected`` (vector methods) or
+            ``mean``/``rotavg``/``median`` (orient_mat).
+        zero: ``"first"`` (first measured frame, default), ``"absolute"``, or
+            a frame window ``(f0, f1)``.
+        delta: Algorithm 2 half window (frames).
+        overrides: manual choices applied on top (the paper's manual step).
+        device: torch device, e.g. ``"cpu"`` or ``"cuda"``.
+        chunk_frames: frames per chunk for pose solving and Algorithm 1.
+        progress: show tqdm progress bars.
+        undistort_iters: fixed-point iterations of the undistortion.
+    """
+
+    methods: Sequence[str] = METHODS
+    variants: dict[str, str] = field(default_factory=dict)
+    zero: str | tuple[int, int] = "first"
+    delta: int = 15
+    overrides: Sequence[Override] = ()
+    device: str | torch.device = "cpu"
+    chunk_frames: int = 2048
+    progress: bool = False
+    undistort_iters: int = 20
+
+    def variant(self, method: str) -> str:
+        return self.variants.get(method, DEFAULT_VARIANTS[method])
+
+
+@dataclass
+class SessionTensors:
+    """The session's dense block on the engine's device, restricted to layout markers.
+
+    Attributes:
+        corners: (F, C, M, 4, 2) raw pixel corners (float32, NaN = not detected).
+        poses: both solutions (F, C, M, 2, …), float64.
+        choice: int8 (F, C, M) selected u, −1 undecided.
+        decided_by: int8 (F, C, M) stage codes (:mod:`tensorhand.selection`).
+        R_cam, T_cam: (C, 3, 3), (C, 3) extrinsics; registered: bool (C,).
+        size_factor: (C,) s_j / s0.
+    """
+
+    corners: torch.Tensor
+    poses: PoseSolutions
+    choice: torch.Tensor
+    decided_by: torch.Tensor
+    R_cam: torch.Tensor
+    T_cam: torch.Tensor
+    registered: torch.Tensor
+    size_factor: torch.Tensor
+    marker_ids: list[int]
+    camera_names: list[str]
+    fps: float
+    alg2_iterations: int = 0
+
+
+@dataclass
+class EngineResult:
+    """Everything the engine produced.
+
+    Attributes:
+        angles: long table, one row per (frame, joint, dof, method): frame,
+            time_s, joint, dof, method, variant, angle_deg, n_cameras.
+        selection_report: JSON-ready dict (counts per stage, undecided ranges).
+        angle_tensors: per method (F, J, 3) degrees (relative as requested).
+        zero_frames: per method int (J, 3) reference frame of each series.
+        session: the tensors (poses, choices) for further work.
+        warnings: the warnings raised while validating the input.
+    """
+
+    angles: pd.DataFrame
+    selection_report: dict[str, Any]
+    angle_tensors: dict[str, torch.Tensor]
+    n_cameras: dict[str, torch.Tensor]
+    zero_frames: dict[str, torch.Tensor]
+    session: SessionTensors
+    layout: HandLayout
+    warnings: list[str]
+
+
+def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str) -> tuple[list[int], list[str]]:
+    msgs: list[str] = []
+    unknown = [n for n in det.camera_names if n not in rig.cameras]
+    if unknown:
+        raise InputError(f"{source}: camera(s) {unknown} of the detections are not in the rig "
+                         f"(rig cameras: {sorted(rig.cameras)})")
+    if rig.reference_camera not in det.camera_names:
+        raise InputError(f"{source}: the rig's reference camera {rig.reference_camera!r} has no detections "
+                         f"(detections' cameras: {det.camera_names})")
+    slot = {int(m): i for i, m in enumerate(det.marker_ids)}
+    missing = [m for m in layout.marker_ids if m not in slot]
+    if missing:
+        msgs.append(f"marker IDs {missing} of layout {layout.name!r} are not in the detections: "
+                    "joints that need them are NaN")
+    extra = sorted(set(int(m) for m in det.marker_ids) - set(layout.marker_ids))
+    if extra:
+        msgs.append(f"marker IDs {extra} in the detections are not in layout {layout.name!r}: ignored")
+    vis = det.visible
+    for j, n in enumerate(det.camera_names):
+        if not vis[:, j].any():
+            msgs.append(f"camera {n!r} detected no marker in any frame: it contributes nothing")
+        if n != rig.reference_camera and not rig.cameras[n].has_extrinsics:
+            msgs.append(f"camera {n!r} has no extrinsics in the rig: it is left out of Algorithm 1, pos and "
+                        "orient_x (orient_mat still uses it)")
+    slots = [slot.get(m, -1) for m in layout.marker_ids]
+    return slots, msgs
+
+
+def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOptions | None = None,
+            source: str = "detections") -> tuple[SessionTensors, list[str]]:
+    """Poses and solution selection for a whole session (SPEC §4.2, §4.5)."""
+    opt = options or EngineOptions()
+    slots, msgs = _validate(det, rig, layout, source)
+    for m in msgs:
+        warnings.warn(m, stacklevel=3)
+    dev = torch.device(opt.device)
+    F, C, _ = det.shape
+    M = len(slots)
+    corners = torch.full((F, C, M, 4, 2), float("nan"), dtype=torch.float32)
+    have = [i for i, s in enumerate(slots) if s >= 0]
+    corners[:, :, have] = torch.from_numpy(det.corners[:, :, [slots[i] for i in have]])
+    corners = corners.to(dev)
+    rt = rig.tensors(det.camera_names, device=dev, source=source)
+
+    R = torch.full((F, C, M, 2, 3, 3), float("nan"), dtype=torch.float64, device=dev)
+    t = torch.full((F, C, M, 2, 3), float("nan"), dtype=torch.float64, device=dev)
+    err = torch.full((F, C, M, 2), float("nan"), dtype=torch.float64, device=dev)
+    choice = torch.full((F, C, M), -1, dtype=torch.int8, device=dev)
+    starts = range(0, F, max(1, opt.chunk_frames))
+    if opt.progress:
+        from tqdm.auto import tqdm
+        starts = tqdm(starts, desc="poses + Algorithm 1", unit="chunk")
+    for f0 in starts:  # chunks bound the memory of Algorithm 1's angle table
+        sl = slice(f0, min(F, f0 + opt.chunk_frames))
+        ps = solve_marker_poses(corners[sl], rt.K, rt.dist, rt.marker_size_mm, opt.undistort_iters)
+        R[sl], t[sl], err[sl] = ps.R, ps.t, ps.reproj_err
+        choice[sl] = select_across_cameras(normals_in_reference(ps.R, rt.R), ps.visible, rt.has_extrinsics)
+    visible = torch.isfinite(corners).all(-1).all(-1)
+    decided_by = torch.where(choice >= 0, STAGE_ACROSS, STAGE_NONE).to(torch.int8)
+    normals = R[..., :, 2]  # camera frame: Algorithm 2 compares within one camera
+    choice, it = select_along_time(normals, visible, choice, delta=opt.delta)
+    decided_by = torch.where((choice >= 0) & (decided_by == STAGE_NONE), STAGE_TIME, decided_by).to(torch.int8)
+    if opt.overrides:
+        layout_ids = layout.marker_ids
+        choice, over = apply_overrides(choice, visible, opt.overrides, det.camera_names, layout_ids, "overrides")
+        decided_by = torch.where(over, STAGE_OVERRIDE, decided_by).to(torch.int8)
+        choice, it2 = select_along_time(normals, visible, choice, delta=opt.delta)
+        decided_by = torch.where((choice >= 0) & (decided_by == STAGE_NONE), STAGE_TIME, decided_by).to(torch.int8)
+        it += it2
+    st = SessionTensors(
+        corners=corners, poses=PoseSolutions(R, t, err, visible), choice=choice, decided_by=decided_by,
+        R_cam=rt.R, T_cam=rt.T, registered=rt.has_extrinsics, size_factor=rt.size_factor,
+        marker_ids=list(layout.marker_ids), camera_names=list(det.camera_names), fps=det.fps, alg2_iterations=it,
+    )
+    return st, msgs
+
+
+def selected(st: SessionTensors) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Selected rotations (F, C, M, 3, 3) (NaN where undecided), size-scaled
+    translations (F, C, M, 3) (mm; u = 0 where undecided — the two solutions'
+    positions barely differ) and the decided mask (F, C, M)."""
+    u = st.choice.clamp(min=0).long()
+    R = torch.take_along_dim(st.poses.R, u[..., None, None, None], dim=3)[..., 0, :, :]
+    t = torch.take_along_dim(st.poses.t, u[..., None, None], dim=3)[..., 0, :]
+    decided = st.choice >= 0
+    R = torch.where(decided[..., None, None], R, torch.full_like(R, float("nan")))
+    return R, t * st.size_factor[None, :, None, None], decided
+
+
+def _camera_mean(x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean over the camera axis of (F, C, M, 3) where mask (F, C, M); NaN where none."""
+    n = mask.sum(1)
+    s = torch.where(mask[..., None], x, torch.zeros_like(x)).sum(1)
+    return s / n[..., None], n
+
+
+def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOptions) -> tuple[dict, dict, dict]:
+    """Angles of every requested method, (F, J, 3) degrees, relative as requested."""
+    idx: LayoutIndices = layout.indices(st.marker_ids)
+    R, t, decided = selected(st)
+    vis = st.poses.visible
+    reg = st.registered[None, :, None]
+    out, ncam, zeros = {}, {}, {}
+    sp = torch.as_tensor(idx.seg_prox, device=R.device)
+    sd = torch.as_tensor(idx.seg_dist, device=R.device)
+    jp, jd = torch.as_tensor(idx.joint_prox, device=R.device), torch.as_tensor(idx.joint_dist, device=R.device)
+    hand = torch.as_tensor([idx.hand_x, idx.hand_plane], device=R.device)
+
+    def vector_ncam(n_marker: torch.Tensor, markers_of_seg: list[torch.Tensor]) -> torch.Tensor:
+        # cameras behind a joint's vector angle = fewest cameras of any marker it uses
+        per_seg = torch.stack([n_marker[:, m] for m in markers_of_seg], -1).amin(-1)  # (F, S)
+        need = torch.stack([per_seg[:, jp], per_seg[:, jd]], -1).amin(-1)
+        return torch.minimum(need, per_seg[:, hand].amin(-1, keepdim=True))
+
+    for method in options.methods:
+        variant = options.variant(method)
+        if method == "pos":
+            P = to_reference(t, st.R_cam, st.T_cam)
+            Pm, n = _camera_mean(P, vis & reg)
+            ang = A.pos_angles(Pm, idx, variant)
+            ncam[method] = vector_ncam(n, [sp, sd])
+        elif method == "orient_x":
+            X = torch.einsum("cij,fcmj->fcmi", st.R_cam, R[..., :, 0])
+            Xm, n = _camera_mean(X, decided & reg)
+            ang = A.orient_x_angles(Xm / torch.linalg.norm(Xm, dim=-1, keepdim=True), idx, variant)
+            ncam[method] = vector_ncam(n, [sp])
+        elif method == "orient_mat":
+            ang, n = A.orient_mat_angles(R, decided, idx, variant)
+            ncam[method] = n
+        else:
+            raise InputError(f"unknown method {method!r}; methods are {list(METHODS)}")
+        out[method], zeros[method] = A.zero_reference(ang, options.zero)
+    return out, ncam, zeros
+
+
+def angles_table(
+    angle_tensors: dict[str, torch.Tensor], n_cameras: dict[str, torch.Tensor], layout: HandLayout,
+    options: EngineOptions, fps: float,
+) -> pd.DataFrame:
+    """Long table: one row per (frame, joint, dof, method) the layout reports.
+
+    Vector methods report each joint's layout DOFs; orient_mat reports them
+    plus ``self_rot``.
+    """
+    parts = []
+    joint_names = [j.name for j in layout.joints]
+    for method, ang in angle_tensors.items():
+        F = ang.shape[0]
+        pairs = [(ji, DOFS.index(d)) for ji, j in enumerate(layout.joints)
+                 for d in (j.dofs + (("self_rot",) if method == "orient_mat" and "self_rot" not in j.dofs else ()))]
+        jj = np.array([p[0] for p in pairs])
+        dd = np.array([p[1] for p in pairs])
+        a = ang.detach().to("cpu", torch.float64).numpy()[:, jj, dd]  # (F, P)
+        n = n_cameras[method].to("cpu").numpy()[:, jj]
+        frames = np.repeat(np.arange(F), len(pairs))
+        parts.append(pd.DataFrame({
+            "frame": frames,
+            "time_s": frames / fps,
+            "joint": pd.Categorical.from_codes(np.tile(jj, F), joint_names),
+            "dof": pd.Categorical.from_codes(np.tile(dd, F), list(DOFS)),
+            "method": method,
+            "variant": options.variant(method),
+            "angle_deg": a.reshape(-1),
+            "n_cameras": n.reshape(-1).astype(np.int16),
+        }))
+    df = pd.concat(parts, ignore_index=True)
+    df["method"] = pd.Categorical(df["method"], categories=list(METHODS))
+    return df
+
+
+def run_engine(
+    det: Detections, rig: Rig, layout: HandLayout, options: EngineOptions | None = None, source: str = "detections"
+) -> EngineResult:
+    """Corners → poses → selection → joint angles for a whole session.
+
+    Args:
+        det: the session's detections (any marker IDs; those of the layout are used).
+        rig: intrinsics, extrinsics (needed for Algorithm 1, pos and orient_x)
+            and marker sizes.
+        layout: the hand layout.
+        options: methods, variants, zero reference, device, …
+
+    Returns:
+        :class:`EngineResult`.
+    """
+    opt = options or EngineOptions()
+    for m in opt.methods:
+        if m not in METHODS:
+            raise InputError(f"unknown method {m!r}; methods are {list(METHODS)}")
+    for m, v in opt.variants.items():
+        allowed = A.ORIENT_MAT_VARIANTS if m == "orient_mat" else A.VECTOR_VARIANTS
+        if m not in METHODS or v not in allowed:
+            raise InputError(f"unknown variant {m}={v}; variants: pos/orient_x {A.VECTOR_VARIANTS}, "
+                             f"orient_mat {A.ORIENT_MAT_VARIANTS}")
+    st, msgs = prepare(det, rig, layout, opt, source)
+    ang, ncam, zeros = compute_angles(st, layout, opt)
+    report = selection_report(st.poses.visible, st.decided_by, st.camera_names, st.marker_ids,
+                              alg2_iterations=st.alg2_iterations, delta=opt.delta)
+    report["zero_frames"] = {
+        m: {j.name: {d: int(zeros[m][ji, di]) for di, d in enumerate(DOFS) if d in j.dofs or m == "orient_mat"}
+            for ji, j in enumerate(layout.joints)}
+        for m in zeros
+    }
+    report["warnings"] = msgs
+    df = angles_table(ang, ncam, layout, opt, det.fps)
+    return EngineResult(df, report, ang, ncam, zeros, st, layout, msgs)

@@ -1,0 +1,280 @@
+"""Selection between the two planar-pose solutions (SPEC §4.5), vectorised.
+
+* :func:`select_across_cameras` — Algorithm 1: a marker seen by n ≥ 2
+  registered cameras; each camera j₀ takes the u of the pair (its u, another
+  camera's v) with the smallest angle between their normals in the reference
+  frame. One masked tensor op over (frame, marker, j₀, u, j, v).
+* :func:`select_along_time` — Algorithm 2: an undecided entry takes the u
+  whose normal is closest in angle (smallest mean angle) to the decided
+  normals of the same marker in the same camera within ±δ frames; iterated
+  to a fixed point.
+* :func:`apply_overrides` — the paper's manual step, from a CSV.
+* :func:`selection_report` — counts per stage and undecided ranges.
+
+Convention: ``choice`` is int8 (F, C, M): 0 or 1 = the selected solution u
+(u = 0 is the lower-reprojection-error solution), −1 = undecided or not
+visible. ``decided_by`` is int8 (F, C, M): 0 none, 1 Algorithm 1,
+2 Algorithm 2, 3 manual override.
+
+Algorithm 2 update order: every iteration decides, at once, all undecided
+entries that have a decided neighbour in their window *at the start of the
+iteration* (Jacobi order); entries decided in one iteration serve as
+references from the next. The result does not depend on frame order.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from ._checks import check_shape
+from .errors import InputError
+
+__all__ = [
+    "STAGE_NONE", "STAGE_ACROSS", "STAGE_TIME", "STAGE_OVERRIDE",
+    "normals_in_reference",
+    "select_across_cameras",
+    "select_along_time",
+    "Override",
+    "load_overrides",
+    "apply_overrides",
+    "selection_report",
+]
+
+STAGE_NONE, STAGE_ACROSS, STAGE_TIME, STAGE_OVERRIDE = 0, 1, 2, 3
+
+
+def normals_in_reference(R: torch.Tensor, R_cam: torch.Tensor) -> torch.Tensor:
+    """Candidate normals in the reference frame, ``OZ = R_j · oz`` (SPEC §4.5).
+
+    Args:
+        R: (F, C, M, 2, 3, 3) both marker→camera solutions.
+        R_cam: (C, 3, 3) camera→reference rotations.
+
+    Returns:
+        (F, C, M, 2, 3) unit normals (z-axes) in the reference frame.
+    """
+    s = check_shape(R, "F C M 2 3 3", "R")
+    check_shape(R_cam, "C 3 3", "R_cam", s)
+    return torch.einsum("cij,fcmuj->fcmui", R_cam.to(R.dtype), R[..., :, 2])
+
+
+def select_across_cameras(
+    normals: torch.Tensor, visible: torch.Tensor, registered: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Algorithm 1 (across cameras).
+
+    Args:
+        normals: (F, C, M, 2, 3) candidate normals in the reference frame.
+        visible: bool (F, C, M).
+        registered: bool (C,) cameras with extrinsics (others take no part).
+
+    Returns:
+        int8 (F, C, M) choice, −1 where the marker is seen by fewer than two
+        registered cameras (the set K2 of the paper) or not visible.
+        Ties (identical solutions) go to u = 0.
+    """
+    s = check_shape(normals, "F C M 2 3", "normals")
+    check_shape(visible, "F C M", "visible", s)
+    C = s["C"]
+    vis = visible if registered is None else visible & registered.to(visible.device)[None, :, None]
+    n = vis.sum(1, keepdim=True)  # (F, 1, M)
+    N = torch.where(vis[..., None, None], normals, torch.zeros_like(normals))
+    # cos[f, a, m, u, b, v] = N[f, a, m, u] . N[f, b, m, v]
+    cos = torch.einsum("famux,fbmvx->famubv", N, N)
+    vis_b = vis.permute(0, 2, 1)[:, None, :, None, :, None]  # (F, 1, M, 1, C_b, 1)
+    not_self = ~torch.eye(C, dtype=torch.bool, device=vis.device)[None, :, None, None, :, None]  # a != b
+    cos = torch.where(vis_b & not_self, cos, torch.full_like(cos, -torch.inf))
+    best = cos.amax((-1, -2))  # (F, C, M, 2)
+    choice = (best[..., 1] > best[..., 0]).to(torch.int8)
+    decided = vis & (n >= 2)
+    return torch.where(decided, choice, torch.full_like(choice, -1))
+
+
+def select_along_time(
+    normals: torch.Tensor,
+    visible: torch.Tensor,
+    choice: torch.Tensor,
+    delta: int = 15,
+    max_iters: int = 100_000,
+    batch: int = 262_144,
+) -> tuple[torch.Tensor, int]:
+    """Algorithm 2 (along time), iterated to a fixed point.
+
+    Args:
+        normals: (F, C, M, 2, 3) candidate normals (any frame fixed per
+            camera: the reference frame or the camera's own).
+        visible: bool (F, C, M).
+        choice: int8 (F, C, M) current choice (−1 undecided).
+        delta: half window in frames (paper: 15 ≈ 0.5 s at 30 fps).
+        max_iters: safety cap on the iterations.
+        batch: entries processed per gather (bounds memory).
+
+    Returns:
+        (new choice, number of iterations that changed something).
+    """
+    s = check_shape(normals, "F C M 2 3", "normals")
+    check_shape(visible, "F C M", "visible", s)
+    check_shape(choice, "F C M", "choice", s)
+    F = s["F"]
+    choice = choice.clone()
+    dev = normals.device
+    offsets = torch.arange(-delta, delta + 1, device=dev)
+    iters = 0
+    for _ in range(max_iters):
+        decided = choice >= 0
+        # windowed count of decided entries along time (cumsum), to find candidates
+        cs = torch.nn.functional.pad(decided.to(torch.int32).cumsum(0), (0, 0, 0, 0, 1, 0))
+        lo = (torch.arange(F, device=dev) - delta).clamp(min=0)
+        hi = (torch.arange(F, device=dev) + delta + 1).clamp(max=F)
+        count = cs[hi] - cs[lo]
+        cand = visible & ~decided & (count > 0)
+        idx = cand.nonzero()
+        if idx.shape[0] == 0:
+            break
+        iters += 1
+        dn = torch.take_along_dim(normals, choice.clamp(min=0).long()[..., None, None], dim=3)[..., 0, :]  # (F,C,M,3)
+        new_u = torch.empty(idx.shape[0], dtype=torch.int8, device=dev)
+        for b0 in range(0, idx.shape[0], batch):  # bounded memory; not a loop over frames/markers
+            f, c, m = idx[b0 : b0 + batch].unbind(-1)
+            fw = f[:, None] + offsets[None, :]  # (n, W)
+            inside = (fw >= 0) & (fw < F)
+            fw = fw.clamp(0, F - 1)
+            ok = inside & decided[fw, c[:, None], m[:, None]]
+            ref = dn[fw, c[:, None], m[:, None]]  # (n, W, 3)
+            cand_n = normals[f, c, m]  # (n, 2, 3)
+            cosang = torch.einsum("nux,nwx->nuw", cand_n, ref).clamp(-1.0, 1.0)
+            ang = torch.where(ok[:, None, :], torch.arccos(cosang), torch.zeros_like(cosang)).sum(-1)  # (n, 2)
+            new_u[b0 : b0 + batch] = (ang[:, 1] < ang[:, 0]).to(torch.int8)
+        choice[idx[:, 0], idx[:, 1], idx[:, 2]] = new_u
+    return choice, iters
+
+
+@dataclass(frozen=True)
+class Override:
+    """A manual choice for one marker in one camera over a frame range (inclusive)."""
+
+    camera: str
+    marker: int
+    first_frame: int
+    last_frame: int
+    u: int
+
+
+def load_overrides(path: str | os.PathLike) -> list[Override]:
+    """Read a manual-override CSV with header ``camera,marker,first_frame,last_frame,u``."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: override file not found")
+    need = ["camera", "marker", "first_frame", "last_frame", "u"]
+    out = []
+    with path.open(newline="") as fh:
+        rd = csv.DictReader(fh)
+        if rd.fieldnames is None or [c.strip() for c in rd.fieldnames] != need:
+            raise InputError(f"{path}: header must be {','.join(need)}, got {rd.fieldnames}")
+        for line, row in enumerate(rd, start=2):
+            try:
+                o = Override(row["camera"].strip(), int(row["marker"]), int(row["first_frame"]),
+                             int(row["last_frame"]), int(row["u"]))
+            except (TypeError, ValueError):
+                raise InputError(f"{path}:{line}: expected camera,int,int,int,int; got {row}") from None
+            if o.u not in (0, 1) or o.first_frame > o.last_frame or o.first_frame < 0:
+                raise InputError(f"{path}:{line}: need u in {{0, 1}} and 0 <= first_frame <= last_frame; got {row}")
+            out.append(o)
+    return out
+
+
+def apply_overrides(
+    choice: torch.Tensor,
+    visible: torch.Tensor,
+    overrides: Sequence[Override],
+    camera_names: Sequence[str],
+    marker_ids: Sequence[int],
+    source: str = "overrides",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Set the manual choices on top of the automatic ones.
+
+    Returns:
+        (new choice, bool (F, C, M) mask of overridden visible entries).
+    """
+    F = choice.shape[0]
+    choice = choice.clone()
+    mask = torch.zeros_like(visible)
+    cams = {n: i for i, n in enumerate(camera_names)}
+    slots = {int(m): i for i, m in enumerate(marker_ids)}
+    for k, o in enumerate(overrides):  # one slice per CSV row
+        if o.camera not in cams:
+            raise InputError(f"{source}: row {k + 1}: camera {o.camera!r} is not in the detections ({list(cams)})")
+        if o.marker not in slots:
+            raise InputError(f"{source}: row {k + 1}: marker {o.marker} is not in the detections' marker_ids")
+        if o.first_frame >= F:
+            raise InputError(f"{source}: row {k + 1}: first_frame {o.first_frame} beyond the session's {F} frames")
+        sl = (slice(o.first_frame, min(o.last_frame, F - 1) + 1), cams[o.camera], slots[o.marker])
+        v = visible[sl]
+        choice[sl] = torch.where(v, torch.tensor(o.u, dtype=choice.dtype, device=choice.device), choice[sl])
+        mask[sl] = mask[sl] | v
+    return choice, mask
+
+
+def selection_report(
+    visible: torch.Tensor,
+    decided_by: torch.Tensor,
+    camera_names: Sequence[str],
+    marker_ids: Sequence[int],
+    max_ranges: int = 10_000,
+    **extra: Any,
+) -> dict[str, Any]:
+    """Counts per stage and the undecided (camera, marker, frame range) runs.
+
+    A run is a maximal set of undecided visible entries of one marker in one
+    camera with no decided visible entry between them (frames where the
+    marker is not visible do not break a run).
+
+    Args:
+        visible: bool (F, C, M).
+        decided_by: int8 (F, C, M) stage codes (see module docstring).
+
+    Returns:
+        JSON-ready dict.
+    """
+    s = check_shape(visible, "F C M", "visible")
+    check_shape(decided_by, "F C M", "decided_by", s)
+    F, C, M = s["F"], s["C"], s["M"]
+    nvis = int(visible.sum())
+    counts = {name: int((visible & (decided_by == code)).sum())
+              for name, code in (("across_cameras", STAGE_ACROSS), ("along_time", STAGE_TIME),
+                                 ("override", STAGE_OVERRIDE))}
+    und = visible & (decided_by == STAGE_NONE)
+    counts["undecided"] = int(und.sum())
+    dec = visible & (decided_by != STAGE_NONE)
+    cum = dec.to(torch.int64).cumsum(0)  # decided entries so far, per (c, m)
+    f, c, m = und.nonzero().unbind(-1)
+    key = (c * M + m) * (F + 1) + cum[f, c, m]
+    uk, inv = torch.unique(key, return_inverse=True)
+    first = torch.full((uk.numel(),), F, dtype=torch.long, device=f.device).scatter_reduce(0, inv, f, "amin")
+    last = torch.full((uk.numel(),), -1, dtype=torch.long, device=f.device).scatter_reduce(0, inv, f, "amax")
+    n = torch.zeros(uk.numel(), dtype=torch.long, device=f.device).scatter_add(0, inv, torch.ones_like(f))
+    cm = uk // (F + 1)
+    order = torch.argsort(n, descending=True)[:max_ranges]
+    ranges = [
+        {"camera": camera_names[int(cm[i] // M)], "marker": int(marker_ids[int(cm[i] % M)]),
+         "first_frame": int(first[i]), "last_frame": int(last[i]), "n_entries": int(n[i])}
+        for i in order.tolist()
+    ]
+    ranges.sort(key=lambda r: (r["camera"], r["marker"], r["first_frame"]))
+    per_camera = {camera_names[j]: {"visible": int(visible[:, j].sum()), "undecided": int(und[:, j].sum())}
+                  for j in range(C)}
+    return {
+        "n_visible": nvis,
+        "decided": counts,
+        "undecided_fraction": counts["undecided"] / nvis if nvis else 0.0,
+        "per_camera": per_camera,
+        "undecided_ranges": ranges,
+        "undecided_ranges_total": int(uk.numel()),
+        **extra,
+    }
