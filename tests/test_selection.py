@@ -1,0 +1,91 @@
+import numpy as np
+import pytest
+import torch
+
+from tensorhand.errors import InputError
+from tensorhand.selection import (
+    Override, apply_overrides, load_overrides, select_across_cameras, select_along_time, selection_report,
+)
+
+
+def _unit(v):
+    v = torch.as_tensor(v, dtype=torch.float64)
+    return v / v.norm(dim=-1, keepdim=True)
+
+
+def test_algorithm1_picks_the_consistent_pair():
+    true = _unit([0.0, 0.0, -1.0])
+    F, C, M = 1, 3, 1
+    N = torch.zeros(F, C, M, 2, 3, dtype=torch.float64)
+    # each camera: one candidate near the truth, one mirrored elsewhere; the truth is at u = 1 for camera 1
+    N[0, 0, 0] = torch.stack([_unit([0.05, 0, -1]), _unit([0.6, 0, -1])])
+    N[0, 1, 0] = torch.stack([_unit([-0.5, 0.3, -1]), _unit([0, 0.04, -1])])
+    N[0, 2, 0] = torch.stack([_unit([0.02, -0.03, -1]), _unit([0.2, -0.7, -1])])
+    vis = torch.ones(F, C, M, dtype=torch.bool)
+    ch = select_across_cameras(N, vis)
+    assert ch.flatten().tolist() == [0, 1, 0]
+    # seen by one registered camera only -> undecided
+    reg = torch.tensor([True, False, False])
+    assert select_across_cameras(N, vis, reg).flatten().tolist() == [-1, -1, -1]
+    vis[0, 2, 0] = False
+    assert select_across_cameras(N, vis).flatten().tolist() == [0, 1, -1]
+
+
+def test_algorithm2_propagates_to_a_fixed_point():
+    F = 100
+    true = _unit(torch.stack([0.5 * torch.sin(torch.arange(F) / 30.0), torch.zeros(F), -torch.ones(F)], -1))
+    wrong = _unit(true * torch.tensor([-1.0, 1.0, 1.0]) + torch.tensor([0.0, 0.5, 0.0]))
+    # truth at u = 0 in even frames, u = 1 in odd ones
+    N = torch.stack([true, wrong], 1)
+    odd = torch.arange(F) % 2 == 1
+    N[odd] = N[odd].flip(1)
+    N = N[:, None, None]  # (F, 1, 1, 2, 3)
+    vis = torch.ones(F, 1, 1, dtype=torch.bool)
+    vis[40:45] = False  # a gap shorter than delta does not stop propagation
+    choice = torch.full((F, 1, 1), -1, dtype=torch.int8)
+    choice[3] = 1  # one decided frame (odd: truth is u = 1)
+    out, it = select_along_time(N, vis, choice, delta=15)
+    expect = odd.to(torch.int8)
+    assert (out[vis] == expect[vis[:, 0, 0]]).all()
+    assert (out[~vis] == -1).all()
+    assert it >= (F - 3) // 15  # needed several sweeps
+
+
+def test_algorithm2_leaves_isolated_tracks_undecided():
+    N = _unit(torch.randn(50, 1, 2, 2, 3, dtype=torch.float64))
+    vis = torch.ones(50, 1, 2, dtype=torch.bool)
+    choice = torch.full((50, 1, 2), -1, dtype=torch.int8)
+    choice[:, 0, 0] = 0  # marker 0 decided, marker 1 never
+    out, _ = select_along_time(N, vis, choice)
+    assert (out[:, 0, 1] == -1).all() and (out[:, 0, 0] == 0).all()
+
+
+def test_overrides_and_report(tmp_path):
+    p = tmp_path / "o.csv"
+    p.write_text("camera,marker,first_frame,last_frame,u\ncamB,7,2,4,1\n")
+    ov = load_overrides(p)
+    assert ov == [Override("camB", 7, 2, 4, 1)]
+    choice = torch.full((6, 2, 2), -1, dtype=torch.int8)
+    vis = torch.ones(6, 2, 2, dtype=torch.bool)
+    vis[3, 1, 1] = False
+    new, mask = apply_overrides(choice, vis, ov, ["camA", "camB"], [3, 7])
+    assert new[:, 1, 1].tolist() == [-1, -1, 1, -1, 1, -1] and int(mask.sum()) == 2
+    decided_by = torch.where(new >= 0, 3, 0).to(torch.int8)
+    rep = selection_report(vis, decided_by, ["camA", "camB"], [3, 7])
+    assert rep["decided"]["override"] == 2 and rep["decided"]["undecided"] == int(vis.sum()) - 2
+    r = [x for x in rep["undecided_ranges"] if x["camera"] == "camB" and x["marker"] == 7]
+    assert [(x["first_frame"], x["last_frame"]) for x in r] == [(0, 1), (5, 5)]
+    with pytest.raises(InputError, match="camera 'camC'"):
+        apply_overrides(choice, vis, [Override("camC", 7, 0, 1, 0)], ["camA", "camB"], [3, 7])
+    with pytest.raises(InputError, match="marker 9"):
+        apply_overrides(choice, vis, [Override("camA", 9, 0, 1, 0)], ["camA", "camB"], [3, 7])
+
+
+def test_bad_override_file(tmp_path):
+    p = tmp_path / "o.csv"
+    p.write_text("camera,marker,first,last,u\n")
+    with pytest.raises(InputError, match="header"):
+        load_overrides(p)
+    p.write_text("camera,marker,first_frame,last_frame,u\ncamA,1,5,2,0\n")
+    with pytest.raises(InputError, match=r"o\.csv:2"):
+        load_overrides(p)
