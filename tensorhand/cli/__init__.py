@@ -16,6 +16,11 @@ SUBCOMMAND_MODULES = [
     "tensorhand.cli.intercalibrate",
     "tensorhand.cli.simulate",
     "tensorhand.cli.demo",
+    "tensorhand.cli.process",
+    "tensorhand.cli.calibrate_intrinsics",
+    "tensorhand.cli.print_markers",
+    "tensorhand.cli.print_board",
+    "tensorhand.cli.render",
 ]
 
 
@@ -24,7 +29,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"tensorhand {__import__('tensorhand').__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+        try:
+            mod = importlib.import_module(name)
+        except ModuleNotFoundError as e:
+            if e.name == name:  # a listed subcommand not written yet: leave it out
+                continue
+            raise
+        mod.register(sub)
     return p
 
 

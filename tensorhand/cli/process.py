@@ -1,0 +1,56 @@
+"""``tensorhand process session.yaml --out DIR``: videos → sync → detection → board stage → engine → plots."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "process", help="run the whole pipeline on a session.yaml (videos → joint angles, rig, plots)",
+        description="Synchronise (audio), detect markers in every frame of every video (parallel, resumable), "
+                    "estimate marker sizes and extrinsics from the board videos, compute joint angles, and plot. "
+                    "Rerunning after an interruption continues the detection where it stopped.")
+    p.add_argument("session", type=Path, help="session.yaml")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--jobs", type=int, default=None, help="detection processes (default: CPU count)")
+    p.add_argument("--chunk-frames", type=int, default=64, help="frames per resumable detection chunk (default 64)")
+    p.add_argument("--allow-low-sync-confidence", action="store_true",
+                   help="accept audio offsets whose correlation peak is weak")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--methods", default="pos,orient_x,orient_mat", help="comma-separated angle methods")
+    p.add_argument("--variant", action="append", default=[], metavar="METHOD=VARIANT",
+                   help="pos/orient_x: paper|projected; orient_mat: mean|rotavg|median (repeatable)")
+    p.add_argument("--zero", default="first", help="resting pose: first (default), absolute, or F0:F1")
+    p.add_argument("--overrides", type=Path, help="manual-override CSV: camera,marker,first_frame,last_frame,u")
+    p.add_argument("--delta", type=int, default=15, help="Algorithm 2 half window in frames (default 15)")
+    p.add_argument("--device", default="cpu", help="torch device for the engine")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--stop-after-chunks", type=int, default=None, help=argparse.SUPPRESS)  # test hook
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..engine import EngineOptions
+    from ..selection import load_overrides
+    from ..video.process import ProcessOptions, process_session
+    from .angles import parse_variants, parse_zero
+
+    eopt = EngineOptions(
+        methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
+        variants=parse_variants(args.variant), zero=parse_zero(args.zero),
+        overrides=load_overrides(args.overrides) if args.overrides else (), delta=args.delta,
+        device=args.device, progress=not args.quiet,
+    )
+    opt = ProcessOptions(jobs=args.jobs, chunk_frames=args.chunk_frames,
+                         allow_low_sync_confidence=args.allow_low_sync_confidence, engine=eopt,
+                         plots=not args.no_plots, progress=not args.quiet, max_new_chunks=args.stop_after_chunks)
+    rep = process_session(args.session, args.out, opt)
+    print(f"tensorhand process: {rep['n_frames']} frames, cameras {rep['cameras']}, offsets {json.dumps(rep['offsets'])}")
+    for p in rep["problems"]:
+        print(f"  problem [{p['stage']}]: {p['message']}")
+    print(f"tensorhand process: wrote {args.out} (angles.parquet, angles.csv, rig.json, detections.npz, "
+          f"selection.json, plots/, process_report.json)")
+    return 0

@@ -1,0 +1,384 @@
+"""ArUco detection on every frame of every video → ``detections.npz`` (SPEC §4.2).
+
+One process per camera (``ProcessPoolExecutor``), a tqdm progress bar over all
+frames, resumable: each camera's results are written in chunks of
+``chunk_frames`` frames to ``work_dir/<camera>/chunk_<first frame>.npz``
+(atomically), next to a ``meta.json`` that fingerprints the video and the
+detection settings; a rerun skips the chunks already written and a changed
+video or setting starts the camera afresh. ``done.json`` marks a camera whose
+video was read to the end. The final ``detections.npz`` is written atomically.
+
+Convention: session frame k of camera j is camera frame ``k + offset_j``
+(SPEC §4.1); ``corners`` are raw (distorted) pixels in ArUco order TL, TR, BR,
+BL, NaN where a marker was not detected.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import queue as queue_mod
+import threading
+import warnings
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from ..board import aruco_dictionary
+from ..errors import InputError
+from ..io._atomic import atomic_path, write_text_atomic
+from ..io.detections import Detections
+from .media import iter_gray_frames, probe_video
+
+__all__ = ["DetectorSettings", "make_detector", "detect_markers", "detect_video", "detect_cameras",
+           "assemble_detections", "DetectionInterrupted"]
+
+
+class DetectionInterrupted(RuntimeError):
+    """Raised by the ``max_new_chunks`` test hook after writing that many chunks (simulated crash)."""
+
+
+@dataclass(frozen=True)
+class DetectorSettings:
+    """ArUco detector settings (part of the resume fingerprint).
+
+    Attributes:
+        dictionary: OpenCV dictionary name.
+        corner_refinement: ``"subpix"`` (default), ``"contour"``, ``"none"``.
+        subpix_window: half-size of the sub-pixel window (px).
+        min_marker_perimeter_rate: OpenCV's ``minMarkerPerimeterRate`` (relative to the
+            image's larger side); lower finds smaller markers in big frames.
+    """
+
+    dictionary: str = "DICT_4X4_50"
+    corner_refinement: str = "subpix"
+    subpix_window: int = 5
+    min_marker_perimeter_rate: float = 0.02
+
+    def to_dict(self) -> dict:
+        return dict(dictionary=self.dictionary, corner_refinement=self.corner_refinement,
+                    subpix_window=self.subpix_window, min_marker_perimeter_rate=self.min_marker_perimeter_rate)
+
+
+def make_detector(settings: DetectorSettings = DetectorSettings()) -> "cv2.aruco.ArucoDetector":
+    """An ``cv2.aruco.ArucoDetector`` with the requested corner refinement."""
+    p = cv2.aruco.DetectorParameters()
+    p.cornerRefinementMethod = {
+        "subpix": cv2.aruco.CORNER_REFINE_SUBPIX, "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
+        "none": cv2.aruco.CORNER_REFINE_NONE,
+    }[settings.corner_refinement]
+    p.cornerRefinementWinSize = int(settings.subpix_window)
+    p.minMarkerPerimeterRate = float(settings.min_marker_perimeter_rate)
+    return cv2.aruco.ArucoDetector(aruco_dictionary(settings.dictionary), p)
+
+
+def detect_markers(gray: np.ndarray, detector: "cv2.aruco.ArucoDetector", marker_ids: Sequence[int]) -> np.ndarray:
+    """Detect markers in one image and scatter them into the fixed marker axis.
+
+    Args:
+        gray: uint8 (H, W) image.
+        detector: from :func:`make_detector`.
+        marker_ids: the M IDs of interest (others are ignored).
+
+    Returns:
+        float32 (M, 4, 2) corners, NaN where a marker was not found. A marker ID
+        found twice in one image is ambiguous and left NaN.
+    """
+    ids_arr = np.asarray(marker_ids, np.int64)
+    out = np.full((len(ids_arr), 4, 2), np.nan, np.float32)
+    corners, ids, _ = detector.detectMarkers(gray)
+    if ids is None or len(corners) == 0:
+        return out
+    ids = np.asarray(ids).reshape(-1)
+    c = np.stack([np.asarray(x, np.float32).reshape(4, 2) for x in corners])
+    uniq, counts = np.unique(ids, return_counts=True)
+    keep = np.isin(ids, uniq[counts == 1])
+    slot = {int(m): i for i, m in enumerate(ids_arr)}
+    for k in np.flatnonzero(keep):
+        s = slot.get(int(ids[k]))
+        if s is not None:
+            out[s] = c[k]
+    return out
+
+
+def _fingerprint(path: Path, marker_ids: Sequence[int], settings: DetectorSettings, chunk_frames: int) -> dict:
+    st = path.stat()
+    h = hashlib.sha1()
+    with open(path, "rb") as f:
+        h.update(f.read(1 << 20))
+    return {"video": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns, "head_sha1": h.hexdigest(),
+            "marker_ids": [int(m) for m in marker_ids], "settings": settings.to_dict(), "chunk_frames": chunk_frames,
+            "version": 1}
+
+
+def _chunk_path(cam_dir: Path, start: int) -> Path:
+    return cam_dir / f"chunk_{start:08d}.npz"
+
+
+def _done_chunks(cam_dir: Path) -> dict[int, Path]:
+    out = {}
+    for p in cam_dir.glob("chunk_*.npz"):
+        try:
+            out[int(p.stem.split("_")[1])] = p
+        except (IndexError, ValueError):
+            continue
+    return out
+
+
+def detect_video(
+    path: str | os.PathLike,
+    marker_ids: Sequence[int],
+    work_dir: str | os.PathLike,
+    camera: str = "cam",
+    settings: DetectorSettings = DetectorSettings(),
+    chunk_frames: int = 64,
+    progress=None,
+    max_new_chunks: int | None = None,
+    fps: float | None = None,
+) -> tuple[np.ndarray, list[str]]:
+    """Detect markers in every frame of one video, resumably.
+
+    Args:
+        path: the video.
+        marker_ids: the M IDs to look for.
+        work_dir: this camera's folder for partial results (created).
+        camera: name used in messages.
+        settings: detector settings.
+        chunk_frames: frames per partial-result file.
+        progress: optional callable ``progress(n_frames_done)`` (called with increments).
+        max_new_chunks: test hook: raise :class:`DetectionInterrupted` after writing this
+            many new chunks (simulates a crash half-way).
+        fps: frame rate for timestamp → index (default: the stream's).
+
+    Returns:
+        ``(corners, messages)``: float32 (F_cam, M, 4, 2) in camera frame order, and
+        warnings about corrupt frames.
+    """
+    path = Path(path)
+    info = probe_video(path, camera)
+    cam_dir = Path(work_dir)
+    cam_dir.mkdir(parents=True, exist_ok=True)
+    fp = _fingerprint(path, marker_ids, settings, chunk_frames)
+    meta_p = cam_dir / "meta.json"
+    if meta_p.exists():
+        try:
+            old = json.loads(meta_p.read_text())
+        except json.JSONDecodeError:
+            old = None
+        if old != fp:  # different video or settings: start over
+            for p in cam_dir.glob("chunk_*.npz"):
+                p.unlink()
+            (cam_dir / "done.json").unlink(missing_ok=True)
+    write_text_atomic(meta_p, json.dumps(fp, indent=1))
+    M = len(marker_ids)
+    done = _done_chunks(cam_dir)
+    done_p = cam_dir / "done.json"
+    messages: list[str] = []
+    if not done_p.exists():
+        # first chunk not yet written
+        start = 0
+        while start in done:
+            start += chunk_frames
+        if progress is not None and start:
+            progress(min(start, info.n_frames))
+        detector = make_detector(settings)
+        buf: list[tuple[int, np.ndarray]] = []
+        new_chunks = 0
+        cur = start
+
+        def flush(first: int, items: list[tuple[int, np.ndarray]]) -> None:
+            n = max(i for i, _ in items) - first + 1 if items else 0
+            arr = np.full((n, M, 4, 2), np.nan, np.float32)
+            for i, c in items:
+                arr[i - first] = c
+            with atomic_path(_chunk_path(cam_dir, first), suffix=".npz") as tmp:
+                np.savez(tmp, corners=arr, first=np.int64(first))
+
+        n_frames_seen = start
+        for idx, img in iter_gray_frames(path, camera, start_frame=start, fps=fps, on_error=messages):
+            while idx >= cur + chunk_frames:  # chunk complete
+                if cur not in done:
+                    flush(cur, buf)
+                    new_chunks += 1
+                    if max_new_chunks is not None and new_chunks >= max_new_chunks:
+                        raise DetectionInterrupted(f"{camera}: stopped after {new_chunks} chunk(s) (test hook)")
+                buf = []
+                cur += chunk_frames
+            if cur in done:
+                continue
+            buf.append((idx, detect_markers(img, detector, marker_ids)))
+            n_frames_seen = idx + 1
+            if progress is not None:
+                progress(1)
+        if buf and cur not in done:
+            flush(cur, buf)
+        write_text_atomic(done_p, json.dumps({"n_frames": int(max(n_frames_seen, 0)), "messages": messages}))
+    d = json.loads(done_p.read_text())
+    messages = list(d.get("messages", []))
+    chunks = {}
+    for first, p in sorted(_done_chunks(cam_dir).items()):
+        with np.load(p) as z:
+            chunks[first] = z["corners"]
+    n_total = max([first + a.shape[0] for first, a in chunks.items()], default=0)
+    out = np.full((n_total, M, 4, 2), np.nan, np.float32)
+    for first, arr in chunks.items():
+        out[first:first + arr.shape[0]] = arr
+    if n_total < info.n_frames - 1:
+        messages.append(f"camera {camera!r} ({path}): decoded {n_total} of {info.n_frames} frames the container lists")
+    return out, messages
+
+
+_PROGRESS_QUEUE = None
+
+
+def _init_worker(q) -> None:
+    global _PROGRESS_QUEUE
+    _PROGRESS_QUEUE = q
+    cv2.setNumThreads(1)
+
+
+def _worker(args: dict) -> tuple[np.ndarray, list[str]]:
+    q = _PROGRESS_QUEUE
+
+    def prog(n: int) -> None:
+        if q is not None:
+            q.put(n)
+
+    return detect_video(progress=prog, **args)
+
+
+def detect_cameras(
+    videos: dict[str, str | os.PathLike],
+    marker_ids: Sequence[int],
+    work_dir: str | os.PathLike,
+    settings: DetectorSettings = DetectorSettings(),
+    chunk_frames: int = 64,
+    jobs: int | None = None,
+    show_progress: bool = True,
+    max_new_chunks: int | None = None,
+    desc: str = "detect",
+) -> dict[str, tuple[np.ndarray, list[str]]]:
+    """Detect markers in several cameras' videos in parallel (one process per camera).
+
+    Args:
+        videos: camera name → video path.
+        marker_ids: the M IDs to look for.
+        work_dir: partial results go to ``work_dir/<camera>/``.
+        jobs: worker processes (default: min(cameras, CPU count)); 1 runs in-process.
+        max_new_chunks: test hook (see :func:`detect_video`).
+
+    Returns:
+        camera name → (float32 (F_cam, M, 4, 2) corners, messages).
+
+    Raises:
+        InputError: naming the camera and file of a video that cannot be read.
+    """
+    from tqdm.auto import tqdm
+
+    work_dir = Path(work_dir)
+    names = list(videos)
+    total = 0
+    for n in names:
+        total += probe_video(videos[n], n).n_frames
+    jobs = max(1, min(len(names), jobs or os.cpu_count() or 1))
+    bar = tqdm(total=total, desc=desc, unit="frame", disable=not show_progress, smoothing=0.1)
+    results: dict[str, tuple[np.ndarray, list[str]]] = {}
+    common = dict(marker_ids=[int(m) for m in marker_ids], settings=settings, chunk_frames=chunk_frames,
+                  max_new_chunks=max_new_chunks)
+    try:
+        if jobs == 1:
+            for n in names:
+                results[n] = detect_video(videos[n], work_dir=work_dir / n, camera=n, progress=bar.update, **common)
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")  # fork is unsafe with threaded libraries (torch, OpenCV)
+            q = ctx.Queue()
+            stop = threading.Event()
+
+            def pump() -> None:
+                while not stop.is_set():
+                    try:
+                        bar.update(q.get(timeout=0.1))
+                    except queue_mod.Empty:
+                        continue
+                    except (EOFError, OSError, ValueError):
+                        return
+
+            th = threading.Thread(target=pump, daemon=True)
+            th.start()
+            try:
+                with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
+                                         initargs=(q,)) as ex:
+                    futs = {n: ex.submit(_worker, dict(path=str(videos[n]), work_dir=str(work_dir / n), camera=n,
+                                                       **common)) for n in names}
+                    first_exc = None
+                    for n, f in futs.items():
+                        try:
+                            results[n] = f.result()
+                        except BaseException as e:  # let the others finish; re-raise the first
+                            first_exc = first_exc or e
+                    if first_exc is not None:
+                        raise first_exc
+            finally:
+                stop.set()
+                th.join(timeout=2)
+                while True:  # drain what is left
+                    try:
+                        bar.update(q.get_nowait())
+                    except (queue_mod.Empty, EOFError, OSError, ValueError):
+                        break
+    finally:
+        bar.close()
+    return results
+
+
+def assemble_detections(
+    per_camera: dict[str, np.ndarray],
+    camera_names: Sequence[str],
+    marker_ids: Sequence[int],
+    fps: float,
+    offsets: dict[str, int] | None = None,
+    n_frames: int | None = None,
+    reference_camera: str | None = None,
+) -> Detections:
+    """Align per-camera detections on the session's frame axis.
+
+    Convention: session frame k ↔ camera frame ``k + offsets[camera]``; frames a
+    camera did not record are NaN.
+
+    Args:
+        per_camera: camera → float32 (F_cam, M, 4, 2).
+        camera_names: the C cameras, in output order.
+        marker_ids: the M IDs.
+        fps: session frame rate.
+        offsets: camera → integer frame offset (default 0).
+        n_frames: session length F; default: the reference camera's frame count
+            (or the longest camera's span when no reference is given).
+        reference_camera: camera whose frames define the session.
+
+    Returns:
+        :class:`~tensorhand.io.detections.Detections` with corners (F, C, M, 4, 2).
+    """
+    offsets = {n: int(offsets.get(n, 0)) if offsets else 0 for n in camera_names}
+    M = len(marker_ids)
+    if n_frames is None:
+        if reference_camera is not None and reference_camera in per_camera:
+            n_frames = per_camera[reference_camera].shape[0] - offsets[reference_camera]
+        else:
+            n_frames = max(per_camera[n].shape[0] - offsets[n] for n in camera_names)
+    F = max(int(n_frames), 0)
+    corners = np.full((F, len(camera_names), M, 4, 2), np.nan, np.float32)
+    k = np.arange(F)
+    for j, n in enumerate(camera_names):
+        a = per_camera[n]
+        src = k + offsets[n]
+        ok = (src >= 0) & (src < a.shape[0])
+        corners[k[ok], j] = a[src[ok]]
+    return Detections(corners=corners, marker_ids=np.asarray(marker_ids, np.int64), camera_names=list(camera_names),
+                      fps=fps, extra={"frame_offsets": np.asarray([offsets[n] for n in camera_names], np.int64)})

@@ -1,0 +1,333 @@
+"""``tensorhand process session.yaml --out DIR``: videos → joint angles in one run.
+
+Stages (each one's output is written before the next starts, atomically):
+
+1. check every video (exists, opens, frame rate = the session's) and load or
+   calibrate the intrinsics (``DIR/intrinsics/<cam>.yaml`` for calibrated ones);
+2. synchronise the hand videos and the board videos (audio, none, or given
+   offsets) → ``DIR/sync.json``;
+3. detect the board markers and the hand markers in every frame of every video
+   (parallel, resumable from ``DIR/work/``) → ``DIR/board_detections.npz``,
+   ``DIR/detections.npz``;
+4. board stage: per-camera marker size and extrinsics → ``DIR/rig.json``,
+   ``DIR/board_report.json`` (residuals per camera, like the paper's Table 2);
+5. engine → ``DIR/angles.parquet``, ``DIR/angles.csv``, ``DIR/selection.json``;
+6. plots → ``DIR/plots/*.png``; and ``DIR/process_report.json`` (problems,
+   offsets, timings).
+
+Bad input for one camera (missing or unreadable video, no audio, wrong frame
+rate, board never seen, corrupt frames) is reported with the camera and the
+file, and the camera is left out of what it cannot take part in; the run only
+stops when nothing sensible is left (e.g. the reference camera's hand video).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+from ..io import CameraModel, Rig, load_detections, save_detections, save_rig
+from ..io.outputs import write_json
+from .detect import DetectorSettings, assemble_detections, detect_cameras
+from .intrinsics import Intrinsics, calibrate_from_video, load_intrinsics, save_intrinsics
+from .media import probe_video
+from .session import Session, load_session
+from .sync import DEFAULT_MIN_CONFIDENCE, audio_offsets
+
+__all__ = ["ProcessOptions", "process_session"]
+
+
+@dataclass
+class ProcessOptions:
+    """Options of :func:`process_session`.
+
+    Attributes:
+        jobs: detection worker processes (default: CPU count).
+        chunk_frames: frames per resumable detection chunk.
+        allow_low_sync_confidence: accept low-confidence audio offsets.
+        engine: :class:`tensorhand.engine.EngineOptions` (None = defaults).
+        plots: write the PNG plots.
+        progress: progress bars.
+        fps_tolerance: relative frame-rate mismatch accepted between a video and the session.
+        max_new_chunks: test hook: stop detection after writing this many new chunks per camera.
+        detector: ArUco detector settings (the dictionary comes from the session).
+    """
+
+    jobs: int | None = None
+    chunk_frames: int = 64
+    allow_low_sync_confidence: bool = False
+    engine: Any = None
+    plots: bool = True
+    progress: bool = True
+    fps_tolerance: float = 0.002
+    max_new_chunks: int | None = None
+    detector: DetectorSettings | None = None
+
+
+@dataclass
+class _Problems:
+    items: list[dict] = field(default_factory=list)
+
+    def add(self, stage: str, camera: str | None, message: str) -> None:
+        self.items.append({"stage": stage, "camera": camera, "message": message})
+        warnings.warn(message, stacklevel=3)
+
+
+def _log(progress: bool, msg: str) -> None:
+    if progress:
+        print(f"tensorhand process: {msg}", flush=True)
+
+
+def _check_videos(sess: Session, kind: str, problems: _Problems, tol: float) -> dict[str, Path]:
+    """camera → video path of the cameras whose ``kind`` video is usable."""
+    ok: dict[str, Path] = {}
+    for n, c in sess.cameras.items():
+        p = c.hand_video if kind == "hand" else c.board_video
+        if p is None:
+            if kind == "board":
+                problems.add("board", n, f"camera {n!r}: no board_video in {sess.source}: no size factor, "
+                                         "no extrinsics (orient_mat still works)")
+            continue
+        try:
+            info = probe_video(p, n)
+        except InputError as e:
+            problems.add(kind, n, str(e))
+            continue
+        if abs(info.fps - sess.fps) > tol * sess.fps:
+            problems.add(kind, n, f"camera {n!r} ({p}): frame rate {info.fps:.3f} fps differs from the session's "
+                                  f"{sess.fps:g} fps (set 'fps' in {sess.source} or re-encode); camera left out")
+            continue
+        if info.n_frames <= 0:
+            problems.add(kind, n, f"camera {n!r} ({p}): the video holds no frames; camera left out")
+            continue
+        ok[n] = p
+    return ok
+
+
+def _intrinsics(sess: Session, out: Path, names: list[str], problems: _Problems, progress: bool) \
+        -> dict[str, Intrinsics]:
+    res: dict[str, Intrinsics] = {}
+    for n in names:
+        c = sess.cameras[n]
+        try:
+            if c.intrinsics is not None:
+                intr = load_intrinsics(c.intrinsics, n)
+            else:
+                cache = out / "intrinsics" / f"{n}.yaml"
+                stamp = out / "intrinsics" / f"{n}.source.json"
+                src = {"video": str(c.checkerboard_video), "inner": list(sess.checkerboard_inner or ()),
+                       "square_mm": sess.checkerboard_square_mm,
+                       "mtime_ns": c.checkerboard_video.stat().st_mtime_ns if c.checkerboard_video.exists() else 0}
+                if cache.exists() and stamp.exists() and json.loads(stamp.read_text()) == src:
+                    intr = load_intrinsics(cache, n)
+                else:
+                    _log(progress, f"calibrating {n} from {c.checkerboard_video}")
+                    intr = calibrate_from_video(c.checkerboard_video, sess.checkerboard_inner,
+                                                sess.checkerboard_square_mm, camera=n, show_progress=progress)
+                    save_intrinsics(cache, intr, sess.checkerboard_square_mm)
+                    write_json(stamp, src)
+                    _log(progress, f"{n}: RMS {intr.rms:.3f} px, fx {intr.K[0, 0]:.2f} from {intr.n_views} views")
+            res[n] = intr
+        except InputError as e:
+            problems.add("intrinsics", n, f"camera {n!r}: {e}; camera left out")
+    return res
+
+
+def _sync(sess: Session, kind: str, videos: dict[str, Path], problems: _Problems, opt: ProcessOptions) \
+        -> tuple[dict[str, int], dict]:
+    """Offsets of the usable cameras (those failing audio sync are dropped)."""
+    if sess.sync == "none":
+        return {n: 0 for n in videos}, {"method": "none"}
+    if sess.sync == "offsets":
+        return {n: sess.offsets[kind][n] for n in videos}, {"method": "offsets"}
+    ref = sess.reference_camera
+    if ref not in videos:
+        raise InputError(f"{sess.source}: the reference camera {ref!r} has no usable {kind} video; "
+                         "cannot synchronise")
+    usable = dict(videos)
+    thr = sess.sync_min_confidence or DEFAULT_MIN_CONFIDENCE
+    # find cameras without audio first (each reported, then left out)
+    for n in list(usable):
+        try:
+            info = probe_video(usable[n], n)
+            if not info.has_audio:
+                raise InputError(f"camera {n!r} ({usable[n]}): the video has no audio track; audio sync needs one "
+                                 f"(set sync: none or give frame offsets in {sess.source})")
+        except InputError as e:
+            if n == ref:
+                raise
+            problems.add(f"sync-{kind}", n, f"{e}; camera left out of the {kind} stage")
+            usable.pop(n)
+    offsets: dict[str, int] = {}
+    report: dict[str, Any] = {"method": "audio", "min_confidence": thr, "cameras": {}}
+    for n in usable:
+        if n == ref:
+            continue
+        try:
+            r = audio_offsets({ref: usable[ref], n: usable[n]}, ref, sess.fps, min_confidence=thr,
+                              allow_low_confidence=opt.allow_low_sync_confidence)
+        except InputError as e:
+            problems.add(f"sync-{kind}", n, f"{e}; camera left out of the {kind} stage")
+            continue
+        offsets[n] = r.offsets[n]
+        report["cameras"][n] = {"offset_frames": r.offsets[n], "offset_exact_frames": r.offsets_exact[n],
+                                "lag_s": r.lags_s[n], "confidence": r.confidence[n]}
+    offsets[ref] = 0
+    report["cameras"][ref] = {"offset_frames": 0, "reference": True}
+    return {n: offsets[n] for n in usable if n in offsets}, report
+
+
+def _detect(kind: str, videos: dict[str, Path], offsets: dict[str, int], ids, dictionary: str, sess: Session,
+            out: Path, opt: ProcessOptions, problems: _Problems):
+    settings = opt.detector or DetectorSettings()
+    settings = DetectorSettings(dictionary, settings.corner_refinement, settings.subpix_window,
+                                settings.min_marker_perimeter_rate)
+    names = [n for n in sess.camera_names if n in videos and n in offsets]
+    res = detect_cameras({n: videos[n] for n in names}, ids, out / "work" / kind, settings, opt.chunk_frames,
+                         opt.jobs, opt.progress, opt.max_new_chunks, desc=f"detect {kind}")
+    for n, (_, msgs) in res.items():
+        for m in msgs:
+            problems.add(f"detect-{kind}", n, m)
+    ref = sess.reference_camera if sess.reference_camera in res else None
+    det = assemble_detections({n: r[0] for n, r in res.items()}, names, ids, sess.fps, offsets,
+                              reference_camera=ref)
+    return det
+
+
+def _plots(out: Path, result, det, truth=None) -> list[str]:
+    from .plots import plot_joint_angles, plot_marker_counts
+
+    paths = [plot_marker_counts(det.visible, det.camera_names, out / "plots" / "marker_counts.png")]
+    for dof in ("flex_ext", "rad_uln"):
+        if (result.angles["dof"] == dof).any():
+            paths.append(plot_joint_angles(result.angles, out / "plots" / f"angles_{dof}.png", dof, truth=truth))
+    return [str(p) for p in paths]
+
+
+def process_session(session_yaml: str | os.PathLike, out_dir: str | os.PathLike,
+                    options: ProcessOptions | None = None) -> dict[str, Any]:
+    """Run the whole front end and the engine on ``session.yaml`` (see the module doc).
+
+    Returns:
+        The process report (also written to ``DIR/process_report.json``).
+    """
+    from ..engine import EngineOptions, run_engine
+    from ..intercalib import calibrate_rig_from_board
+    from ..io.outputs import write_outputs
+    from ..layout import load_layout
+
+    opt = options or ProcessOptions()
+    sess = load_session(session_yaml)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    problems = _Problems()
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    layout = load_layout(sess.layout)
+    ref = sess.reference_camera
+
+    # 1. videos and intrinsics
+    hand_videos = _check_videos(sess, "hand", problems, opt.fps_tolerance)
+    board_videos = _check_videos(sess, "board", problems, opt.fps_tolerance)
+    if ref not in hand_videos:
+        raise InputError(f"{sess.source}: the reference camera {ref!r} has no usable hand video "
+                         f"({sess.cameras[ref].hand_video}); see the messages above")
+    intr = _intrinsics(sess, out, [n for n in sess.camera_names if n in hand_videos or n in board_videos],
+                       problems, opt.progress)
+    if ref not in intr:
+        raise InputError(f"{sess.source}: no intrinsics for the reference camera {ref!r}")
+    sizes: dict[str, tuple[int, int]] = {}
+    for kind, vids in (("hand", hand_videos), ("board", board_videos)):
+        for n in list(vids):
+            if n not in intr:
+                vids.pop(n)
+                continue
+            info = probe_video(vids[n], n)
+            i = intr[n]
+            if i.width and i.height and (i.width, i.height) != (info.width, info.height):
+                problems.add("intrinsics", n, f"camera {n!r}: intrinsics are for {i.width}x{i.height} but "
+                                              f"{vids[n]} is {info.width}x{info.height}; camera left out")
+                vids.pop(n)
+                continue
+            sizes.setdefault(n, (info.width, info.height))
+    cams = {n: CameraModel(n, intr[n].K, intr[n].dist, *sizes[n]) for n in sess.camera_names if n in sizes}
+    rig0 = Rig(ref, sess.marker_size_mm, cams, {"source": f"tensorhand process {sess.source}"})
+    timings["check_and_intrinsics_s"] = time.perf_counter() - t0
+
+    # 2. sync
+    t1 = time.perf_counter()
+    off_h, rep_h = _sync(sess, "hand", hand_videos, problems, opt)
+    off_b, rep_b = (_sync(sess, "board", board_videos, problems, opt) if ref in board_videos
+                    else ({}, {"method": sess.sync, "skipped": "reference camera has no usable board video"}))
+    write_json(out / "sync.json", {"hand": rep_h, "board": rep_b, "offsets": {"hand": off_h, "board": off_b}})
+    timings["sync_s"] = time.perf_counter() - t1
+    _log(opt.progress, f"offsets hand {off_h}, board {off_b}")
+
+    # 3. detection
+    t2 = time.perf_counter()
+    det_b = None
+    if off_b:
+        det_b = _detect("board", board_videos, off_b, sess.board.marker_ids, sess.board.dictionary, sess, out, opt,
+                        problems)
+        save_detections(out / "board_detections.npz", det_b)
+    det_h = _detect("hand", hand_videos, off_h, layout.marker_ids, sess.dictionary, sess, out, opt, problems)
+    save_detections(out / "detections.npz", det_h)
+    timings["detection_s"] = time.perf_counter() - t2
+
+    # 4. board stage
+    t3 = time.perf_counter()
+    board_report: dict[str, Any] = {}
+    rig = rig0
+    if det_b is not None:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            rig, board_report = calibrate_rig_from_board(det_b, rig0, sess.board)
+        for w in caught:
+            msg = str(w.message)
+            cam = next((n for n in det_b.camera_names if f"'{n}'" in msg), None)
+            problems.add("board", cam, f"{msg} (board video {sess.cameras[cam].board_video})" if cam else msg)
+    else:
+        problems.add("board", None, "no usable board videos: no marker-size factors and no extrinsics; only "
+                                    "orient_mat angles are meaningful")
+    hand_cams = list(det_h.camera_names)
+    save_rig(out / "rig.json", rig)
+    write_json(out / "board_report.json", board_report)
+    timings["board_stage_s"] = time.perf_counter() - t3
+
+    # 5. engine
+    t4 = time.perf_counter()
+    eopt = opt.engine or EngineOptions(progress=opt.progress)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = run_engine(det_h, Rig(rig.reference_camera, rig.marker_size_mm,
+                                       {n: rig.cameras[n] for n in hand_cams}, rig.extra), layout, eopt,
+                            source=str(out / "detections.npz"))
+    for w in caught:
+        problems.add("engine", None, str(w.message))
+    files = [str(p) for p in write_outputs(out, result)]
+    timings["engine_s"] = time.perf_counter() - t4
+
+    # 6. plots and report
+    if opt.plots:
+        t5 = time.perf_counter()
+        files += _plots(out, result, det_h)
+        timings["plots_s"] = time.perf_counter() - t5
+    timings["total_s"] = time.perf_counter() - t0
+    vis = det_h.visible
+    report = {
+        "session": str(sess.source), "out": str(out), "cameras": det_h.camera_names,
+        "reference_camera": ref, "n_frames": int(det_h.shape[0]),
+        "offsets": {"hand": off_h, "board": off_b},
+        "detected_entries_per_camera": {n: int(vis[:, j].sum()) for j, n in enumerate(det_h.camera_names)},
+        "problems": problems.items, "timings": timings, "files": files,
+    }
+    write_json(out / "process_report.json", report)
+    return report

@@ -1,0 +1,70 @@
+"""Renderer: geometry of the rendered markers against their projection (truth not from the detector)."""
+
+import cv2
+import numpy as np
+
+from tensorhand.video.detect import DetectorSettings, detect_markers, make_detector
+from tensorhand.video.render import (DistortionMap, RenderCamera, background_texture, board_quad, board_texture,
+                                     marker_corners_3d, marker_quad, marker_texture, project_truth, render_view)
+from tensorhand.board import BoardSpec
+
+CAM = RenderCamera("c", [[800, 0, 479.5], [0, 800, 269.5], [0, 0, 1]], [-0.25, 0.08, 0, 0, 0], 960, 540)
+
+
+def _rot(rv):
+    return cv2.Rodrigues(np.asarray(rv, float))[0]
+
+
+def test_distortion_map_inverts_projection():
+    dm = DistortionMap.for_camera(CAM)
+    rng = np.random.default_rng(0)
+    px = rng.uniform([0, 0], [959, 539], (200, 2)).astype(int)
+    src = np.stack([dm.map_x[px[:, 1], px[:, 0]], dm.map_y[px[:, 1], px[:, 0]]], -1).astype(np.float64)
+    # ideal-canvas pixel -> ray -> distorted projection must land on the output pixel
+    Ki = dm.K_ideal
+    rays = np.concatenate([(src - Ki[:2, 2]) / [Ki[0, 0], Ki[1, 1]], np.ones((len(src), 1))], 1)
+    back = project_truth(rays, CAM)
+    assert np.abs(back - px).max() < 2e-3
+
+
+def test_rendered_markers_detected_where_projected():
+    dm = DistortionMap.for_camera(CAM)
+    rng = np.random.default_rng(1)
+    bg = background_texture(*dm.ideal_size, rng)
+    flip = np.diag([1.0, -1.0, -1.0])  # marker z toward the camera
+    R = np.stack([_rot(rng.uniform(-0.5, 0.5, 3)) @ flip for _ in range(6)])
+    t = np.stack([[x, y, 260.0] for x in (-120, 0, 120) for y in (-50, 50)])
+    tex = [marker_texture(i) for i in range(6)]
+    img = render_view(CAM, dm, bg, tex, marker_quad(R, t, 20.0, tex[0]), rng)
+    truth = project_truth(marker_corners_3d(R, t, 20.0), CAM)
+    c = detect_markers(img, make_detector(DetectorSettings()), range(6))
+    ok = np.isfinite(c).all((1, 2))
+    assert ok.sum() == 6
+    err = np.linalg.norm(c - truth, axis=-1)
+    assert np.median(err) < 0.4 and err.max() < 1.0
+
+
+def test_backfacing_marker_not_drawn():
+    dm = DistortionMap.for_camera(CAM)
+    rng = np.random.default_rng(2)
+    bg = np.full((dm.ideal_size[1], dm.ideal_size[0]), 0.5, np.float32)
+    tex = [marker_texture(0)]
+    img = render_view(CAM, dm, bg, tex, marker_quad(np.eye(3)[None], np.array([[0, 0, 250.0]]), 20, tex[0]), rng,
+                      noise_sigma=0)
+    assert img.std() < 1.0  # z away from the camera: the back of the marker, nothing drawn
+
+
+def test_rendered_board_detected():
+    dm = DistortionMap.for_camera(CAM)
+    rng = np.random.default_rng(3)
+    bg = background_texture(*dm.ideal_size, rng)
+    b = BoardSpec()
+    bt = board_texture(b)
+    Rb, tb = _rot([0.4, 0.3, 0.1]), np.array([-50.0, -60.0, 300.0])
+    img = render_view(CAM, dm, bg, [bt], board_quad(Rb[None], tb[None], bt, b), rng)
+    c = detect_markers(img, make_detector(), b.marker_ids)
+    truth = project_truth(np.einsum("ij,mkj->mki", Rb, b.marker_corners()) + tb, CAM)
+    ok = np.isfinite(c).all((1, 2))
+    assert ok.sum() == len(b.marker_ids)
+    # board markers sit close to the chessboard squares: the sub-pixel refinement is pulled ~0.5 px inward
+    assert np.median(np.linalg.norm(c - truth, axis=-1)) < 0.8
