@@ -1,0 +1,25 @@
+"""Ground-truth simulator: hand and ChArUco-board sessions seen by a multi-camera rig.
+
+Independent of the engine (``tensorhand.pose`` / ``intercalib`` / ``selection``
+/ ``angles`` / ``engine`` are never imported here): tests and the demo check
+the engine against these numbers.
+
+- :class:`SimConfig` — everything that defines a session (seeded).
+- :func:`simulate_session` → :class:`SimSession` (``detections``, ``rig``,
+  ``rig_true``, ``layout``, ``truth``, ``config``).
+- :func:`simulate_board_session` → :class:`SimBoardSession` (same rig).
+- :func:`write_session` — interchange files plus ground truth.
+"""
+
+from .cameras import SimCameras, make_cameras, project_points
+from .config import SimConfig
+from .hand import HAND_MODEL, JOINT_RANGES_DEG, HandModel
+from .session import (SimBoardSession, SimSession, coverage_stats, marker_corners_local, simulate_board_session,
+                      simulate_session, write_session)
+from .truth import orient_mat_angles, truth_angles_table, vector_angles
+
+__all__ = [
+    "SimConfig", "SimSession", "SimBoardSession", "simulate_session", "simulate_board_session", "write_session",
+    "coverage_stats", "marker_corners_local", "SimCameras", "make_cameras", "project_points",
+    "HAND_MODEL", "JOINT_RANGES_DEG", "HandModel", "orient_mat_angles", "vector_angles", "truth_angles_table",
+]

@@ -1,0 +1,163 @@
+"""Ground-truth joint angles from TRUE marker poses (SPEC §4.6 definitions).
+
+Written independently of :mod:`tensorhand.angles` (the engine): the engine
+is checked against these numbers, so nothing here imports it.
+
+All angles are ABSOLUTE (not relative to the resting pose), in degrees, in
+the reported sign convention (flexion positive, radial deviation positive,
+both hands).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from ..layout import DOFS, HandLayout
+
+__all__ = ["orient_mat_angles", "vector_angles", "hand_frame", "truth_angle_arrays", "truth_angles_table",
+           "TRUTH_VARIANTS"]
+
+#: (method, variant) pairs of the truth table, with the array key holding them.
+TRUTH_VARIANTS = (
+    ("orient_mat", "mean", "angles_orient_mat"),
+    ("pos", "paper", "angles_pos_paper"),
+    ("pos", "projected", "angles_pos_projected"),
+    ("orient_x", "paper", "angles_orient_x_paper"),
+    ("orient_x", "projected", "angles_orient_x_projected"),
+    ("kinematic", "true", "joint_angles_kinematic"),
+)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def orient_mat_angles(R_prx: np.ndarray, R_dis: np.ndarray, handedness_sign: float = 1.0) -> np.ndarray:
+    """Joint angles from two marker rotations (SPEC §4.6 orient-mat).
+
+    ``J = R_prxᵀ R_dis = R_y(β) R_z(γ) R_x(α)``; β = atan2(−J₂₀, J₀₀),
+    γ = asin(J₁₀), α = atan2(−J₁₂, J₁₁). Left hand (sign −1): γ, α negated.
+
+    Args:
+        R_prx, R_dis: (…, 3, 3) marker → common-frame rotations.
+
+    Returns:
+        (…, 3) (flex_ext, rad_uln, self_rot) in degrees.
+    """
+    J = np.einsum("...ji,...jk->...ik", R_prx, R_dis)
+    beta = np.arctan2(-J[..., 2, 0], J[..., 0, 0])
+    gamma = np.arcsin(np.clip(J[..., 1, 0], -1.0, 1.0))
+    alpha = np.arctan2(-J[..., 1, 2], J[..., 1, 1])
+    out = np.rad2deg(np.stack([beta, gamma, alpha], axis=-1))
+    out[..., 1:] *= handedness_sign
+    return out
+
+
+def hand_frame(v_x: np.ndarray, v_plane: np.ndarray, handedness_sign: float = 1.0) -> np.ndarray:
+    """CS_hand axes from the MC3 (``v_x``) and MC4 (``v_plane``) vectors, (…, 3) each.
+
+    x = unit(V_MC3), z = hs · unit(V_MC4 × V_MC3), y = z × x.
+
+    Returns:
+        (…, 3, 3) with columns x, y, z.
+    """
+    x = _unit(v_x)
+    z = handedness_sign * _unit(np.cross(v_plane, v_x))
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=-1)
+
+
+def _signed_angle(a: np.ndarray, b: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Eq. 3: sign((a × b)·ref) · angle(a, b), degrees; angle via atan2(|a×b|, a·b) (= arccos of the unit dot)."""
+    cr = np.cross(a, b)
+    ang = np.arctan2(np.linalg.norm(cr, axis=-1), np.einsum("...i,...i->...", a, b))
+    return np.rad2deg(np.sign(np.einsum("...i,...i->...", cr, ref)) * ang)
+
+
+def vector_angles(V: np.ndarray, joint_prox: np.ndarray, joint_dist: np.ndarray, hand_x: int, hand_plane: int,
+                  handedness_sign: float = 1.0, projected: bool = False) -> np.ndarray:
+    """Vector-method joint angles (SPEC §4.6 pos / orient-x, Eq. 3).
+
+    Args:
+        V: (F, S, 3) one vector per segment (pos: distal − proximal marker
+            position; orient-x: x-axis of the proximal marker), common frame.
+        joint_prox, joint_dist: (J,) segment indices of each joint.
+        hand_x, hand_plane: segment indices of MC3 and MC4 (CS_hand).
+        projected: project both vectors onto the plane normal to V_ref first.
+
+    Returns:
+        (F, J, 2) (flex_ext, rad_uln) degrees; rad_uln negated on a left hand.
+    """
+    H = hand_frame(V[:, hand_x], V[:, hand_plane], handedness_sign)  # (F, 3, 3)
+    a, b = V[:, joint_prox], V[:, joint_dist]  # (F, J, 3)
+    out = []
+    for k in (1, 2):  # y for flex_ext, z for rad_uln
+        ref = H[:, None, :, k]
+        if projected:
+            aa = a - np.einsum("fji,fji->fj", a, np.broadcast_to(ref, a.shape))[..., None] * ref
+            bb = b - np.einsum("fji,fji->fj", b, np.broadcast_to(ref, b.shape))[..., None] * ref
+        else:
+            aa, bb = a, b
+        out.append(_signed_angle(aa, bb, np.broadcast_to(ref, a.shape)))
+    res = np.stack(out, axis=-1)
+    res[..., 1] *= handedness_sign
+    return res
+
+
+def truth_angle_arrays(R_marker: np.ndarray, p_marker: np.ndarray, layout: HandLayout,
+                       marker_ids: np.ndarray) -> dict[str, np.ndarray]:
+    """All truth angle arrays from true marker poses.
+
+    Args:
+        R_marker: (F, M, 3, 3) marker → RCS; p_marker: (F, M, 3) centres (mm).
+        marker_ids: (M,) IDs of the marker axis.
+
+    Returns:
+        ``angles_orient_mat`` (F, J, 3), ``angles_pos_paper`` / ``_projected``
+        (F, J, 2), ``angles_orient_x_paper`` / ``_projected`` (F, J, 2), degrees.
+    """
+    li = layout.indices(marker_ids)
+    hs = layout.handedness_sign
+    Rp = R_marker[:, li.seg_prox]  # (F, S, 3, 3)
+    out = {"angles_orient_mat": orient_mat_angles(Rp[:, li.joint_prox], Rp[:, li.joint_dist], hs)}
+    V_pos = p_marker[:, li.seg_dist] - p_marker[:, li.seg_prox]
+    V_ox = Rp[..., :, 0]
+    for key, V in (("pos", V_pos), ("orient_x", V_ox)):
+        for var in ("paper", "projected"):
+            out[f"angles_{key}_{var}"] = vector_angles(V, li.joint_prox, li.joint_dist, li.hand_x, li.hand_plane,
+                                                       hs, projected=(var == "projected"))
+    return out
+
+
+def truth_angles_table(truth: dict[str, np.ndarray], layout: HandLayout) -> pd.DataFrame:
+    """Long table of the truth angles: frame, joint, dof, method, variant, angle_deg.
+
+    Rows: orient_mat (variant ``mean``) for the joint's layout DOFs plus
+    ``self_rot``; pos and orient_x (``paper``, ``projected``) for the layout
+    DOFs; ``kinematic`` (variant ``true``, the commanded chain angles) for all
+    three DOFs.
+    """
+    F = truth["angles_orient_mat"].shape[0]
+    frames = np.arange(F, dtype=np.int64)
+    blocks = []
+    for method, variant, key in TRUTH_VARIANTS:
+        arr = truth[key]
+        for j, joint in enumerate(layout.joints):
+            if method == "kinematic":
+                dofs = DOFS
+            elif method == "orient_mat":
+                dofs = tuple(joint.dofs) + (("self_rot",) if "self_rot" not in joint.dofs else ())
+            else:
+                dofs = tuple(d for d in joint.dofs if d != "self_rot")
+            for d in dofs:
+                blocks.append((joint.name, d, method, variant, arr[:, j, DOFS.index(d)]))
+    n = len(blocks)
+    return pd.DataFrame({
+        "frame": np.tile(frames, n),
+        "joint": np.repeat([b[0] for b in blocks], F),
+        "dof": np.repeat([b[1] for b in blocks], F),
+        "method": np.repeat([b[2] for b in blocks], F),
+        "variant": np.repeat([b[3] for b in blocks], F),
+        "angle_deg": np.concatenate([b[4] for b in blocks]).astype(np.float64),
+    })
