@@ -216,7 +216,7 @@ def observe(
     F, M = p_H.shape[:2]
     C = len(cams.names)
     half = np.broadcast_to(np.asarray(marker_size_mm, dtype=np.float64) / 2.0, (M,))
-    corners = np.empty((F, C, M, 4, 2), dtype=np.float32)
+    corners = np.full((F, C, M, 4, 2), np.nan, dtype=np.float32)
     visible = np.zeros((F, C, M), dtype=bool)
     R_mc = np.empty((F, C, M, 3, 3), dtype=np.float32)
     t_mc = np.empty((F, C, M, 3), dtype=np.float32)
@@ -227,8 +227,11 @@ def observe(
     for f0 in starts:
         f1 = min(F, f0 + OBSERVE_CHUNK_FRAMES)
         for j in range(C):
-            c, v, R, t = _observe_chunk(cams, j, cfg, R_H[f0:f1], p_H[f0:f1], half, rng_dropout, rng_noise)
-            corners[f0:f1, j], visible[f0:f1, j], R_mc[f0:f1, j], t_mc[f0:f1, j] = c, v, R, t
+            vis_idx, uv, R, t = _observe_chunk(cams, j, cfg, R_H[f0:f1], p_H[f0:f1], half, rng_dropout, rng_noise)
+            fi, mi = np.divmod(vis_idx, M)
+            corners[f0 + fi, j, mi] = uv
+            visible[f0 + fi, j, mi] = True
+            R_mc[f0:f1, j], t_mc[f0:f1, j] = R, t
     return {"corners": corners, "visible": visible, "R_marker_cam": R_mc, "t_marker_cam": t_mc}
 
 
@@ -238,7 +241,12 @@ OBSERVE_CHUNK_FRAMES = 2048
 
 def _observe_chunk(cams: SimCameras, j: int, cfg: SimConfig, R_H: np.ndarray, p_H: np.ndarray, half: np.ndarray,
                    rng_dropout: np.random.Generator, rng_noise: np.random.Generator):
-    """One camera, a block of frames: (corners (f, M, 4, 2) f32, visible, R_cam, t_cam)."""
+    """One camera, a block of f frames.
+
+    Returns:
+        (flat indices into (f·M) of the visible entries, their noisy corners (K, 4, 2) float32,
+        R_cam (f, M, 3, 3) and t_cam (f, M, 3) marker → camera, float64).
+    """
     F, M = p_H.shape[:2]
     W, Hh = cams.width, cams.height
     m = cfg.fov_margin_px
@@ -276,8 +284,4 @@ def _observe_chunk(cams: SimCameras, j: int, cfg: SimConfig, R_H: np.ndarray, p_
     noisy = uv[ok].astype(np.float32)
     if cfg.pixel_noise_px > 0:
         noisy += np.float32(cfg.pixel_noise_px) * rng_noise.standard_normal(noisy.shape, dtype=np.float32)
-    out = np.full((F * M, 4, 2), np.nan, dtype=np.float32)
-    out[idx[ok]] = noisy
-    vis = np.zeros(F * M, dtype=bool)
-    vis[idx[ok]] = True
-    return (out.reshape(F, M, 4, 2), vis.reshape(F, M), R_cam.reshape(F, M, 3, 3), t_cam.reshape(F, M, 3))
+    return idx[ok], noisy, R_cam.reshape(F, M, 3, 3), t_cam.reshape(F, M, 3)

@@ -255,19 +255,22 @@ class HandModel:
             R: (F, L, 3, 3) bone frame → H; p: (F, L, 3) bone origins in H (mm).
         """
         F, L = angles_deg.shape[:2]
-        J = joint_rotations(angles_deg)
-        R = np.empty((F, L, 3, 3))
-        p = np.empty((F, L, 3))
-        for i, l in enumerate(self.links):
+        jointed = [i for i, l in enumerate(self.links) if l.kind is not None]
+        J = dict(zip(jointed, np.moveaxis(joint_rotations(angles_deg[:, jointed]), 1, 0)))
+        Rs: list[np.ndarray] = []
+        ps: list[np.ndarray] = []
+        for l in self.links:
             if l.parent is None:
-                R[:, i], p[:, i] = R_root, p_root
+                Rs.append(np.ascontiguousarray(R_root, dtype=np.float64))
+                ps.append(np.ascontiguousarray(p_root, dtype=np.float64))
                 continue
             k = self.index[l.parent]
-            Rp, pp = R[:, k], p[:, k]
+            Rp, pp = Rs[k], ps[k]
             Rr = _rot(*l.rest_deg)
-            Rc = mm(Rp, Rr) if l.kind is None else mm(Rp, mm(Rr, J[:, i]))
-            R[:, i] = Rc
-            p[:, i] = pp + mv(Rp, np.asarray(l.a, float)) + mv(Rc, np.asarray(l.b, float))
+            Rc = mm(Rp, Rr) if l.kind is None else mm(Rp, mm(Rr, J[len(Rs)]))
+            Rs.append(Rc)
+            ps.append(pp + mv(Rp, np.asarray(l.a, float)) + mv(Rc, np.asarray(l.b, float)))
+        R, p = np.stack(Rs, axis=1), np.stack(ps, axis=1)
         return R, p
 
     def layout_joint_angles(self, link_angles_deg: np.ndarray) -> np.ndarray:

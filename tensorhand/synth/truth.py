@@ -30,7 +30,17 @@ TRUTH_VARIANTS = (
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.sqrt(_dot(v, v))[..., None]
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return (a * b).sum(-1)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def orient_mat_angles(R_prx: np.ndarray, R_dis: np.ndarray, handedness_sign: float = 1.0) -> np.ndarray:
@@ -63,16 +73,16 @@ def hand_frame(v_x: np.ndarray, v_plane: np.ndarray, handedness_sign: float = 1.
         (…, 3, 3) with columns x, y, z.
     """
     x = _unit(v_x)
-    z = handedness_sign * _unit(np.cross(v_plane, v_x))
-    y = np.cross(z, x)
+    z = handedness_sign * _unit(_cross(v_plane, v_x))
+    y = _cross(z, x)
     return np.stack([x, y, z], axis=-1)
 
 
 def _signed_angle(a: np.ndarray, b: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """Eq. 3: sign((a × b)·ref) · angle(a, b), degrees; angle via atan2(|a×b|, a·b) (= arccos of the unit dot)."""
-    cr = np.cross(a, b)
-    ang = np.arctan2(np.linalg.norm(cr, axis=-1), np.einsum("...i,...i->...", a, b))
-    return np.rad2deg(np.sign(np.einsum("...i,...i->...", cr, ref)) * ang)
+    cr = _cross(a, b)
+    ang = np.arctan2(np.sqrt(_dot(cr, cr)), _dot(a, b))
+    return np.rad2deg(np.sign(_dot(cr, ref)) * ang)
 
 
 def vector_angles(V: np.ndarray, joint_prox: np.ndarray, joint_dist: np.ndarray, hand_x: int, hand_plane: int,
@@ -95,11 +105,11 @@ def vector_angles(V: np.ndarray, joint_prox: np.ndarray, joint_dist: np.ndarray,
     for k in (1, 2):  # y for flex_ext, z for rad_uln
         ref = H[:, None, :, k]
         if projected:
-            aa = a - np.einsum("fji,fji->fj", a, np.broadcast_to(ref, a.shape))[..., None] * ref
-            bb = b - np.einsum("fji,fji->fj", b, np.broadcast_to(ref, b.shape))[..., None] * ref
+            aa = a - _dot(a, ref)[..., None] * ref
+            bb = b - _dot(b, ref)[..., None] * ref
         else:
             aa, bb = a, b
-        out.append(_signed_angle(aa, bb, np.broadcast_to(ref, a.shape)))
+        out.append(_signed_angle(aa, bb, ref))
     res = np.stack(out, axis=-1)
     res[..., 1] *= handedness_sign
     return res
