@@ -31,12 +31,34 @@ import numpy as np
 
 from ..board import aruco_dictionary
 from ..errors import InputError
-from ..io._atomic import atomic_path, write_text_atomic
-from ..io.detections import Detections
 from .media import iter_gray_frames, probe_video
 
 __all__ = ["DetectorSettings", "make_detector", "detect_markers", "detect_video", "detect_cameras",
            "assemble_detections", "DetectionInterrupted"]
+
+
+def _atomic_write(path: Path, write) -> None:
+    """``write(tmp_path)`` then rename onto ``path``.
+
+    The same pattern as :mod:`tensorhand.io._atomic`, repeated here so that the
+    detection worker processes never import :mod:`tensorhand.io` (and torch with
+    it): a spawned worker then starts in well under a second.
+    """
+    import tempfile
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    _atomic_write(Path(path), lambda p: p.write_text(text))
 
 
 class DetectionInterrupted(RuntimeError):
@@ -196,8 +218,7 @@ def detect_video(
             arr = np.full((n, M, 4, 2), np.nan, np.float32)
             for i, c in items:
                 arr[i - first] = c
-            with atomic_path(_chunk_path(cam_dir, first), suffix=".npz") as tmp:
-                np.savez(tmp, corners=arr, first=np.int64(first))
+            _atomic_write(_chunk_path(cam_dir, first), lambda p: np.savez(p, corners=arr, first=np.int64(first)))
 
         n_frames_seen = start
         for idx, img in iter_gray_frames(path, camera, start_frame=start, fps=fps, on_error=messages):
@@ -346,7 +367,7 @@ def assemble_detections(
     offsets: dict[str, int] | None = None,
     n_frames: int | None = None,
     reference_camera: str | None = None,
-) -> Detections:
+) -> "Detections":  # noqa: F821
     """Align per-camera detections on the session's frame axis.
 
     Convention: session frame k ↔ camera frame ``k + offsets[camera]``; frames a
@@ -365,6 +386,8 @@ def assemble_detections(
     Returns:
         :class:`~tensorhand.io.detections.Detections` with corners (F, C, M, 4, 2).
     """
+    from ..io.detections import Detections
+
     offsets = {n: int(offsets.get(n, 0)) if offsets else 0 for n in camera_names}
     M = len(marker_ids)
     if n_frames is None:

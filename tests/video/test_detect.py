@@ -1,0 +1,86 @@
+"""Detection on real video (reference counts), resumability, offsets, corrupt input."""
+
+import shutil
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tensorhand.errors import InputError
+from tensorhand.video.detect import (DetectionInterrupted, DetectorSettings, assemble_detections, detect_cameras,
+                                     detect_video)
+from tensorhand.video.render import write_video
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+VIDEO = DATA / "aruco_lib_testdata" / "single" / "video.avi"
+IDS = list(range(1024))
+ORIG = DetectorSettings(dictionary="DICT_ARUCO_ORIGINAL")
+
+
+def test_real_video_reference_counts(tmp_path):
+    c, msgs = detect_video(VIDEO, IDS, tmp_path / "w", settings=ORIG, chunk_frames=40)
+    vis = np.isfinite(c).all((-1, -2))
+    assert c.shape == (145, 1024, 4, 2) and not msgs
+    assert vis.any(1).sum() == 143  # MANIFEST: markers in 143/145 frames, 5.4 per frame
+    assert abs(vis.sum(1).mean() - 5.4) < 0.1
+
+
+def test_interrupted_detection_resumes_to_the_same_result(tmp_path):
+    ref, _ = detect_video(VIDEO, IDS, tmp_path / "a", settings=ORIG, chunk_frames=32)
+    with pytest.raises(DetectionInterrupted):
+        detect_video(VIDEO, IDS, tmp_path / "b", settings=ORIG, chunk_frames=32, max_new_chunks=2)
+    written = sorted(p.name for p in (tmp_path / "b").glob("chunk_*.npz"))
+    assert written == ["chunk_00000000.npz", "chunk_00000032.npz"]
+    assert not (tmp_path / "b" / "done.json").exists()
+    seen = []
+    res, _ = detect_video(VIDEO, IDS, tmp_path / "b", settings=ORIG, chunk_frames=32, progress=seen.append)
+    np.testing.assert_array_equal(res, ref)
+    assert seen[0] == 64  # the two finished chunks were not detected again
+    # a different setting invalidates the partial results instead of mixing them
+    other, _ = detect_video(VIDEO, IDS, tmp_path / "b", settings=DetectorSettings(dictionary="DICT_4X4_50"),
+                            chunk_frames=32)
+    assert not np.isfinite(other).any()
+
+
+def test_parallel_cameras_equal_serial(tmp_path):
+    vids = {"a": VIDEO, "b": VIDEO}
+    ser = detect_cameras(vids, IDS, tmp_path / "s", ORIG, 64, jobs=1, show_progress=False)
+    par = detect_cameras(vids, IDS, tmp_path / "p", ORIG, 64, jobs=2, show_progress=False)
+    for n in vids:
+        np.testing.assert_array_equal(ser[n][0], par[n][0])
+
+
+def test_assemble_applies_offsets():
+    a = np.random.default_rng(0).normal(size=(10, 2, 4, 2)).astype(np.float32)
+    det = assemble_detections({"r": a, "x": a}, ["r", "x"], [3, 4], 30.0, {"x": 2}, reference_camera="r")
+    assert det.corners.shape == (10, 2, 2, 4, 2)
+    np.testing.assert_array_equal(det.corners[:8, 1], a[2:])  # session k = camera k + 2
+    assert np.isnan(det.corners[8:, 1]).all()
+    det = assemble_detections({"r": a, "x": a}, ["r", "x"], [3, 4], 30.0, {"x": -3}, reference_camera="r")
+    np.testing.assert_array_equal(det.corners[3:, 1], a[:7])
+    assert np.isnan(det.corners[:3, 1]).all()
+
+
+def test_missing_and_unreadable_video(tmp_path):
+    with pytest.raises(InputError, match="camera 'c1'.*not found"):
+        detect_video(tmp_path / "nope.mp4", IDS, tmp_path / "w", camera="c1")
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(b"\x00" * 5000)
+    with pytest.raises(InputError, match="camera 'c2'.*bad.mp4"):
+        detect_video(bad, IDS, tmp_path / "w2", camera="c2")
+
+
+def test_corrupt_frames_reported_not_fatal(tmp_path):
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, (120, 160), dtype=np.uint8) for _ in range(40)]
+    good = tmp_path / "good.mp4"
+    write_video(good, frames, 30, 160, 120, None, preset="ultrafast")
+    data = bytearray(good.read_bytes())
+    n = len(data)
+    data[n // 3: n // 3 + n // 6] = rng.integers(0, 255, n // 6, dtype=np.uint8).tobytes()
+    bad = tmp_path / "corrupt.mp4"
+    bad.write_bytes(bytes(data))
+    c, msgs = detect_video(bad, [0, 1], tmp_path / "w", camera="cx")
+    assert c.shape[0] <= 40  # decoded what it could; did not raise

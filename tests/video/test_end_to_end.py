@@ -1,0 +1,173 @@
+"""Rendered session → ``tensorhand process`` → angles against the simulator's truth.
+
+Truth comes from the simulator (true marker rotations → orient-mat angles,
+true start frames → offsets, true K), never from the code under test.
+"""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from tensorhand.cli import main
+from tensorhand.io import load_detections, load_rig
+from tensorhand.layout import load_layout
+from tensorhand.video.detect import DetectionInterrupted, DetectorSettings, assemble_detections, detect_cameras
+from tensorhand.video.intrinsics import load_intrinsics
+from tensorhand.video.process import ProcessOptions, process_session
+from tensorhand.video.render import write_video
+
+DOFS = ["flex_ext", "rad_uln", "self_rot"]
+
+
+@pytest.fixture(scope="module")
+def processed(rendered, tmp_path_factory):
+    out = tmp_path_factory.mktemp("processed")
+    yml = rendered["dir"] / "session.yaml"
+    opt = dict(jobs=1, progress=False, chunk_frames=16)
+    with pytest.raises(DetectionInterrupted):  # a crash half-way through detection
+        process_session(yml, out, ProcessOptions(max_new_chunks=1, **opt))
+    assert list((out / "work").rglob("chunk_*.npz")) and not (out / "board_detections.npz").exists()
+    rep = process_session(yml, out, ProcessOptions(**opt))  # the rerun resumes
+    return out, rep
+
+
+def _rmse_vs_truth(df, truth, method="orient_mat", key="angles_orient_mat"):
+    jn = list(truth["joint_names"])
+    T = truth[key]
+    errs = []
+    for (j, d), g in df[df["method"] == method].groupby(["joint", "dof"], observed=True):
+        a = g["angle_deg"].to_numpy()
+        f = g["frame"].to_numpy()
+        ok = np.isfinite(a)
+        if not ok.any():
+            continue
+        ji, di = jn.index(j), DOFS.index(d)
+        t = T[f, ji, di] - T[f[ok][0], ji, di]  # the engine reports relative to the first measured frame
+        errs.append(a[ok] - t[ok])
+    e = np.concatenate(errs)
+    return float(np.sqrt(np.mean(e ** 2))), e.size
+
+
+def test_offsets_exact_to_the_frame(processed, rendered):
+    out, rep = processed
+    assert rep["offsets"] == rendered["offsets"]
+    sync = json.loads((out / "sync.json").read_text())
+    for kind in ("hand", "board"):
+        for cam, c in sync[kind]["cameras"].items():
+            if not c.get("reference"):
+                assert abs(c["offset_exact_frames"] - rendered["offsets"][kind][cam]) < 0.1
+                assert c["confidence"] > 20
+
+
+def test_intrinsics_from_checkerboard_video_within_1pct(processed, rendered):
+    out, _ = processed
+    K = load_intrinsics(out / "intrinsics" / "cam0.yaml").K
+    assert abs(K[0, 0] / rendered["K"][0][0, 0] - 1) < 0.01
+    assert abs(K[1, 1] / rendered["K"][0][1, 1] - 1) < 0.01
+
+
+def test_orient_mat_angles_within_3deg_rmse(processed, rendered):
+    out, rep = processed
+    df = pd.read_parquet(out / "angles.parquet")
+    rmse, n = _rmse_vs_truth(df, rendered["truth"])
+    assert n > 500  # most joints measured in most frames
+    assert rmse < 3.0, rmse
+    assert not rep["problems"], rep["problems"]
+
+
+def test_outputs_written(processed):
+    out, rep = processed
+    for name in ("angles.parquet", "angles.csv", "rig.json", "detections.npz", "board_detections.npz",
+                 "selection.json", "sync.json", "board_report.json", "process_report.json",
+                 "plots/marker_counts.png", "plots/angles_flex_ext.png"):
+        assert (out / name).is_file(), name
+    rig = load_rig(out / "rig.json")
+    assert all(c.has_extrinsics for c in rig.cameras.values())
+    board = json.loads((out / "board_report.json").read_text())
+    for cam, c in board["cameras"].items():
+        if c["residuals"] is not None:  # the paper's Table 2: registered points, mean ± SD mm and deg
+            assert c["residuals"]["n"] > 50 and c["residuals"]["mean_mm"] < 10 and c["residuals"]["mean_deg"] < 6
+
+
+def test_resumed_detection_equals_uninterrupted_run(processed, rendered, tmp_path):
+    out, rep = processed
+    d = rendered["dir"]
+    from tensorhand.board import BoardSpec
+    sess = yaml.safe_load((d / "session.yaml").read_text())
+    board = BoardSpec(**sess["board"])
+    names = rendered["camera_names"]
+    res = detect_cameras({n: d / "videos" / f"{n}_board.mp4" for n in names}, board.marker_ids, tmp_path,
+                         DetectorSettings(), jobs=1, show_progress=False)
+    fresh = assemble_detections({n: r[0] for n, r in res.items()}, names, board.marker_ids, 30.0,
+                                rendered["offsets"]["board"], reference_camera=sess["reference_camera"])
+    resumed = load_detections(out / "board_detections.npz")
+    np.testing.assert_array_equal(resumed.corners, fresh.corners)
+
+
+def _strip_audio(src: Path, dst: Path) -> None:
+    import av
+
+    with av.open(str(src)) as i, av.open(str(dst), "w") as o:
+        s_in = i.streams.video[0]
+        s_out = o.add_stream_from_template(s_in) if hasattr(o, "add_stream_from_template") else \
+            o.add_stream(template=s_in)
+        for pkt in i.demux(s_in):
+            if pkt.dts is None:
+                continue
+            pkt.stream = s_out
+            o.mux(pkt)
+
+
+def test_bad_input_named_and_rest_computed(processed, rendered, tmp_path, capsys):
+    out, _ = processed
+    d = rendered["dir"]
+    sess = yaml.safe_load((d / "session.yaml").read_text())
+    for c in sess["cameras"].values():
+        for k in list(c):
+            c[k] = str(d / c[k])
+    _strip_audio(d / "videos" / "cam0_board.mp4", tmp_path / "cam0_board_silent.mp4")
+    sess["cameras"]["cam0"]["board_video"] = str(tmp_path / "cam0_board_silent.mp4")
+    sess["cameras"]["cam2"]["hand_video"] = str(tmp_path / "missing_cam2.mp4")
+    write_video(tmp_path / "cam3_25fps.mp4", [np.zeros((540, 960), np.uint8)] * 5, 25, 960, 540, None)
+    sess["cameras"]["cam3"] = {"hand_video": str(tmp_path / "cam3_25fps.mp4"),
+                               "intrinsics": str(d / "calib" / "cam1.yaml")}
+    yml = tmp_path / "session.yaml"
+    yml.write_text(yaml.safe_dump(sess))
+    res = tmp_path / "out"
+    shutil.copytree(out / "work", res / "work")  # unchanged videos resume from the finished chunks
+    shutil.copytree(out / "intrinsics", res / "intrinsics")
+    assert main(["process", str(yml), "--out", str(res), "--jobs", "1", "--quiet", "--no-plots"]) == 0
+    rep = json.loads((res / "process_report.json").read_text())
+    msgs = " | ".join(p["message"] for p in rep["problems"])
+    assert "'cam2'" in msgs and "missing_cam2.mp4" in msgs and "not found" in msgs
+    assert "'cam0'" in msgs and "cam0_board_silent.mp4" in msgs and "no audio" in msgs
+    assert "'cam3'" in msgs and "cam3_25fps.mp4" in msgs and "25.000 fps" in msgs
+    # what can be computed is: cam0 + cam1 hand detections, cam2's extrinsics from the board, angles
+    assert rep["cameras"] == ["cam0", "cam1"]
+    det = load_detections(res / "detections.npz")
+    assert det.camera_names == ["cam0", "cam1"] and det.visible[:, 0].sum() > 100
+    rig = load_rig(res / "rig.json")
+    assert not rig.cameras["cam0"].has_extrinsics and rig.cameras["cam2"].has_extrinsics
+    df = pd.read_parquet(res / "angles.parquet")
+    # only the reference camera is registered, so Algorithm 1 cannot decide and the engine leaves the
+    # orient-mat solutions undecided (the paper's manual step); the position method needs no choice
+    assert df[df["method"] == "pos"]["angle_deg"].notna().sum() > 100
+    assert "problem" in capsys.readouterr().out
+
+
+def test_reference_camera_without_video_is_fatal(rendered, tmp_path, capsys):
+    sess = yaml.safe_load((rendered["dir"] / "session.yaml").read_text())
+    sess["cameras"][sess["reference_camera"]]["hand_video"] = str(tmp_path / "gone.mp4")
+    for n, c in sess["cameras"].items():
+        for k in list(c):
+            if not Path(c[k]).is_absolute():
+                c[k] = str(rendered["dir"] / c[k])
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(sess))
+    assert main(["process", str(tmp_path / "s.yaml"), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "reference camera" in err and "gone.mp4" in err
