@@ -347,9 +347,7 @@ def write_session(out_dir: str | os.PathLike, session: SimSession,
     table = session.truth_angles()
     with atomic_path(p("truth_angles.parquet"), suffix=".parquet") as tmp:
         table.to_parquet(tmp, index=False)
-    cfg = session.config.to_dict()
-    cfg["layout_resolved"] = session.layout.name
-    write_text_atomic(p("sim_config.json"), json.dumps(cfg, indent=2) + "\n")
+    write_text_atomic(p("sim_config.json"), json.dumps(session.config.to_dict(), indent=2) + "\n")
     if board_session is not None:
         save_detections(p("board_detections.npz"), board_session.detections)
         bd = {k: getattr(board_session.board, k) for k in board_session.board.__dataclass_fields__}

@@ -265,8 +265,7 @@ def test_write_session_round_trip(tmp_path):
     ji = [j.name for j in s.layout.joints].index("index_MCPJ")
     np.testing.assert_allclose(row.sort_values("frame").angle_deg, s.truth["angles_orient_mat"][:, ji, 1])
     assert tab[(tab.method == "pos") & (tab.dof == "self_rot")].empty
-    cfg2 = SimConfig.from_dict({k: v for k, v in json.loads((tmp_path / "sim_config.json").read_text()).items()
-                                if k != "layout_resolved"})
+    cfg2 = SimConfig.from_dict(json.loads((tmp_path / "sim_config.json").read_text()))
     assert cfg2 == cfg
     assert BoardSpec.from_dict(json.loads((tmp_path / "board.json").read_text())) == b.board
     bdet = load_detections(tmp_path / "board_detections.npz")
