@@ -41,3 +41,15 @@ def run(args: argparse.Namespace) -> int:
     print(f"tensorhand render-session: wrote {args.out} (session.yaml, videos/, calib/, truth.npz); "
           f"true offsets {r['offsets']}")
     return 0
+
+
+def run_from_simulate(args: argparse.Namespace) -> int:
+    """``tensorhand simulate OUT --video``: render-session with simulate's options (frames, cameras, seed, hand)."""
+    from ..video.rendered import RenderConfig, render_session, small_sim_config
+
+    cfg = small_sim_config(n_cameras=args.cameras, handedness=args.hand, seed=args.seed)
+    rc = RenderConfig(n_frames=args.frames, board_frames=args.board_frames, seed=args.seed)
+    r = render_session(args.out, cfg, rc, progress=True)
+    print(f"tensorhand simulate --video: wrote {args.out} (session.yaml, videos/, calib/, truth.npz); "
+          f"true offsets {r['offsets']}; next: tensorhand process {args.out}/session.yaml --out {args.out}/result")
+    return 0

@@ -12,6 +12,9 @@ from ..errors import InputError
 def run(args: argparse.Namespace) -> int:
     from ..synth import SimConfig, simulate_board_session, simulate_session, write_session
 
+    if getattr(args, "video", False):  # real video files (tensorhand.video.rendered)
+        from .render import run_from_simulate
+        return run_from_simulate(args)
     if args.frames < 1 or args.cameras < 1 or args.board_frames < 1:
         raise InputError("--frames, --cameras and --board-frames must be >= 1")
     if args.noise < 0:
@@ -55,4 +58,7 @@ def register(sub) -> None:
                    help="relative focal error of the rig given to the engine (default 0)")
     p.add_argument("--no-board", action="store_true", help="do not simulate the ChArUco board video")
     p.add_argument("--board-frames", type=int, default=300, help="board video frames (default 300)")
+    p.add_argument("--video", action="store_true",
+                   help="render real MP4 videos (hand, board, checkerboard, audio) plus session.yaml instead of "
+                        "detections; same as `tensorhand render-session` (more options there)")
     p.set_defaults(func=run)

@@ -22,6 +22,7 @@ from tensorhand.video.process import ProcessOptions, process_session
 from tensorhand.video.render import write_video
 
 DOFS = ["flex_ext", "rad_uln", "self_rot"]
+pytestmark = pytest.mark.slow  # renders and processes a small session (~20 s on 2 cores)
 
 
 @pytest.fixture(scope="module")
