@@ -202,6 +202,17 @@ def bench_big(args) -> dict:
 # --------------------------------------------------------------------------- main
 
 
+def _git_state() -> dict:
+    def git(*a: str) -> str:
+        try:
+            return subprocess.run(["git", *a], capture_output=True, text=True, cwd=ROOT, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+    files = ["tensorhand/pose.py", "tensorhand/selection.py", "tensorhand/angles.py", "tensorhand/engine.py",
+             "tensorhand/intercalib.py", "tensorhand/geometry/camera.py", "tensorhand/reference.py"]
+    return {"commit": git("rev-parse", "HEAD"), "engine_files_modified": git("status", "--short", "--", *files).splitlines()}
+
+
 def _table(rows: list[dict], big: dict | None, device: str) -> str:
     lines = [f"device: {device}",
              f"{'frames':>8} {'engine s':>10} {'reference s':>13} {'speedup':>9}  agreement on the reference's frames",
@@ -264,6 +275,7 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
         "loadavg_start": os.getloadavg(), "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "memory_measure": "ru_maxrss of a fresh child process (peak RSS, includes the loaded input)",
+        "git": _git_state(),
     }
     if args.device.startswith("cuda"):
         meta["gpu"] = torch.cuda.get_device_name()

@@ -165,27 +165,30 @@ def _ippe_square_cv(obj: np.ndarray, und_px: np.ndarray, K: np.ndarray) -> list[
     return out
 
 
-def _undistort_exact(px: np.ndarray, K: np.ndarray, dist: np.ndarray, start: np.ndarray) -> np.ndarray:
-    """Undistorted pixels whose ``cv2.projectPoints`` image is ``px`` (to ~1e-12 px), one point at a time.
+def _undistort_exact(px: np.ndarray, K: np.ndarray, Kinv: np.ndarray, dist: np.ndarray,
+                     start: np.ndarray) -> np.ndarray:
+    """Undistorted pixels whose ``cv2.projectPoints`` image is ``px`` (to ~1e-12 px), for one marker's corners.
 
     Points already reproduced to 1e-9 px by ``start`` (the converged
     fixed-point result) are kept; the others (near the image corners the
     fixed-point iteration does not converge) are solved with
     ``scipy.optimize.root`` on the forward model, from the distorted point.
     """
-    from scipy.optimize import root
-
-    Kinv = np.linalg.inv(K)
     zero = np.zeros(3)
 
     def forward(xy: np.ndarray) -> np.ndarray:  # normalised (n, 2) -> distorted pixels (n, 2)
-        return cv2.projectPoints(np.c_[xy, np.ones(len(xy))], zero, zero, K, dist)[0].reshape(-1, 2)
+        pts = np.ones((len(xy), 3))
+        pts[:, :2] = xy
+        return cv2.projectPoints(pts, zero, zero, K, dist)[0].reshape(-1, 2)
+
+    fwd = forward(start @ Kinv[:2, :2].T + Kinv[:2, 2])
+    bad = ~(np.abs(fwd - px).max(-1) < 1e-9)
+    if not bad.any():
+        return start
+    from scipy.optimize import root
 
     out = start.copy()
-    fwd = forward(start @ Kinv[:2, :2].T + Kinv[:2, 2])
-    for k in range(px.shape[0]):
-        if np.isfinite(fwd[k]).all() and np.abs(fwd[k] - px[k]).max() < 1e-9:
-            continue
+    for k in np.flatnonzero(bad):
         x0 = Kinv[:2, :2] @ px[k] + Kinv[:2, 2]
         sol = root(lambda v: forward(v[None])[0] - px[k], x0, method="hybr", options={"xtol": 1e-15})
         ok = sol.success and np.abs(forward(sol.x[None])[0] - px[k]).max() < 1e-6
@@ -245,6 +248,7 @@ def reference_poses(
     zero = np.zeros(3)
     for c in range(C):
         Kc, dc = K[c], dist[c]
+        Kc_inv = np.linalg.inv(Kc)
         exact = undistort == "exact" or (undistort == "auto" and not np.any(np.asarray(dc)[5:] != 0))
         for f in range(F):
             for m in range(M):
@@ -254,7 +258,7 @@ def reference_poses(
                 visible[f, c, m] = True
                 if exact:  # fixed-point to convergence (cheap, in C), then solved exactly where it did not converge
                     und = cv2.undistortPoints(px.reshape(4, 1, 2), Kc, dc, P=Kc, criteria=crit_exact).reshape(4, 2)
-                    und = _undistort_exact(px, Kc, dc, und)
+                    und = _undistort_exact(px, Kc, Kc_inv, dc, und)
                 else:
                     und = cv2.undistortPoints(px.reshape(4, 1, 2), Kc, dc, P=Kc, criteria=crit).reshape(4, 2)
                 if not np.isfinite(und).all():
