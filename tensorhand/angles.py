@@ -89,7 +89,8 @@ def signed_vector_angle(
         v_dis = v_dis - (v_dis * v_ref).sum(-1, keepdim=True) * v_ref
     a, b = _unit(v_prx), _unit(v_dis)
     mag = torch.arccos((a * b).sum(-1).clamp(-1.0, 1.0))
-    sgn = torch.sign((torch.linalg.cross(a, b, dim=-1) * v_ref).sum(-1))
+    d = (torch.linalg.cross(a, b, dim=-1) * v_ref).sum(-1)
+    sgn = torch.where(torch.isnan(d), d, torch.sign(d))  # torch.sign(NaN) is 0: keep NaN (not measurable)
     return sgn * mag
 
 
@@ -224,7 +225,8 @@ def orient_mat_angles(
         ang = yzx_angles(project_to_so3(Jm))
     else:
         a = torch.where(ok[..., None], yzx_angles(J), nan)  # (F, C, J, 3)
-        ang = a.nanmean(1) if variant == "mean" else a.nanmedian(1).values
+        # nanquantile(0.5) averages the two middle values for an even camera count (nanmedian takes the lower)
+        ang = a.nanmean(1) if variant == "mean" else a.nanquantile(0.5, dim=1)
         ang = torch.where((n > 0)[..., None], ang, nan)
     return torch.rad2deg(ang) * flip, n
 

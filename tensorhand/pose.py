@@ -23,8 +23,9 @@ top-right, bottom-right, bottom-left at (−s/2, s/2, 0), (s/2, s/2, 0),
 (s/2, −s/2, 0), (−s/2, −s/2, 0); ``R`` maps marker to camera coordinates (its
 columns are the marker axes in the camera frame), ``t`` is the marker centre
 in the camera frame in mm. Solution order: ``u = 0`` has the lower
-reprojection error (RMS over the 8 coordinates, in distorted pixels, as
-``cv2.solvePnPGeneric`` reports it), ``u = 1`` the other.
+reprojection error (RMS over the 8 coordinates, in pixels of the undistorted
+image — IPPE's own criterion, scaled by the focal length), ``u = 1`` the
+other.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from dataclasses import dataclass
 import torch
 
 from ._checks import check_shape
-from .geometry.camera import UNDISTORT_ITERS, distort_normalized, undistort_to_normalized
+from .geometry.camera import UNDISTORT_ITERS, distort_normalized, undistort_components, undistort_to_normalized
 
 __all__ = [
     "PoseSolutions",
@@ -54,7 +55,11 @@ class PoseSolutions:
         R: (..., 2, 3, 3) marker→camera rotations, u = 0 best reprojection.
         t: (..., 2, 3) marker centres in camera coordinates (mm, at the size
             the poses were solved for).
-        reproj_err: (..., 2) RMS reprojection error (px).
+        reproj_err: (..., 2) RMS reprojection error (px): over the 8 corner
+            coordinates, between each solution's projection and the
+            undistorted corners, in pixels of the undistorted image
+            (normalised error × focal length; the distortion-free analogue
+            of what ``cv2.solvePnPGeneric`` reports).
         visible: bool (...) entries with four finite corners; NaN elsewhere.
     """
 
@@ -110,6 +115,101 @@ def square_homography(xy: torch.Tensor, half_size: float = 1.0) -> torch.Tensor:
     return H / H[..., 2:3, 2:3]
 
 
+def _ippe_components(x: torch.Tensor, y: torch.Tensor, marker_size_mm: float):
+    """IPPE-square on planar layout: x, y are (4, n) normalised corner coordinates.
+
+    Returns the two solutions as ``R = Rc ± Rs`` (each (3, 3, n) stacks of
+    components) and their translations (2, 3, n), plus the per-entry moments
+    needed for the reprojection error. Flat, contiguous (n,) arithmetic only.
+    """
+    hs = marker_size_mm / 2.0
+    x0, x1, x2, x3 = x.unbind(0)
+    y0, y1, y2, y3 = y.unbind(0)
+    # homography canonical square -> image (square_homography, inlined on components)
+    dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
+    dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
+    den = dx1 * dy2 - dx2 * dy1
+    g = (dx3 * dy2 - dx2 * dy3) / den
+    h = (dx1 * dy3 - dx3 * dy1) / den
+    a, b = x1 - x0 + g * x1, x3 - x0 + h * x3
+    d, e = y1 - y0 + g * y1, y3 - y0 + h * y3
+    k = 0.5 / hs
+    w = 0.5 * (g + h) + 1.0  # H[2, 2] before normalisation
+    h00, h01, h02 = a * k / w, -b * k / w, (0.5 * (a + b) + x0) / w
+    h10, h11, h12 = d * k / w, -e * k / w, (0.5 * (d + e) + y0) / w
+    h20, h21 = g * k / w, -h * k / w
+    v0, v1 = h02, h12
+    j00, j01 = h00 - h20 * v0, h01 - h21 * v0
+    j10, j11 = h10 - h20 * v1, h11 - h21 * v1
+    # Rv: the smallest rotation taking e3 to n = (v, 1)/|(v, 1)|; no singularity (nz > 0)
+    sn = torch.rsqrt(v0 * v0 + v1 * v1 + 1.0)
+    nx, ny, nz = v0 * sn, v1 * sn, sn
+    q = 1.0 / (1.0 + nz)
+    rv00, rv01, rv02 = 1.0 - nx * nx * q, -nx * ny * q, nx
+    rv10, rv11, rv12 = rv01, 1.0 - ny * ny * q, ny
+    rv20, rv21, rv22 = -nx, -ny, nz
+    # B = [I | -v] Rv[:, :2];  A = B^-1 J
+    b00, b01 = rv00 - v0 * rv20, rv01 - v0 * rv21
+    b10, b11 = rv10 - v1 * rv20, rv11 - v1 * rv21
+    bdet = b00 * b11 - b01 * b10
+    a00 = (b11 * j00 - b01 * j10) / bdet
+    a01 = (b11 * j01 - b01 * j11) / bdet
+    a10 = (b00 * j10 - b10 * j00) / bdet
+    a11 = (b00 * j11 - b10 * j01) / bdet
+    # A / (largest singular value) is the top-left 2x2 block of a rotation
+    fro = a00 * a00 + a01 * a01 + a10 * a10 + a11 * a11
+    adet = a00 * a11 - a01 * a10
+    inv_g = torch.rsqrt(0.5 * (fro + torch.sqrt(torch.clamp(fro * fro - 4.0 * adet * adet, min=0.0))))
+    r00, r01, r10, r11 = a00 * inv_g, a01 * inv_g, a10 * inv_g, a11 * inv_g
+    bb0 = torch.sqrt(torch.clamp(1.0 - r00 * r00 - r10 * r10, min=0.0))
+    bb1 = torch.sqrt(torch.clamp(1.0 - r01 * r01 - r11 * r11, min=0.0))
+    bb1 = torch.where(r00 * r01 + r10 * r11 > 0, -bb1, bb1)
+    # completions R'(s) = [[r00, r01, s*c0], [r10, r11, s*c1], [s*bb0, s*bb1, c2]], s = +-1, and R = Rv R'
+    c0 = r10 * bb1 - bb0 * r11
+    c1 = bb0 * r01 - r00 * bb1
+    c2 = r00 * r11 - r10 * r01
+    rv = ((rv00, rv01, rv02), (rv10, rv11, rv12), (rv20, rv21, rv22))
+    Rc = [[rv[i][0] * r00 + rv[i][1] * r10, rv[i][0] * r01 + rv[i][1] * r11, rv[i][2] * c2] for i in range(3)]
+    Rs = [[rv[i][2] * bb0, rv[i][2] * bb1, rv[i][0] * c0 + rv[i][1] * c1] for i in range(3)]
+    # translation: closed-form linear least squares over the corners, for both solutions
+    ox = (-hs, hs, hs, -hs)
+    oy = (hs, hs, -hs, -hs)
+    q2 = x * x + y * y
+    sux = sum(ox[i] * x[i] for i in range(4)); suy = sum(oy[i] * x[i] for i in range(4))
+    svx = sum(ox[i] * y[i] for i in range(4)); svy = sum(oy[i] * y[i] for i in range(4))
+    sqx = sum(ox[i] * q2[i] for i in range(4)); sqy = sum(oy[i] * q2[i] for i in range(4))
+    su, sv = x.sum(0), y.sum(0)
+    spread = q2.sum(0) - (su * su + sv * sv) / 4.0
+    Rsol, tsol = [], []
+    for sgn in (1.0, -1.0):
+        R = [[Rc[i][j] + sgn * Rs[i][j] for j in range(3)] for i in range(3)]
+        bx = R[2][0] * sux + R[2][1] * suy
+        by = R[2][0] * svx + R[2][1] * svy
+        bz = -(R[2][0] * sqx + R[2][1] * sqy) + R[0][0] * sux + R[0][1] * suy + R[1][0] * svx + R[1][1] * svy
+        tz = (bz + (su * bx + sv * by) / 4.0) / spread
+        Rsol.append(R)
+        tsol.append(((bx + su * tz) / 4.0, (by + sv * tz) / 4.0, tz))
+    return Rsol, tsol
+
+
+def _reproj_components(R, t, x, y, fx, fy, marker_size_mm: float) -> torch.Tensor:
+    """RMS error (px, undistorted image) of one solution: projections vs (4, n) normalised corners."""
+    hs = marker_size_mm / 2.0
+    e2 = 0.0
+    for k, (ox, oy) in enumerate(((-hs, hs), (hs, hs), (hs, -hs), (-hs, -hs))):
+        px = R[0][0] * ox + R[0][1] * oy + t[0]
+        py = R[1][0] * ox + R[1][1] * oy + t[1]
+        pz = R[2][0] * ox + R[2][1] * oy + t[2]
+        e2 = e2 + ((px / pz - x[k]) * fx) ** 2 + ((py / pz - y[k]) * fy) ** 2
+    return torch.sqrt(e2 / 8.0)
+
+
+def _stack_solutions(Rsol, tsol) -> tuple[torch.Tensor, torch.Tensor]:
+    R = torch.stack([Rsol[u][i][j] for u in range(2) for i in range(3) for j in range(3)], -1)
+    t = torch.stack([tsol[u][i] for u in range(2) for i in range(3)], -1)
+    return R.reshape(-1, 2, 3, 3), t.reshape(-1, 2, 3)
+
+
 def ippe_square(xy: torch.Tensor, marker_size_mm: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Both IPPE solutions for square markers, unsorted.
 
@@ -126,68 +226,9 @@ def ippe_square(xy: torch.Tensor, marker_size_mm: float) -> tuple[torch.Tensor, 
     gradcheck) away from the fronto-parallel point where both solutions meet.
     """
     check_shape(xy, "N 4 2", "xy")
-    hs = marker_size_mm / 2.0
-    H = square_homography(xy, hs)
-    v0, v1 = H[:, 0, 2], H[:, 1, 2]
-    j00 = H[:, 0, 0] - H[:, 2, 0] * v0
-    j01 = H[:, 0, 1] - H[:, 2, 1] * v0
-    j10 = H[:, 1, 0] - H[:, 2, 0] * v1
-    j11 = H[:, 1, 1] - H[:, 2, 1] * v1
-
-    # Rv: the smallest rotation taking e3 to n = (v, 1)/|(v, 1)|; no singularity (nz > 0).
-    s = torch.sqrt(v0 * v0 + v1 * v1 + 1.0)
-    nx, ny, nz = v0 / s, v1 / s, 1.0 / s
-    q = 1.0 / (1.0 + nz)
-    rv00, rv01, rv02 = 1.0 - nx * nx * q, -nx * ny * q, nx
-    rv10, rv11, rv12 = -nx * ny * q, 1.0 - ny * ny * q, ny
-    rv20, rv21, rv22 = -nx, -ny, nz
-
-    # B = [I | -v] Rv[:, :2], then A = B^-1 J
-    b00, b01 = rv00 - v0 * rv20, rv01 - v0 * rv21
-    b10, b11 = rv10 - v1 * rv20, rv11 - v1 * rv21
-    bdet = b00 * b11 - b01 * b10
-    i00, i01, i10, i11 = b11 / bdet, -b01 / bdet, -b10 / bdet, b00 / bdet
-    a00 = i00 * j00 + i01 * j10
-    a01 = i00 * j01 + i01 * j11
-    a10 = i10 * j00 + i11 * j10
-    a11 = i10 * j01 + i11 * j11
-
-    # largest singular value of A
-    fro = a00 * a00 + a01 * a01 + a10 * a10 + a11 * a11
-    adet = a00 * a11 - a01 * a10
-    gamma = torch.sqrt(0.5 * (fro + torch.sqrt(torch.clamp(fro * fro - 4.0 * adet * adet, min=0.0))))
-    r00, r01, r10, r11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
-    bb0 = torch.sqrt(torch.clamp(1.0 - r00 * r00 - r10 * r10, min=0.0))
-    bb1 = torch.sqrt(torch.clamp(1.0 - r01 * r01 - r11 * r11, min=0.0))
-    sp = r00 * r01 + r10 * r11
-    bb1 = torch.where(sp > 0, -bb1, bb1)
-
-    # two completions, in the frame of Rv
-    sign = torch.tensor([1.0, -1.0], dtype=xy.dtype, device=xy.device)
-    c0 = torch.stack([r00[:, None].expand(-1, 2), r10[:, None].expand(-1, 2), bb0[:, None] * sign], -1)
-    c1 = torch.stack([r01[:, None].expand(-1, 2), r11[:, None].expand(-1, 2), bb1[:, None] * sign], -1)
-    c2 = torch.linalg.cross(c0, c1, dim=-1)
-    Rp = torch.stack([c0, c1, c2], -1)  # (N, 2, 3, 3), columns
-    Rv = torch.stack(
-        [torch.stack([rv00, rv01, rv02], -1), torch.stack([rv10, rv11, rv12], -1), torch.stack([rv20, rv21, rv22], -1)],
-        -2,
-    )
-    R = Rv[:, None] @ Rp
-
-    # translation: linear least squares over the four corners, closed form
-    obj = square_object_points(marker_size_mm, xy.dtype, xy.device)[:, :2]  # (4, 2)
-    P = torch.einsum("nuab,kb->nuka", R[..., :2], obj)  # (N, 2, 4, 3) rotated corners
-    u = xy[:, None, :, 0]
-    w = xy[:, None, :, 1]
-    ex = u * P[..., 2] - P[..., 0]
-    ey = w * P[..., 2] - P[..., 1]
-    su, sw = u.sum(-1), w.sum(-1)
-    bx, by = ex.sum(-1), ey.sum(-1)
-    bz = -(u * ex + w * ey).sum(-1)
-    spread = (u * u + w * w).sum(-1) - (su * su + sw * sw) / 4.0
-    tz = (bz + (su * bx + sw * by) / 4.0) / spread
-    t = torch.stack([(bx + su * tz) / 4.0, (by + sw * tz) / 4.0, tz], -1)
-    return R, t
+    p = xy.permute(2, 1, 0)  # (2, 4, N)
+    Rsol, tsol = _ippe_components(p[0], p[1], marker_size_mm)
+    return _stack_solutions(Rsol, tsol)
 
 
 def reprojection_rmse(
@@ -217,12 +258,34 @@ def reprojection_rmse(
     return torch.sqrt(d2 / 8.0)
 
 
+def _solve_block(c: torch.Tensor, cam: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, marker_size_mm: float,
+                 num_iters: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Poses of n entries: corners (n, 4, 2) px seen by cameras ``cam`` (n,); sorted by error."""
+    u, v = c[..., 0].T.contiguous(), c[..., 1].T.contiguous()  # planar (4, n): fast flat arithmetic
+    fx, fy, cx, cy = K[cam, 0, 0], K[cam, 1, 1], K[cam, 0, 2], K[cam, 1, 2]
+    if dist.shape[1] > 5 and bool((dist[:, 5:] != 0).any()):
+        xy = undistort_to_normalized(c, K[cam], dist[cam], num_iters=num_iters)
+        x, y = xy[..., 0].T.contiguous(), xy[..., 1].T.contiguous()
+    else:
+        d5 = torch.nn.functional.pad(dist, (0, max(0, 5 - dist.shape[1])))[cam, :5].T  # (5, n)
+        x, y = undistort_components((u - cx) / fx, (v - cy) / fy, *d5.unbind(0))
+    Rsol, tsol = _ippe_components(x, y, marker_size_mm)
+    e0 = _reproj_components(Rsol[0], tsol[0], x, y, fx, fy, marker_size_mm)
+    e1 = _reproj_components(Rsol[1], tsol[1], x, y, fx, fy, marker_size_mm)
+    R, t = _stack_solutions(Rsol, tsol)
+    err = torch.stack([e0, e1], -1)
+    swap = (e1 < e0)[:, None]
+    return (torch.where(swap[..., None, None], R.flip(1), R), torch.where(swap[..., None], t.flip(1), t),
+            torch.where(swap, err.flip(1), err))
+
+
 def solve_marker_poses(
     corners_px: torch.Tensor,
     K: torch.Tensor,
     dist: torch.Tensor,
     marker_size_mm: float,
     num_iters: int = UNDISTORT_ITERS,
+    block: int | None = None,
 ) -> PoseSolutions:
     """Both planar-pose solutions of every (frame, camera, marker) entry.
 
@@ -232,7 +295,14 @@ def solve_marker_poses(
         K: (C, 3, 3) camera matrices.
         dist: (C, D) OpenCV distortion coefficients.
         marker_size_mm: nominal marker side s0 (translations scale with it).
-        num_iters: undistortion iterations.
+        num_iters: fixed-point iterations for distortion models with more
+            than 5 coefficients (5-coefficient models use Newton steps).
+        block: entries per block. The arithmetic runs block by block so that
+            its temporaries stay cache-sized (on the CPU, one pass over
+            millions of entries is several times slower, dominated by
+            allocating and faulting in fresh memory for every operation).
+            Default: 8192 on the CPU (each operation then stays below torch's
+            parallel grain size and in cache), 2**21 on accelerators.
 
     Returns:
         PoseSolutions with R (F, C, M, 2, 3, 3), t (F, C, M, 2, 3),
@@ -254,17 +324,10 @@ def solve_marker_poses(
     t_out = torch.full((F, C, M, 2, 3), float("nan"), dtype=dt, device=dev)
     e_out = torch.full((F, C, M, 2), float("nan"), dtype=dt, device=dev)
     idx = visible.nonzero(as_tuple=True)
-    if idx[0].numel():
-        cam = idx[1]
-        cx = corners[idx]  # (n, 4, 2)
-        Kn, dn = K[cam], dist[cam]
-        xy = undistort_to_normalized(cx, Kn, dn, num_iters=num_iters)
-        R, t = ippe_square(xy, marker_size_mm)
-        err = reprojection_rmse(R, t, cx, Kn, dn, marker_size_mm)
-        swap = err[:, 1] < err[:, 0]
-        order = torch.stack([swap.long(), (~swap).long()], -1)  # (n, 2): which solution goes to u=0, u=1
-        R = torch.take_along_dim(R, order[:, :, None, None], dim=1)
-        t = torch.take_along_dim(t, order[:, :, None], dim=1)
-        err = torch.take_along_dim(err, order, dim=1)
-        R_out[idx], t_out[idx], e_out[idx] = R, t, err
+    n = idx[0].numel()
+    block = block or (8192 if dev.type == "cpu" else 1 << 21)
+    for b0 in range(0, n, block):  # cache-sized blocks of entries: the elementwise chain stays in cache
+        bi = tuple(i[b0 : b0 + block] for i in idx)
+        R, t, err = _solve_block(corners[bi], bi[1], K, dist, marker_size_mm, num_iters)
+        R_out[bi], t_out[bi], e_out[bi] = R, t, err
     return PoseSolutions(R_out, t_out, e_out, visible)

@@ -219,11 +219,6 @@ def test_undistortion_iterations_coincide():
             assert np.abs(a - b[0].numpy()).max() < 1e-9, (dist, iters)
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "engine undistortion not exact near the corners of a 5K frame at f = 1800 px (the simulator's default): "
-    "20 fixed-point iterations (kornia/OpenCV) do not converge there (errors up to ~100 px), and the Newton "
-    "path with NEWTON_ITERS = 4 leaves ~29 % of the frame's pixels NaN ('no preimage') although 5 iterations "
-    "converge everywhere to 3e-11 px"))
 def test_engine_undistortion_is_exact_over_the_frame():
     """The engine's undistortion (5-coefficient model) inverts cv2.projectPoints over a whole 5K frame.
 
@@ -310,10 +305,6 @@ def test_median_variant_odd_camera_counts():
     assert np.nanmax(np.abs(a - b)) < ANGLE_TOL_DEG
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "engine: orient_mat 'median' uses torch.nanmedian, which returns the LOWER of the two middle values for an "
-    "even number of cameras (with 2 cameras: the per-DOF minimum); the reference, like numpy and the usual "
-    "definition, averages the two middle values. SPEC §4.6 only says 'a robust median'."))
 def test_median_variant_even_camera_counts():
     res, ref = _median_run()
     n = ref["n_cameras"]["orient_mat"]
@@ -350,9 +341,6 @@ def test_overrides_match():
 # --------------------------------------------------------------------------- known engine bug
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "engine bug: torch.sign(NaN) == 0, so tensorhand.angles.signed_vector_angle returns 0 instead of NaN "
-    "when V_ref is NaN"))
 def test_vector_angle_nan_when_hand_frame_unmeasured_minimal():
     """Minimal form: Eq. 3 with an unmeasured reference axis is not measurable (NaN), not 0."""
     from tensorhand.angles import signed_vector_angle
@@ -364,11 +352,6 @@ def test_vector_angle_nan_when_hand_frame_unmeasured_minimal():
     assert torch.isnan(out).all(), f"got {out.tolist()}"
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "engine bug (tensorhand/angles.py signed_vector_angle): torch.sign(NaN) is 0, so when CS_hand is not "
-    "measurable (MC3/MC4 markers unseen) but the joint's own segment vectors are, pos/orient_x report 0 deg "
-    "instead of NaN (n_cameras 0), and zero='first' then takes that frame as the resting pose, shifting the "
-    "whole series."))
 def test_vector_angle_nan_when_hand_frame_unmeasured():
     """End to end: MC4's markers (22, 23) are never detected → every vector-method angle is NaN."""
     det, rig, layout = session(n_frames=10, n_cameras=3, handedness="right", seed=9, drop_ids=(22, 23))
