@@ -1,0 +1,40 @@
+"""``tensorhand demo``: simulate a session, run the engine, print errors against the truth."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..demo import format_report, run_accuracy
+    from ..io.outputs import write_json
+    from ..synth import SimConfig
+
+    cfg = SimConfig(n_frames=args.frames, n_cameras=args.cameras, handedness=args.hand, seed=args.seed,
+                    pixel_noise_px=args.noise)
+    rep = run_accuracy(cfg, extrinsics=args.extrinsics, device=args.device, board_frames=args.board_frames,
+                       progress=True)
+    print(format_report(rep))
+    if args.out:
+        write_json(Path(args.out) / "demo_report.json", rep)
+        print(f"\nwrote {Path(args.out) / 'demo_report.json'}")
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="simulate a session, run the engine, print errors against the ground truth",
+                       description="Simulated 5-camera session (9 mm markers, 5K frames, 0.3 px noise) → board "
+                                   "intercalibration → poses, selection, all angle methods → error table.")
+    p.add_argument("--frames", type=int, default=600)
+    p.add_argument("--cameras", type=int, default=5)
+    p.add_argument("--hand", choices=("right", "left"), default="right")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", type=float, default=0.3, help="corner noise SD (px)")
+    p.add_argument("--extrinsics", choices=("board", "true"), default="board",
+                   help="intercalibrate from a simulated board video (default) or use the true extrinsics")
+    p.add_argument("--board-frames", type=int, default=None)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", type=Path, help="also write demo_report.json here")
+    p.set_defaults(func=run)

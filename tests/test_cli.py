@@ -1,0 +1,66 @@
+import json
+
+import pandas as pd
+import pytest
+
+from tensorhand.cli import main
+from tensorhand.synth import SimConfig, simulate_board_session, simulate_session, write_session
+
+
+@pytest.fixture(scope="module")
+def session_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sim")
+    cfg = SimConfig(n_frames=30, n_cameras=3, seed=7)
+    write_session(d, simulate_session(cfg), simulate_board_session(cfg, n_frames=60))
+    return d
+
+
+def test_intercalibrate_then_angles(session_dir, tmp_path, capsys):
+    rig = tmp_path / "rig.json"
+    assert main(["intercalibrate", str(session_dir / "board_detections.npz"), "--rig",
+                 str(session_dir / "rig_intrinsics.json"), "--board", str(session_dir / "board.json"),
+                 "--out", str(rig)]) == 0
+    out = capsys.readouterr().out
+    assert "size factor" in out and "cam0" in out
+    r = json.loads(rig.read_text())
+    assert all("R_to_ref" in c and "marker_size_mm" in c for c in r["cameras"].values())
+    o = tmp_path / "out"
+    assert main(["angles", str(session_dir / "detections.npz"), "--rig", str(rig), "--out", str(o),
+                 "--variant", "pos=projected", "--zero", "absolute"]) == 0
+    df = pd.read_parquet(o / "angles.parquet")
+    assert list(df.columns) == ["frame", "time_s", "joint", "dof", "method", "variant", "angle_deg", "n_cameras"]
+    assert set(df[df.method == "pos"].variant) == {"projected"}
+    assert {"thumb_TMCJ", "index_PIPJ", "wrist"} <= set(df.joint)
+    assert len(pd.read_csv(o / "angles.csv")) == len(df)
+    rep = json.loads((o / "selection.json").read_text())
+    assert rep["n_visible"] > 0 and set(rep["decided"]) == {"across_cameras", "along_time", "override", "undecided"}
+
+
+def test_overrides_cli(session_dir, tmp_path):
+    ov = tmp_path / "o.csv"
+    ov.write_text("camera,marker,first_frame,last_frame,u\ncam1,16,0,29,1\n")
+    o = tmp_path / "out"
+    assert main(["angles", str(session_dir / "detections.npz"), "--rig", str(session_dir / "rig.json"),
+                 "--out", str(o), "--overrides", str(ov), "--methods", "orient_mat", "--no-csv"]) == 0
+    rep = json.loads((o / "selection.json").read_text())
+    assert rep["decided"]["override"] > 0 and not (o / "angles.csv").exists()
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["--zero", "sometimes"], "--zero"),
+    (["--variant", "orient_mat"], "METHOD=VARIANT"),
+    (["--methods", "pos,magic"], "unknown method 'magic'"),
+    (["--layout", "octopus"], "unknown layout"),
+])
+def test_bad_options_give_clear_errors(session_dir, tmp_path, capsys, args, msg):
+    rc = main(["angles", str(session_dir / "detections.npz"), "--rig", str(session_dir / "rig.json"),
+               "--out", str(tmp_path / "o")] + args)
+    assert rc == 2 and msg in capsys.readouterr().err
+
+
+def test_bad_files_name_the_file(tmp_path, session_dir, capsys):
+    bad = tmp_path / "rig.json"
+    bad.write_text('{"reference_camera": "cam0", "marker_size_mm": 9, "cameras": {"cam0": {"K": [1]}}}')
+    assert main(["angles", str(session_dir / "detections.npz"), "--rig", str(bad), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "rig.json" in err and "cameras.cam0" in err

@@ -1,0 +1,174 @@
+"""The engine against the simulator's ground truth, and its handling of bad input."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from tensorhand.demo import intrinsics_only, run_accuracy
+from tensorhand.engine import EngineOptions, run_engine
+from tensorhand.errors import InputError
+from tensorhand.evaluate import angle_errors, oracle_choice, selection_accuracy, truth_angles
+from tensorhand.io import Detections
+from tensorhand.synth import SimConfig, simulate_session
+
+
+@pytest.fixture(scope="module")
+def accuracy():
+    # the issue's setting: 5 cameras, 9 mm markers ~250 mm away, 5K frames, 0.3 px noise; board intercalibration
+    return run_accuracy(SimConfig(n_frames=240, seed=3), extrinsics="board", board_frames=150)
+
+
+def _row(rep, method, variant, dof):
+    return next(r for r in rep["rmse"] if (r["method"], r["variant"], r["dof"]) == (method, variant, dof))
+
+
+def test_orient_mat_accuracy_and_oracle_gap(accuracy):
+    r = _row(accuracy, "orient_mat", "mean", "flex_ext")
+    assert r["rmse_deg"] <= 2.5
+    assert r["rmse_deg"] - r["oracle_rmse_deg"] <= 0.6
+
+
+def test_selection_quality(accuracy):
+    s = accuracy["selection"]
+    assert s["undecided_fraction"] < 0.02
+    assert s["separated_decided"] > 1000 and s["accuracy"] >= 0.99
+
+
+def test_intercalibration_from_the_board_is_close_to_the_truth(accuracy):
+    for name, e in accuracy["intercalibration"]["errors"].items():
+        assert e["rotation_deg"] < 0.5 and e["translation_mm"] < 3.0, name
+        assert abs(e["marker_size_mm"] - 9.0) < 0.1, name
+
+
+def test_orient_x_projected_beats_paper_at_2dof_joints(accuracy):
+    # the paper's Eq. 3 mixes the DOFs of 2-DOF joints; projecting first separates them
+    assert _row(accuracy, "orient_x", "projected", "rad_uln")["rmse_deg"] < \
+        _row(accuracy, "orient_x", "paper", "rad_uln")["rmse_deg"]
+
+
+@pytest.mark.parametrize("hand", ["right", "left"])
+def test_sign_conventions_on_a_known_motion(hand):
+    """Pure index MCP flexion then radial deviation: reported positive for both hands."""
+    F = 60
+    beta = np.r_[np.linspace(0, 40, 30), np.full(30, 40.0)]
+    gamma = np.r_[np.zeros(30), np.linspace(0, 12, 30)]
+    traj = {"index_MCPJ": np.stack([beta, gamma, np.zeros(F)], -1)}
+    sim = simulate_session(SimConfig(n_frames=F, handedness=hand, seed=1, motion_scale=0.0,
+                                     global_motion_mm=0.0, global_motion_deg=0.0), joint_angles_deg=traj)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = run_engine(sim.detections, sim.rig, sim.layout)
+    j = [x.name for x in sim.layout.joints].index("index_MCPJ")
+    om = res.angle_tensors["orient_mat"][:, j].numpy()
+    assert np.nanmean(om[25:30, 0]) > 30  # flexion positive
+    assert np.nanmean(om[55:, 1]) > 8  # radial deviation positive
+    assert abs(np.nanmean(om[25:30, 1])) < 3  # and the DOFs do not leak
+    px = res.angle_tensors["orient_x"][:, j].numpy()
+    assert np.nanmean(px[25:30, 0]) > 30
+
+
+def test_engine_result_matches_truth_table_layout():
+    sim = simulate_session(SimConfig(n_frames=40, seed=2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = run_engine(sim.detections, sim.rig, sim.layout, EngineOptions(zero="absolute"))
+    df = res.angles
+    assert list(df.columns) == ["frame", "time_s", "joint", "dof", "method", "variant", "angle_deg", "n_cameras"]
+    n_vec = sum(len(j.dofs) for j in sim.layout.joints)
+    n_om = n_vec + sum("self_rot" not in j.dofs for j in sim.layout.joints)
+    assert len(df) == 40 * (2 * n_vec + n_om)
+    assert set(df["method"].unique()) == {"pos", "orient_x", "orient_mat"}
+    # absolute orient-mat angles agree with the truth of the marker rotations
+    e = angle_errors(res.angle_tensors["orient_mat"].numpy(), truth_angles(sim.truth, "orient_mat", "mean"), None)
+    assert np.sqrt(np.nanmean(e[..., 0] ** 2)) < 2.5
+
+
+def test_oracle_choice_is_at_least_as_good_as_the_selection():
+    sim = simulate_session(SimConfig(n_frames=30, seed=4))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = run_engine(sim.detections, sim.rig, sim.layout)
+    oc = oracle_choice(res.session, sim.truth["R_marker_cam"])
+    acc = selection_accuracy(res.session, oc)
+    assert acc["separated_decided"] > 0 and 0.95 <= acc["accuracy"] <= 1.0
+    same = selection_accuracy(type(res.session)(**{**res.session.__dict__, "choice": oc}), oc)
+    assert same["accuracy"] == 1.0
+
+
+# ----------------------------------------------------------------------------- bad input
+
+@pytest.fixture(scope="module")
+def small():
+    return simulate_session(SimConfig(n_frames=12, n_cameras=3, seed=5))
+
+
+def _det(sim, **kw):
+    d = sim.detections
+    args = dict(corners=d.corners, marker_ids=d.marker_ids, camera_names=d.camera_names, fps=d.fps)
+    args.update(kw)
+    return Detections(**args)
+
+
+def test_unknown_camera_name(small):
+    det = _det(small, camera_names=["cam0", "camX", "cam2"])
+    with pytest.raises(InputError, match=r"camera\(s\) \['camX'\].*not in the rig"):
+        run_engine(det, small.rig, small.layout)
+
+
+def test_missing_reference_camera(small):
+    ref = small.rig.reference_camera
+    keep = [i for i, n in enumerate(small.detections.camera_names) if n != ref]
+    det = _det(small, corners=small.detections.corners[:, keep],
+               camera_names=[small.detections.camera_names[i] for i in keep])
+    with pytest.raises(InputError, match=f"reference camera '{ref}' has no detections"):
+        run_engine(det, small.rig, small.layout)
+
+
+def test_all_nan_camera_warns_and_is_ignored(small):
+    c = small.detections.corners.copy()
+    c[:, 0] = np.nan
+    with pytest.warns(UserWarning, match="camera 'cam0' detected no marker"):
+        res = run_engine(_det(small, corners=c), small.rig, small.layout)
+    assert (res.session.choice[:, 0] == -1).all()
+    assert np.isfinite(res.angles["angle_deg"]).any()
+
+
+def test_marker_ids_not_in_layout_warn_and_missing_ids_give_nan(small):
+    ids = small.detections.marker_ids.copy()
+    ids[[22, 23]] = [100, 101]  # MC4's markers replaced by unknown IDs
+    with pytest.warns(UserWarning) as rec:
+        res = run_engine(_det(small, marker_ids=ids), small.rig, small.layout)
+    msgs = " ".join(str(w.message) for w in rec)
+    assert "[100, 101]" in msgs and "not in layout" in msgs and "[22, 23]" in msgs
+    # CS_hand needs MC4: the vector methods are not measurable (NaN, not 0), orient_mat still is
+    assert torch.isnan(res.angle_tensors["pos"]).all() and torch.isnan(res.angle_tensors["orient_x"]).all()
+    ring = [j.name for j in small.layout.joints].index("index_PIPJ")
+    assert torch.isfinite(res.angle_tensors["orient_mat"][:, ring]).any()
+
+
+def test_unknown_method_and_variant(small):
+    with pytest.raises(InputError, match="unknown method 'angles'"):
+        run_engine(small.detections, small.rig, small.layout, EngineOptions(methods=("angles",)))
+    with pytest.raises(InputError, match="unknown variant pos=fancy"):
+        run_engine(small.detections, small.rig, small.layout, EngineOptions(variants={"pos": "fancy"}))
+
+
+def test_camera_without_extrinsics_still_feeds_orient_mat(small):
+    rig = intrinsics_only(small.rig)
+    with pytest.warns(UserWarning, match="has no extrinsics"):
+        res = run_engine(small.detections, rig, small.layout)
+    # no registered pair: Algorithm 1 cannot decide anything, so nothing is decided at all
+    assert res.selection_report["decided"]["across_cameras"] == 0
+
+
+@pytest.mark.cuda
+def test_cuda_engine_matches_cpu(small):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a = run_engine(small.detections, small.rig, small.layout)
+        b = run_engine(small.detections, small.rig, small.layout, EngineOptions(device="cuda"))
+    assert torch.equal(a.session.choice, b.session.choice.cpu())
+    for m in a.angle_tensors:
+        torch.testing.assert_close(b.angle_tensors[m].cpu(), a.angle_tensors[m], equal_nan=True, atol=1e-8, rtol=0)
