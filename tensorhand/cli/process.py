@@ -20,6 +20,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--allow-low-sync-confidence", action="store_true",
                    help="accept audio offsets whose correlation peak is weak")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--detect-downscale", type=float, default=1.0,
+                   help="detect on frames shrunk by this factor, refine corners at full resolution "
+                        "(2 is several times faster on 5K video; default 1 = off)")
+    p.add_argument("--subpix-window", type=float, default=0.3,
+                   help="sub-pixel window as a fraction of a marker cell (OpenCV's default 0.3)")
     p.add_argument("--methods", default="pos,orient_x,orient_mat", help="comma-separated angle methods")
     p.add_argument("--variant", action="append", default=[], metavar="METHOD=VARIANT",
                    help="pos/orient_x: paper|projected; orient_mat: mean|rotavg|median (repeatable)")
@@ -35,6 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..engine import EngineOptions
     from ..selection import load_overrides
+    from ..video.detect import DetectorSettings
     from ..video.process import ProcessOptions, process_session
     from .angles import parse_variants, parse_zero
 
@@ -46,7 +52,9 @@ def run(args: argparse.Namespace) -> int:
     )
     opt = ProcessOptions(jobs=args.jobs, chunk_frames=args.chunk_frames,
                          allow_low_sync_confidence=args.allow_low_sync_confidence, engine=eopt,
-                         plots=not args.no_plots, progress=not args.quiet, max_new_chunks=args.stop_after_chunks)
+                         plots=not args.no_plots, progress=not args.quiet, max_new_chunks=args.stop_after_chunks,
+                         detector=DetectorSettings(downscale=args.detect_downscale,
+                                                   relative_window=args.subpix_window))
     rep = process_session(args.session, args.out, opt)
     print(f"tensorhand process: {rep['n_frames']} frames, cameras {rep['cameras']}, offsets {json.dumps(rep['offsets'])}")
     for p in rep["problems"]:

@@ -75,16 +75,25 @@ class DetectorSettings:
         subpix_window: half-size of the sub-pixel window (px).
         min_marker_perimeter_rate: OpenCV's ``minMarkerPerimeterRate`` (relative to the
             image's larger side); lower finds smaller markers in big frames.
+        downscale: detect on frames shrunk by this factor, refine at full resolution
+            (see :func:`detect_markers`); 1 = off.
+        relative_window: OpenCV's ``relativeCornerRefinmentWinSize`` (sub-pixel window as a
+            fraction of a marker cell; OpenCV's default 0.3). On blurred small markers 0.3
+            leaves the corners ~0.5 σ_blur inside the marker; 0.5 removes most of that bias
+            (experiments/bench_detection.py).
     """
 
     dictionary: str = "DICT_4X4_50"
     corner_refinement: str = "subpix"
     subpix_window: int = 5
     min_marker_perimeter_rate: float = 0.02
+    downscale: float = 1.0
+    relative_window: float = 0.3
 
     def to_dict(self) -> dict:
         return dict(dictionary=self.dictionary, corner_refinement=self.corner_refinement,
-                    subpix_window=self.subpix_window, min_marker_perimeter_rate=self.min_marker_perimeter_rate)
+                    subpix_window=self.subpix_window, min_marker_perimeter_rate=self.min_marker_perimeter_rate,
+                    downscale=self.downscale, relative_window=self.relative_window)
 
 
 def make_detector(settings: DetectorSettings = DetectorSettings()) -> "cv2.aruco.ArucoDetector":
@@ -96,16 +105,22 @@ def make_detector(settings: DetectorSettings = DetectorSettings()) -> "cv2.aruco
     }[settings.corner_refinement]
     p.cornerRefinementWinSize = int(settings.subpix_window)
     p.minMarkerPerimeterRate = float(settings.min_marker_perimeter_rate)
+    p.relativeCornerRefinmentWinSize = float(settings.relative_window)
     return cv2.aruco.ArucoDetector(aruco_dictionary(settings.dictionary), p)
 
 
-def detect_markers(gray: np.ndarray, detector: "cv2.aruco.ArucoDetector", marker_ids: Sequence[int]) -> np.ndarray:
+def detect_markers(
+    gray: np.ndarray, detector: "cv2.aruco.ArucoDetector", marker_ids: Sequence[int], downscale: float = 1.0,
+) -> np.ndarray:
     """Detect markers in one image and scatter them into the fixed marker axis.
 
     Args:
         gray: uint8 (H, W) image.
         detector: from :func:`make_detector`.
         marker_ids: the M IDs of interest (others are ignored).
+        downscale: > 1 detects on a copy shrunk by this factor (``INTER_AREA``) and
+            refines the corners with ``cv2.cornerSubPix`` on the full image (window a
+            third of a marker cell): several times faster on 5K frames.
 
     Returns:
         float32 (M, 4, 2) corners, NaN where a marker was not found. A marker ID
@@ -113,11 +128,23 @@ def detect_markers(gray: np.ndarray, detector: "cv2.aruco.ArucoDetector", marker
     """
     ids_arr = np.asarray(marker_ids, np.int64)
     out = np.full((len(ids_arr), 4, 2), np.nan, np.float32)
-    corners, ids, _ = detector.detectMarkers(gray)
+    d = float(downscale)
+    img = gray if d <= 1 else cv2.resize(gray, (int(round(gray.shape[1] / d)), int(round(gray.shape[0] / d))),
+                                         interpolation=cv2.INTER_AREA)
+    corners, ids, _ = detector.detectMarkers(img)
     if ids is None or len(corners) == 0:
         return out
     ids = np.asarray(ids).reshape(-1)
     c = np.stack([np.asarray(x, np.float32).reshape(4, 2) for x in corners])
+    if d > 1:
+        sx, sy = gray.shape[1] / img.shape[1], gray.shape[0] / img.shape[0]
+        c = (c + 0.5) * np.array([sx, sy], np.float32) - 0.5
+        side = np.linalg.norm(c - np.roll(c, 1, axis=1), axis=-1).mean(1)  # (K,) px
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+        for w in np.unique(np.clip(np.round(side / 18), 2, 12).astype(int)):  # window ≈ cell / 3
+            sel = np.flatnonzero(np.clip(np.round(side / 18), 2, 12).astype(int) == w)
+            pts = np.ascontiguousarray(c[sel].reshape(-1, 1, 2))
+            c[sel] = cv2.cornerSubPix(gray, pts, (int(w), int(w)), (-1, -1), crit).reshape(-1, 4, 2)
     uniq, counts = np.unique(ids, return_counts=True)
     keep = np.isin(ids, uniq[counts == 1])
     slot = {int(m): i for i, m in enumerate(ids_arr)}
@@ -232,7 +259,7 @@ def detect_video(
                 cur += chunk_frames
             if cur in done:
                 continue
-            buf.append((idx, detect_markers(img, detector, marker_ids)))
+            buf.append((idx, detect_markers(img, detector, marker_ids, settings.downscale)))
             n_frames_seen = idx + 1
             if progress is not None:
                 progress(1)

@@ -189,7 +189,7 @@ def _detect(kind: str, videos: dict[str, Path], offsets: dict[str, int], ids, di
             out: Path, opt: ProcessOptions, problems: _Problems):
     settings = opt.detector or DetectorSettings()
     settings = DetectorSettings(dictionary, settings.corner_refinement, settings.subpix_window,
-                                settings.min_marker_perimeter_rate)
+                                settings.min_marker_perimeter_rate, settings.downscale, settings.relative_window)
     names = [n for n in sess.camera_names if n in videos and n in offsets]
     res = detect_cameras({n: videos[n] for n in names}, ids, out / "work" / kind, settings, opt.chunk_frames,
                          opt.jobs, opt.progress, opt.max_new_chunks, desc=f"detect {kind}")

@@ -19,16 +19,22 @@ IDS = list(range(1024))
 ORIG = DetectorSettings(dictionary="DICT_ARUCO_ORIGINAL")
 
 
-def test_real_video_reference_counts(tmp_path):
-    c, msgs = detect_video(VIDEO, IDS, tmp_path / "w", settings=ORIG, chunk_frames=40)
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """One uninterrupted detection of the real video (chunks of 32 frames)."""
+    return detect_video(VIDEO, IDS, tmp_path_factory.mktemp("ref"), settings=ORIG, chunk_frames=32)
+
+
+def test_real_video_reference_counts(reference):
+    c, msgs = reference
     vis = np.isfinite(c).all((-1, -2))
     assert c.shape == (145, 1024, 4, 2) and not msgs
     assert vis.any(1).sum() == 143  # MANIFEST: markers in 143/145 frames, 5.4 per frame
     assert abs(vis.sum(1).mean() - 5.4) < 0.1
 
 
-def test_interrupted_detection_resumes_to_the_same_result(tmp_path):
-    ref, _ = detect_video(VIDEO, IDS, tmp_path / "a", settings=ORIG, chunk_frames=32)
+def test_interrupted_detection_resumes_to_the_same_result(reference, tmp_path):
+    ref, _ = reference
     with pytest.raises(DetectionInterrupted):
         detect_video(VIDEO, IDS, tmp_path / "b", settings=ORIG, chunk_frames=32, max_new_chunks=2)
     written = sorted(p.name for p in (tmp_path / "b").glob("chunk_*.npz"))
@@ -39,9 +45,11 @@ def test_interrupted_detection_resumes_to_the_same_result(tmp_path):
     np.testing.assert_array_equal(res, ref)
     assert seen[0] == 64  # the two finished chunks were not detected again
     # a different setting invalidates the partial results instead of mixing them
-    other, _ = detect_video(VIDEO, IDS, tmp_path / "b", settings=DetectorSettings(dictionary="DICT_4X4_50"),
-                            chunk_frames=32)
-    assert not np.isfinite(other).any()
+    with pytest.raises(DetectionInterrupted):
+        detect_video(VIDEO, IDS, tmp_path / "b", settings=DetectorSettings(dictionary="DICT_4X4_50"),
+                     chunk_frames=32, max_new_chunks=1)
+    assert sorted(p.name for p in (tmp_path / "b").glob("chunk_*.npz")) == ["chunk_00000000.npz"]
+    assert not (tmp_path / "b" / "done.json").exists()
 
 
 def test_parallel_cameras_equal_serial(tmp_path):

@@ -68,3 +68,21 @@ def test_rendered_board_detected():
     assert ok.sum() == len(b.marker_ids)
     # board markers sit close to the chessboard squares: the sub-pixel refinement is pulled ~0.5 px inward
     assert np.median(np.linalg.norm(c - truth, axis=-1)) < 0.8
+
+
+def test_downscaled_detection_refined_at_full_resolution():
+    dm = DistortionMap.for_camera(CAM)
+    rng = np.random.default_rng(4)
+    bg = background_texture(*dm.ideal_size, rng)
+    flip = np.diag([1.0, -1.0, -1.0])
+    R = np.stack([_rot(rng.uniform(-0.4, 0.4, 3)) @ flip for _ in range(6)])
+    t = np.stack([[x, y, 240.0] for x in (-110, 0, 110) for y in (-45, 45)])
+    tex = [marker_texture(i) for i in range(6)]
+    img = render_view(CAM, dm, bg, tex, marker_quad(R, t, 20.0, tex[0]), rng)
+    truth = project_truth(marker_corners_3d(R, t, 20.0), CAM)
+    full = detect_markers(img, make_detector(), range(6))
+    half = detect_markers(img, make_detector(), range(6), downscale=2.0)
+    assert np.isfinite(half).all()
+    e_full = np.linalg.norm(full - truth, axis=-1)
+    e_half = np.linalg.norm(half - truth, axis=-1)
+    assert np.median(e_half) < 0.5 and np.median(e_half) < np.median(e_full) + 0.15
