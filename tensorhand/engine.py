@@ -196,14 +196,15 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
     return st, msgs
 
 
-def selected(st: SessionTensors) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Selected rotations (F, C, M, 3, 3) (NaN where undecided), size-scaled
-    translations (F, C, M, 3) (mm; u = 0 where undecided — the two solutions'
-    positions barely differ) and the decided mask (F, C, M)."""
-    u = st.choice.clamp(min=0).long()
-    R = torch.take_along_dim(st.poses.R, u[..., None, None, None], dim=3)[..., 0, :, :]
-    t = torch.take_along_dim(st.poses.t, u[..., None, None], dim=3)[..., 0, :]
-    decided = st.choice >= 0
+def selected(st: SessionTensors, frames: slice = slice(None)) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Selected rotations (f, C, M, 3, 3) (NaN where undecided), size-scaled
+    translations (f, C, M, 3) (mm; u = 0 where undecided — the two solutions'
+    positions barely differ) and the decided mask (f, C, M), for ``frames``."""
+    choice = st.choice[frames]
+    u = choice.clamp(min=0).long()
+    R = torch.take_along_dim(st.poses.R[frames], u[..., None, None, None], dim=3)[..., 0, :, :]
+    t = torch.take_along_dim(st.poses.t[frames], u[..., None, None], dim=3)[..., 0, :]
+    decided = choice >= 0
     R = torch.where(decided[..., None, None], R, torch.full_like(R, float("nan")))
     return R, t * st.size_factor[None, :, None, None], decided
 
@@ -216,42 +217,63 @@ def _camera_mean(x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, tor
 
 
 def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOptions) -> tuple[dict, dict, dict]:
-    """Angles of every requested method, (F, J, 3) degrees, relative as requested."""
+    """Angles of every requested method, (F, J, 3) degrees, relative as requested.
+
+    Frames are independent until the zero reference, so the per-camera work
+    runs in chunks of ``options.chunk_frames`` (bounded memory).
+    """
     idx: LayoutIndices = layout.indices(st.marker_ids)
-    R, t, decided = selected(st)
-    vis = st.poses.visible
-    reg = st.registered[None, :, None]
+    for method in options.methods:
+        if method not in METHODS:
+            raise InputError(f"unknown method {method!r}; methods are {list(METHODS)}")
+    F = st.choice.shape[0]
+    parts: dict[str, list[torch.Tensor]] = {m: [] for m in options.methods}
+    nparts: dict[str, list[torch.Tensor]] = {m: [] for m in options.methods}
+    step = max(1, options.chunk_frames)
+    for f0 in range(0, F, step):  # chunks bound the memory of the per-camera tensors
+        sl = slice(f0, min(F, f0 + step))
+        for method, (ang, n) in _chunk_angles(st, sl, idx, options).items():
+            parts[method].append(ang)
+            nparts[method].append(n)
     out, ncam, zeros = {}, {}, {}
-    sp = torch.as_tensor(idx.seg_prox, device=R.device)
-    sd = torch.as_tensor(idx.seg_dist, device=R.device)
-    jp, jd = torch.as_tensor(idx.joint_prox, device=R.device), torch.as_tensor(idx.joint_dist, device=R.device)
-    hand = torch.as_tensor([idx.hand_x, idx.hand_plane], device=R.device)
+    for method in options.methods:
+        out[method], zeros[method] = A.zero_reference(torch.cat(parts[method]), options.zero)
+        ncam[method] = torch.cat(nparts[method])
+    return out, ncam, zeros
+
+
+def _chunk_angles(st: SessionTensors, sl: slice, idx: LayoutIndices, options: EngineOptions) -> dict:
+    """Absolute angles (f, J, 3) and n_cameras (f, J) of each method for the frames ``sl``."""
+    R, t, decided = selected(st, sl)
+    vis = st.poses.visible[sl]
+    reg = st.registered[None, :, None]
+    dev = R.device
+    sp = torch.as_tensor(idx.seg_prox, device=dev)
+    sd = torch.as_tensor(idx.seg_dist, device=dev)
+    jp, jd = torch.as_tensor(idx.joint_prox, device=dev), torch.as_tensor(idx.joint_dist, device=dev)
+    hand = torch.as_tensor([idx.hand_x, idx.hand_plane], device=dev)
 
     def vector_ncam(n_marker: torch.Tensor, markers_of_seg: list[torch.Tensor]) -> torch.Tensor:
         # cameras behind a joint's vector angle = fewest cameras of any marker it uses
-        per_seg = torch.stack([n_marker[:, m] for m in markers_of_seg], -1).amin(-1)  # (F, S)
+        per_seg = torch.stack([n_marker[:, m] for m in markers_of_seg], -1).amin(-1)  # (f, S)
         need = torch.stack([per_seg[:, jp], per_seg[:, jd]], -1).amin(-1)
         return torch.minimum(need, per_seg[:, hand].amin(-1, keepdim=True))
 
+    out = {}
     for method in options.methods:
         variant = options.variant(method)
         if method == "pos":
             P = to_reference(t, st.R_cam, st.T_cam)
             Pm, n = _camera_mean(P, vis & reg)
-            ang = A.pos_angles(Pm, idx, variant)
-            ncam[method] = vector_ncam(n, [sp, sd])
+            out[method] = (A.pos_angles(Pm, idx, variant), vector_ncam(n, [sp, sd]))
         elif method == "orient_x":
             X = torch.einsum("cij,fcmj->fcmi", st.R_cam, R[..., :, 0])
             Xm, n = _camera_mean(X, decided & reg)
-            ang = A.orient_x_angles(Xm / torch.linalg.norm(Xm, dim=-1, keepdim=True), idx, variant)
-            ncam[method] = vector_ncam(n, [sp])
-        elif method == "orient_mat":
-            ang, n = A.orient_mat_angles(R, decided, idx, variant)
-            ncam[method] = n
+            Xm = Xm / torch.linalg.norm(Xm, dim=-1, keepdim=True)
+            out[method] = (A.orient_x_angles(Xm, idx, variant), vector_ncam(n, [sp]))
         else:
-            raise InputError(f"unknown method {method!r}; methods are {list(METHODS)}")
-        out[method], zeros[method] = A.zero_reference(ang, options.zero)
-    return out, ncam, zeros
+            out[method] = A.orient_mat_angles(R, decided, idx, variant)
+    return out
 
 
 def angles_table(

@@ -138,15 +138,15 @@ def select_along_time(
         if idx.shape[0] == 0:
             break
         iters += 1
-        dn = torch.take_along_dim(normals, choice.clamp(min=0).long()[..., None, None], dim=3)[..., 0, :]  # (F,C,M,3)
         new_u = torch.empty(idx.shape[0], dtype=torch.int8, device=dev)
         for b0 in range(0, idx.shape[0], batch):  # bounded memory; not a loop over frames/markers
             f, c, m = idx[b0 : b0 + batch].unbind(-1)
             fw = f[:, None] + offsets[None, :]  # (n, W)
             inside = (fw >= 0) & (fw < F)
             fw = fw.clamp(0, F - 1)
-            ok = inside & decided[fw, c[:, None], m[:, None]]
-            ref = dn[fw, c[:, None], m[:, None]]  # (n, W, 3)
+            cw, mw = c[:, None].expand_as(fw), m[:, None].expand_as(fw)
+            ok = inside & decided[fw, cw, mw]
+            ref = normals[fw, cw, mw, choice[fw, cw, mw].clamp(min=0).long()]  # (n, W, 3) decided normals
             cand_n = normals[f, c, m]  # (n, 2, 3)
             cosang = torch.einsum("nux,nwx->nuw", cand_n, ref).clamp(-1.0, 1.0)
             ang = torch.where(ok[:, None, :], torch.arccos(cosang), torch.zeros_like(cosang)).sum(-1)  # (n, 2)
