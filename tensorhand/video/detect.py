@@ -20,7 +20,6 @@ import json
 import os
 import queue as queue_mod
 import threading
-import warnings
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +29,6 @@ import cv2
 import numpy as np
 
 from ..board import aruco_dictionary
-from ..errors import InputError
 from .media import iter_gray_frames, probe_video
 
 __all__ = ["DetectorSettings", "make_detector", "detect_markers", "detect_video", "detect_cameras",

@@ -31,10 +31,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from ..errors import InputError
-from ..io import CameraModel, Rig, load_detections, save_detections, save_rig
+from ..io import CameraModel, Rig, save_detections, save_rig
 from ..io.outputs import write_json
 from .detect import DetectorSettings, assemble_detections, detect_cameras
 from .intrinsics import Intrinsics, calibrate_from_video, load_intrinsics, save_intrinsics

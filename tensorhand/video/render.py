@@ -20,9 +20,8 @@ with the same K and distortion: exactly the forward model the remap inverts.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from fractions import Fraction
-from pathlib import Path
 from typing import Iterable, Sequence
 
 import cv2
