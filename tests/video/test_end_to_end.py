@@ -172,3 +172,21 @@ def test_reference_camera_without_video_is_fatal(rendered, tmp_path, capsys):
     assert main(["process", str(tmp_path / "s.yaml"), "--out", str(tmp_path / "o"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "reference camera" in err and "gone.mp4" in err
+
+
+def test_explicit_offsets_give_the_same_detections(processed, rendered, tmp_path):
+    out, _ = processed
+    d = rendered["dir"]
+    sess = yaml.safe_load((d / "session.yaml").read_text())
+    for c in sess["cameras"].values():
+        for k in list(c):
+            c[k] = str(d / c[k])
+    sess["sync"] = {"offsets": rendered["offsets"]}
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(sess))
+    res = tmp_path / "out"
+    shutil.copytree(out / "work", res / "work")
+    shutil.copytree(out / "intrinsics", res / "intrinsics")
+    process_session(tmp_path / "s.yaml", res, ProcessOptions(jobs=1, progress=False, chunk_frames=16, plots=False))
+    np.testing.assert_array_equal(load_detections(res / "detections.npz").corners,
+                                  load_detections(out / "detections.npz").corners)
+    assert json.loads((res / "sync.json").read_text())["hand"]["method"] == "offsets"
