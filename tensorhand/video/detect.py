@@ -409,7 +409,8 @@ def assemble_detections(
         reference_camera: camera whose frames define the session.
 
     Returns:
-        :class:`~tensorhand.io.detections.Detections` with corners (F, C, M, 4, 2).
+        :class:`~tensorhand.io.detections.Detections` with corners (F, C, M, 4, 2) and
+        extra arrays ``frame_offsets`` (C,) and ``camera_frames`` (C,) (frames each video holds).
     """
     from ..io.detections import Detections
 
@@ -429,4 +430,6 @@ def assemble_detections(
         ok = (src >= 0) & (src < a.shape[0])
         corners[k[ok], j] = a[src[ok]]
     return Detections(corners=corners, marker_ids=np.asarray(marker_ids, np.int64), camera_names=list(camera_names),
-                      fps=fps, extra={"frame_offsets": np.asarray([offsets[n] for n in camera_names], np.int64)})
+                      fps=fps, extra={"frame_offsets": np.asarray([offsets[n] for n in camera_names], np.int64),
+                                      "camera_frames": np.asarray([per_camera[n].shape[0] for n in camera_names],
+                                                                  np.int64)})

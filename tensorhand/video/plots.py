@@ -86,14 +86,19 @@ def plot_joint_angles(angles, path: str | os.PathLike, dof: str = "flex_ext", tr
 
 
 def plot_marker_counts(visible: np.ndarray, camera_names: Sequence[str], path: str | os.PathLike,
-                       fps: float | None = None, title: str | None = None, dpi: int = 110) -> Path:
-    """Detected markers per camera over frames (visible: bool (F, C, M))."""
+                       recorded: np.ndarray | None = None, title: str | None = None, dpi: int = 110) -> Path:
+    """Detected markers per camera over frames (visible: bool (F, C, M)).
+
+    ``recorded``: optional bool (F, C), False where a camera has no frame (gap in its line).
+    """
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure
 
-    counts = np.asarray(visible).sum(-1)
+    counts = np.asarray(visible).sum(-1).astype(float)
+    if recorded is not None:
+        counts[~np.asarray(recorded, bool)] = np.nan
     fig = Figure(figsize=(8, 3), layout="constrained")
     ax = fig.subplots()
     x = np.arange(counts.shape[0])

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 
 from ..errors import InputError
 from ..io import CameraModel, Rig, save_detections, save_rig
@@ -204,7 +205,11 @@ def _detect(kind: str, videos: dict[str, Path], offsets: dict[str, int], ids, di
 def _plots(out: Path, result, det, truth=None) -> list[str]:
     from .plots import plot_joint_angles, plot_marker_counts
 
-    paths = [plot_marker_counts(det.visible, det.camera_names, out / "plots" / "marker_counts.png")]
+    recorded = None
+    if "frame_offsets" in det.extra and "camera_frames" in det.extra:
+        k = np.arange(det.shape[0])[:, None] + det.extra["frame_offsets"][None, :]
+        recorded = (k >= 0) & (k < det.extra["camera_frames"][None, :])
+    paths = [plot_marker_counts(det.visible, det.camera_names, out / "plots" / "marker_counts.png", recorded)]
     for dof in ("flex_ext", "rad_uln"):
         if (result.angles["dof"] == dof).any():
             paths.append(plot_joint_angles(result.angles, out / "plots" / f"angles_{dof}.png", dof, truth=truth))
