@@ -165,18 +165,10 @@ def assert_choices_match(res, ref):
     return ties
 
 
-def nan_sign_bug(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Entries showing the engine's known NaN-sign bug: engine exactly 0 where the reference is NaN
-    (see test_vector_angle_nan_when_hand_frame_unmeasured)."""
-    return (a == 0.0) & np.isnan(b)
-
-
-def assert_angles_match(res, ref, methods, skip_frames=None, allow_nan_sign_bug=True):
+def assert_angles_match(res, ref, methods, skip_frames=None):
     for m in methods:
-        a = res.angle_tensors[m].cpu().numpy().copy()
+        a = res.angle_tensors[m].cpu().numpy()
         b = ref["angles"][m]
-        if allow_nan_sign_bug and m in ("pos", "orient_x"):
-            a[nan_sign_bug(a, b)] = np.nan
         if skip_frames is not None and skip_frames.any():
             a, b = a[~skip_frames], b[~skip_frames]
         nan_a, nan_b = np.isnan(a), np.isnan(b)
@@ -251,15 +243,16 @@ def test_poses_match():
 
 
 @pytest.mark.parametrize(
-    "n_cameras,handedness,unregistered,seed",
-    [(3, "right", (), 0), (5, "left", (), 1), (4, "right", (3,), 2), (5, "left", (0,), 3)],
-    ids=["C3-right", "C5-left", "C4-right-unregistered", "C5-left-unregistered"],
+    "n_cameras,handedness,unregistered,seed,zero",
+    [(3, "right", (), 0, "first"), (5, "left", (), 1, "absolute"), (4, "right", (3,), 2, "first"),
+     (5, "left", (0,), 3, "first")],
+    ids=["C3-right", "C5-left-absolute", "C4-right-unregistered", "C5-left-unregistered"],
 )
-def test_engine_matches_reference(n_cameras, handedness, unregistered, seed):
-    """Default variants, absolute angles: choices, angles, NaN patterns, n_cameras."""
+def test_engine_matches_reference(n_cameras, handedness, unregistered, seed, zero):
+    """Default variants: choices, angles, NaN patterns, n_cameras."""
     det, rig, layout = session(n_frames=32, n_cameras=n_cameras, handedness=handedness, seed=seed,
                                unregistered=unregistered)
-    res, ref = run_both(det, rig, layout, zero="absolute")
+    res, ref = run_both(det, rig, layout, zero=zero)
     ties = assert_choices_match(res, ref)
     st = ref["stage"][ref["poses"]["visible"]]
     assert (st == 1).any() and (st == 2).any(), "fixture must exercise Algorithms 1 and 2"
@@ -283,7 +276,7 @@ def test_zero_reference_first_measured_frame():
 ], ids=["projected-rotavg"])
 def test_variants_match(variants):
     det, rig, layout = session(n_frames=32, n_cameras=4, handedness="left", seed=4, unregistered=(0,))
-    res, ref = run_both(det, rig, layout, zero="absolute", variants=variants)
+    res, ref = run_both(det, rig, layout, variants=variants)
     ties = assert_choices_match(res, ref)
     assert_angles_match(res, ref, ("pos", "orient_x", "orient_mat"), tie_frames(ties))
 
@@ -306,6 +299,7 @@ def test_median_variant_odd_camera_counts():
 
 
 def test_median_variant_even_camera_counts():
+    """Even counts: the median is the mean of the two middle values (not torch.nanmedian's lower one)."""
     res, ref = _median_run()
     n = ref["n_cameras"]["orient_mat"]
     even = (n % 2 == 0) & (n > 0)
@@ -338,7 +332,7 @@ def test_overrides_match():
     assert_angles_match(res, ref, ("pos", "orient_x", "orient_mat"), tie_frames(ties))
 
 
-# --------------------------------------------------------------------------- known engine bug
+# --------------------------------------------------------------------------- regressions (engine bugs these tests found)
 
 
 def test_vector_angle_nan_when_hand_frame_unmeasured_minimal():
