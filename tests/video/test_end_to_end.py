@@ -190,3 +190,27 @@ def test_explicit_offsets_give_the_same_detections(processed, rendered, tmp_path
     np.testing.assert_array_equal(load_detections(res / "detections.npz").corners,
                                   load_detections(out / "detections.npz").corners)
     assert json.loads((res / "sync.json").read_text())["hand"]["method"] == "offsets"
+
+
+def test_board_never_seen_by_a_camera(processed, rendered, tmp_path):
+    out, _ = processed
+    d = rendered["dir"]
+    sess = yaml.safe_load((d / "session.yaml").read_text())
+    for c in sess["cameras"].values():
+        for k in list(c):
+            c[k] = str(d / c[k])
+    sess["cameras"]["cam2"]["board_video"] = str(d / "videos" / "cam0_checker.mp4")  # no ArUco marker in it
+    sess["sync"] = {"offsets": rendered["offsets"]}
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(sess))
+    res = tmp_path / "out"
+    shutil.copytree(out / "work", res / "work")
+    shutil.copytree(out / "intrinsics", res / "intrinsics")
+    rep = process_session(tmp_path / "s.yaml", res, ProcessOptions(jobs=1, progress=False, chunk_frames=16,
+                                                                   plots=False))
+    msgs = [p["message"] for p in rep["problems"] if p["stage"] == "board"]
+    assert any("'cam2'" in m and "never saw the board" in m and "cam0_checker.mp4" in m for m in msgs), msgs
+    rig = load_rig(res / "rig.json")
+    assert not rig.cameras["cam2"].has_extrinsics and rig.cameras["cam0"].has_extrinsics
+    df = pd.read_parquet(res / "angles.parquet")
+    rmse, n = _rmse_vs_truth(df, rendered["truth"])
+    assert n > 300 and rmse < 3.0  # cam0 + cam1 registered: the engine still decides and measures
