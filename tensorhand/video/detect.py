@@ -1,7 +1,8 @@
 """ArUco detection on every frame of every video → ``detections.npz`` (SPEC §4.2).
 
-One process per camera (``ProcessPoolExecutor``), a tqdm progress bar over all
-frames, resumable: each camera's results are written in chunks of
+Worker processes (``ProcessPoolExecutor``) over cameras, or over frame ranges of
+each camera when there are more workers than cameras; a tqdm progress bar over all
+frames; resumable: each camera's results are written in chunks of
 ``chunk_frames`` frames to ``work_dir/<camera>/chunk_<first frame>.npz``
 (atomically), next to a ``meta.json`` that fingerprints the video and the
 detection settings; a rerun skips the chunks already written and a changed
@@ -177,6 +178,109 @@ def _done_chunks(cam_dir: Path) -> dict[int, Path]:
     return out
 
 
+def _prepare_dir(path: Path, marker_ids: Sequence[int], settings: DetectorSettings, chunk_frames: int,
+                 cam_dir: Path) -> None:
+    """Create the camera's work folder; wipe partial results made from another video or setting."""
+    cam_dir.mkdir(parents=True, exist_ok=True)
+    fp = _fingerprint(path, marker_ids, settings, chunk_frames)
+    meta_p = cam_dir / "meta.json"
+    if meta_p.exists():
+        try:
+            old = json.loads(meta_p.read_text())
+        except json.JSONDecodeError:
+            old = None
+        if old == fp:
+            return
+        for p in list(cam_dir.glob("chunk_*.npz")) + list(cam_dir.glob("messages_*.json")):
+            p.unlink()
+        (cam_dir / "done.json").unlink(missing_ok=True)
+    write_text_atomic(meta_p, json.dumps(fp, indent=1))
+
+
+def _detect_range(
+    path: Path, marker_ids: Sequence[int], cam_dir: Path, camera: str, settings: DetectorSettings,
+    chunk_frames: int, start: int = 0, stop: int | None = None, progress=None, max_new_chunks: int | None = None,
+    fps: float | None = None,
+) -> None:
+    """Detect the chunks starting in [start, stop) that are not written yet (stop None = to the end).
+
+    The range that runs to the end of the video writes ``done.json`` with the frame count.
+    """
+    M = len(marker_ids)
+    done = _done_chunks(cam_dir)
+    if stop is None and (cam_dir / "done.json").exists():
+        return
+    first = start
+    while first in done and (stop is None or first < stop):
+        first += chunk_frames
+    if progress is not None and first > start:
+        progress(first - start)
+    if stop is not None and first >= stop:
+        return
+    detector = make_detector(settings)
+    messages: list[str] = []
+    buf: list[tuple[int, np.ndarray]] = []
+    new_chunks = 0
+    cur = first
+
+    def flush(c0: int, items: list[tuple[int, np.ndarray]]) -> None:
+        n = max(i for i, _ in items) - c0 + 1 if items else 0
+        arr = np.full((n, M, 4, 2), np.nan, np.float32)
+        for i, c in items:
+            arr[i - c0] = c
+        _atomic_write(_chunk_path(cam_dir, c0), lambda p: np.savez(p, corners=arr, first=np.int64(c0)))
+
+    n_seen = first
+    for idx, img in iter_gray_frames(path, camera, start_frame=first, fps=fps, on_error=messages):
+        while idx >= cur + chunk_frames:  # chunk complete
+            if stop is not None and cur >= stop:
+                break  # the chunks from ``stop`` on belong to the next range
+            if cur not in done:
+                flush(cur, buf)
+                new_chunks += 1
+                if max_new_chunks is not None and new_chunks >= max_new_chunks:
+                    raise DetectionInterrupted(f"{camera}: stopped after {new_chunks} chunk(s) (test hook)")
+            buf = []
+            cur += chunk_frames
+        if stop is not None and cur >= stop:
+            break
+        if cur in done:
+            if progress is not None:
+                progress(1)
+            continue
+        buf.append((idx, detect_markers(img, detector, marker_ids, settings.downscale)))
+        n_seen = idx + 1
+        if progress is not None:
+            progress(1)
+    else:  # the video ended inside this range
+        if buf and cur not in done:
+            flush(cur, buf)
+        if stop is None:
+            write_text_atomic(cam_dir / "done.json", json.dumps({"n_frames": int(n_seen)}))
+    if messages:
+        write_text_atomic(cam_dir / f"messages_{start:08d}.json", json.dumps(messages))
+
+
+def _collect(path: Path, marker_ids: Sequence[int], cam_dir: Path, camera: str, n_listed: int) \
+        -> tuple[np.ndarray, list[str]]:
+    """Assemble a finished camera's chunks into (F_cam, M, 4, 2)."""
+    M = len(marker_ids)
+    messages: list[str] = []
+    for p in sorted(cam_dir.glob("messages_*.json")):
+        messages += json.loads(p.read_text())
+    chunks = {}
+    for first, p in sorted(_done_chunks(cam_dir).items()):
+        with np.load(p) as z:
+            chunks[first] = z["corners"]
+    n_total = max([first + a.shape[0] for first, a in chunks.items()], default=0)
+    out = np.full((n_total, M, 4, 2), np.nan, np.float32)
+    for first, arr in chunks.items():
+        out[first:first + arr.shape[0]] = arr
+    if n_total < n_listed - 1:
+        messages.append(f"camera {camera!r} ({path}): decoded {n_total} of {n_listed} frames the container lists")
+    return out, messages
+
+
 def detect_video(
     path: str | os.PathLike,
     marker_ids: Sequence[int],
@@ -209,74 +313,9 @@ def detect_video(
     path = Path(path)
     info = probe_video(path, camera)
     cam_dir = Path(work_dir)
-    cam_dir.mkdir(parents=True, exist_ok=True)
-    fp = _fingerprint(path, marker_ids, settings, chunk_frames)
-    meta_p = cam_dir / "meta.json"
-    if meta_p.exists():
-        try:
-            old = json.loads(meta_p.read_text())
-        except json.JSONDecodeError:
-            old = None
-        if old != fp:  # different video or settings: start over
-            for p in cam_dir.glob("chunk_*.npz"):
-                p.unlink()
-            (cam_dir / "done.json").unlink(missing_ok=True)
-    write_text_atomic(meta_p, json.dumps(fp, indent=1))
-    M = len(marker_ids)
-    done = _done_chunks(cam_dir)
-    done_p = cam_dir / "done.json"
-    messages: list[str] = []
-    if not done_p.exists():
-        # first chunk not yet written
-        start = 0
-        while start in done:
-            start += chunk_frames
-        if progress is not None and start:
-            progress(min(start, info.n_frames))
-        detector = make_detector(settings)
-        buf: list[tuple[int, np.ndarray]] = []
-        new_chunks = 0
-        cur = start
-
-        def flush(first: int, items: list[tuple[int, np.ndarray]]) -> None:
-            n = max(i for i, _ in items) - first + 1 if items else 0
-            arr = np.full((n, M, 4, 2), np.nan, np.float32)
-            for i, c in items:
-                arr[i - first] = c
-            _atomic_write(_chunk_path(cam_dir, first), lambda p: np.savez(p, corners=arr, first=np.int64(first)))
-
-        n_frames_seen = start
-        for idx, img in iter_gray_frames(path, camera, start_frame=start, fps=fps, on_error=messages):
-            while idx >= cur + chunk_frames:  # chunk complete
-                if cur not in done:
-                    flush(cur, buf)
-                    new_chunks += 1
-                    if max_new_chunks is not None and new_chunks >= max_new_chunks:
-                        raise DetectionInterrupted(f"{camera}: stopped after {new_chunks} chunk(s) (test hook)")
-                buf = []
-                cur += chunk_frames
-            if cur in done:
-                continue
-            buf.append((idx, detect_markers(img, detector, marker_ids, settings.downscale)))
-            n_frames_seen = idx + 1
-            if progress is not None:
-                progress(1)
-        if buf and cur not in done:
-            flush(cur, buf)
-        write_text_atomic(done_p, json.dumps({"n_frames": int(max(n_frames_seen, 0)), "messages": messages}))
-    d = json.loads(done_p.read_text())
-    messages = list(d.get("messages", []))
-    chunks = {}
-    for first, p in sorted(_done_chunks(cam_dir).items()):
-        with np.load(p) as z:
-            chunks[first] = z["corners"]
-    n_total = max([first + a.shape[0] for first, a in chunks.items()], default=0)
-    out = np.full((n_total, M, 4, 2), np.nan, np.float32)
-    for first, arr in chunks.items():
-        out[first:first + arr.shape[0]] = arr
-    if n_total < info.n_frames - 1:
-        messages.append(f"camera {camera!r} ({path}): decoded {n_total} of {info.n_frames} frames the container lists")
-    return out, messages
+    _prepare_dir(path, marker_ids, settings, chunk_frames, cam_dir)
+    _detect_range(path, marker_ids, cam_dir, camera, settings, chunk_frames, 0, None, progress, max_new_chunks, fps)
+    return _collect(path, marker_ids, cam_dir, camera, info.n_frames)
 
 
 _PROGRESS_QUEUE = None
@@ -288,14 +327,14 @@ def _init_worker(q) -> None:
     cv2.setNumThreads(1)
 
 
-def _worker(args: dict) -> tuple[np.ndarray, list[str]]:
+def _worker(args: dict) -> None:
     q = _PROGRESS_QUEUE
 
     def prog(n: int) -> None:
         if q is not None:
             q.put(n)
 
-    return detect_video(progress=prog, **args)
+    _detect_range(progress=prog, **args)
 
 
 def detect_cameras(
@@ -315,7 +354,9 @@ def detect_cameras(
         videos: camera name → video path.
         marker_ids: the M IDs to look for.
         work_dir: partial results go to ``work_dir/<camera>/``.
-        jobs: worker processes (default: min(cameras, CPU count)); 1 runs in-process.
+        jobs: worker processes (default: CPU count); 1 runs in-process. With more workers
+            than cameras, each camera's video is split into frame ranges (each worker seeks
+            to its range), so a 16-core machine keeps 16 detectors busy on 5 videos.
         max_new_chunks: test hook (see :func:`detect_video`).
 
     Returns:
@@ -328,18 +369,30 @@ def detect_cameras(
 
     work_dir = Path(work_dir)
     names = list(videos)
-    total = 0
+    infos = {n: probe_video(videos[n], n) for n in names}
+    total = sum(i.n_frames for i in infos.values())
+    jobs = max(1, jobs or os.cpu_count() or 1)
+    ids = [int(m) for m in marker_ids]
+    for n in names:  # in the parent: workers of one camera must not race on the fingerprint
+        _prepare_dir(Path(videos[n]), ids, settings, chunk_frames, work_dir / n)
+    # tasks: whole cameras, or frame ranges of a camera when there are more workers than cameras
+    per_cam = max(1, -(-jobs // len(names))) if names else 1
+    tasks = []
     for n in names:
-        total += probe_video(videos[n], n).n_frames
-    jobs = max(1, min(len(names), jobs or os.cpu_count() or 1))
+        seg = -(-max(infos[n].n_frames, 1) // per_cam)
+        seg = max(chunk_frames, -(-seg // chunk_frames) * chunk_frames)
+        starts = list(range(0, max(infos[n].n_frames, 1), seg))
+        for i, a in enumerate(starts):
+            b = None if i == len(starts) - 1 else starts[i + 1]
+            tasks.append(dict(path=Path(videos[n]), marker_ids=ids, cam_dir=work_dir / n, camera=n,
+                              settings=settings, chunk_frames=chunk_frames, start=a, stop=b,
+                              max_new_chunks=max_new_chunks))
+    jobs = min(jobs, len(tasks))
     bar = tqdm(total=total, desc=desc, unit="frame", disable=not show_progress, smoothing=0.1)
-    results: dict[str, tuple[np.ndarray, list[str]]] = {}
-    common = dict(marker_ids=[int(m) for m in marker_ids], settings=settings, chunk_frames=chunk_frames,
-                  max_new_chunks=max_new_chunks)
     try:
         if jobs == 1:
-            for n in names:
-                results[n] = detect_video(videos[n], work_dir=work_dir / n, camera=n, progress=bar.update, **common)
+            for t in tasks:
+                _detect_range(progress=bar.update, **t)
         else:
             import multiprocessing as mp
 
@@ -361,12 +414,11 @@ def detect_cameras(
             try:
                 with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
                                          initargs=(q,)) as ex:
-                    futs = {n: ex.submit(_worker, dict(path=str(videos[n]), work_dir=str(work_dir / n), camera=n,
-                                                       **common)) for n in names}
+                    futs = [ex.submit(_worker, t) for t in tasks]
                     first_exc = None
-                    for n, f in futs.items():
+                    for f in futs:
                         try:
-                            results[n] = f.result()
+                            f.result()
                         except BaseException as e:  # let the others finish; re-raise the first
                             first_exc = first_exc or e
                     if first_exc is not None:
@@ -381,7 +433,7 @@ def detect_cameras(
                         break
     finally:
         bar.close()
-    return results
+    return {n: _collect(Path(videos[n]), ids, work_dir / n, n, infos[n].n_frames) for n in names}
 
 
 def assemble_detections(

@@ -52,12 +52,12 @@ def test_interrupted_detection_resumes_to_the_same_result(reference, tmp_path):
     assert not (tmp_path / "b" / "done.json").exists()
 
 
-def test_parallel_cameras_equal_serial(tmp_path):
-    vids = {"a": VIDEO, "b": VIDEO}
-    ser = detect_cameras(vids, IDS, tmp_path / "s", ORIG, 64, jobs=1, show_progress=False)
-    par = detect_cameras(vids, IDS, tmp_path / "p", ORIG, 64, jobs=2, show_progress=False)
-    for n in vids:
-        np.testing.assert_array_equal(ser[n][0], par[n][0])
+def test_parallel_equals_serial(reference, tmp_path):
+    # two cameras on two workers; then one camera split into frame ranges over three workers
+    par = detect_cameras({"a": VIDEO, "b": VIDEO}, IDS, tmp_path / "p", ORIG, 32, jobs=2, show_progress=False)
+    split = detect_cameras({"a": VIDEO}, IDS, tmp_path / "q", ORIG, 32, jobs=3, show_progress=False)
+    for c in (par["a"][0], par["b"][0], split["a"][0]):
+        np.testing.assert_array_equal(c, reference[0])
 
 
 def test_assemble_applies_offsets():
