@@ -22,7 +22,7 @@ from tensorhand.geometry.camera import undistort_to_normalized
 from tensorhand.io.detections import Detections
 from tensorhand.io.rig import CameraModel, Rig
 from tensorhand.layout import load_layout
-from tensorhand.reference import reference_angles, reference_poses
+from tensorhand.reference import reference_angles
 from tensorhand.selection import Override
 
 ANGLE_TOL_DEG = 1e-6
