@@ -84,13 +84,14 @@ def select_across_cameras(
     C = s["C"]
     vis = visible if registered is None else visible & registered.to(visible.device)[None, :, None]
     n = vis.sum(1, keepdim=True)  # (F, 1, M)
-    N = torch.where(vis[..., None, None], normals, torch.zeros_like(normals))
-    # cos[f, a, m, u, b, v] = N[f, a, m, u] . N[f, b, m, v]
-    cos = torch.einsum("famux,fbmvx->famubv", N, N)
-    vis_b = vis.permute(0, 2, 1)[:, None, :, None, :, None]  # (F, 1, M, 1, C_b, 1)
-    not_self = ~torch.eye(C, dtype=torch.bool, device=vis.device)[None, :, None, None, :, None]  # a != b
-    cos = torch.where(vis_b & not_self, cos, torch.full_like(cos, -torch.inf))
-    best = cos.amax((-1, -2))  # (F, C, M, 2)
+    F, M = s["F"], s["M"]
+    # Gram matrix of all candidate normals of a (frame, marker): rows (a, u), columns (b, v), one batched matmul
+    X = normals.permute(0, 2, 1, 3, 4).reshape(F * M, 2 * C, 3)
+    G = torch.bmm(X, X.transpose(1, 2)).reshape(F, M, 2 * C, 2 * C)
+    col_vis = vis.permute(0, 2, 1).repeat_interleave(2, dim=-1)[:, :, None, :]  # (F, M, 1, 2C): camera b sees it
+    other = ~torch.eye(C, dtype=torch.bool, device=vis.device).repeat_interleave(2, 0).repeat_interleave(2, 1)  # b != a
+    G = G.masked_fill(~(col_vis & other) | torch.isnan(G), -torch.inf)
+    best = G.amax(-1).reshape(F, M, C, 2).permute(0, 2, 1, 3)  # (F, C, M, 2): smallest angle per (a, u)
     choice = (best[..., 1] > best[..., 0]).to(torch.int8)
     decided = vis & (n >= 2)
     return torch.where(decided, choice, torch.full_like(choice, -1))

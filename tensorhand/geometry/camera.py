@@ -47,8 +47,8 @@ def undistort_components(
 
     Returns:
         (x, y) undistorted normalised coordinates; NaN where Newton did not
-        converge to 1e-9 (normalised units): a pixel beyond the lens model's
-        largest distorted radius has no preimage.
+        converge (last step ≥ 1e-10 normalised units): a pixel beyond the
+        lens model's largest distorted radius has no preimage.
     """
     r2 = xd * xd + yd * yd
     inv = 1.0 / (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3)))
@@ -64,15 +64,13 @@ def undistort_components(
         b = xy * drad + 2.0 * (p1 * x + p2 * y)
         d = rad + yy * drad + 6.0 * p1 * y + 2.0 * p2 * x
         det = a * d - b * b
-        det = torch.where(det > 0, det, torch.full_like(det, float("nan")))
-        x = x - (d * fx - b * fy) / det
-        y = y - (a * fy - b * fx) / det
-    # a pixel outside the image of the lens model (beyond its maximal distorted radius) has no preimage
-    xx, yy, xy = x * x, y * y, x * y
-    r2 = xx + yy
-    rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    res = (x * rad + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx) - xd).abs() + (y * rad + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy - yd).abs()
-    bad = ~(res < 1e-9)
+        dx = (d * fx - b * fy) / det
+        dy = (a * fy - b * fx) / det
+        x = x - dx
+        y = y - dy
+    # converged = the last Newton step is negligible (quadratic convergence) on a regular Jacobian; a pixel
+    # outside the image of the lens model (beyond its maximal distorted radius) has no preimage and never converges
+    bad = ~((dx.abs() + dy.abs() < 1e-10) & (det > 0))
     return x.masked_fill(bad, float("nan")), y.masked_fill(bad, float("nan"))
 
 
