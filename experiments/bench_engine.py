@@ -81,12 +81,15 @@ def _sim(n_frames: int, n_cameras: int, seed: int):
     return simulate_session(SimConfig(n_frames=n_frames, n_cameras=n_cameras, seed=seed))
 
 
+COMPILE = False  # set from --compile in main()
+
+
 def _time_engine(det, rig, layout, device: str, repeat: int) -> tuple[float, list[float], object]:
     times, res = [], None
     for _ in range(repeat):
         _sync(device)
         t0 = time.perf_counter()
-        res = run_engine(det, rig, layout, EngineOptions(device=device))
+        res = run_engine(det, rig, layout, EngineOptions(device=device, compile=COMPILE))
         _sync(device)
         times.append(time.perf_counter() - t0)
     return min(times), times, res
@@ -116,7 +119,7 @@ def bench_ratio(F: int, args) -> dict:
     t0 = time.perf_counter()
     ref = reference_angles(sub, rig, layout)
     t_ref = time.perf_counter() - t0
-    res_sub = run_engine(sub, rig, layout, EngineOptions(device=args.device))
+    res_sub = run_engine(sub, rig, layout, EngineOptions(device=args.device, compile=args.compile))
     row.update({
         "ref_frames_timed": n_ref, "ref_timed_s": t_ref, "ref_extrapolated": n_ref < F,
         "ref_s": t_ref * F / n_ref, "speedup": t_ref * F / n_ref / t_eng,
@@ -143,7 +146,14 @@ def _child_engine(args) -> None:
     rig = load_rig(d / "rig.json")
     layout = load_layout(args.layout)
     rss_input = _maxrss_gb()
-    opt = EngineOptions(device=args.device)
+    opt = EngineOptions(device=args.device, compile=args.compile)
+    warm_s = 0.0
+    if args.compile:  # the one-off compilation (cached on disk by torch) stays out of the timing
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            run_engine(_subset(det, 50), rig, layout, opt)
+        warm_s = time.perf_counter() - t0
     dev = args.device
     if dev.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
@@ -168,7 +178,7 @@ def _child_engine(args) -> None:
             stages["table_rows"] = int(len(res.angles))
             stages["undecided_fraction"] = float(res.selection_report["undecided_fraction"])
     out = {"frames": det.shape[0], "engine_s": total, "peak_rss_gb": _maxrss_gb(), "rss_after_input_gb": rss_input,
-           "threads": torch.get_num_threads(), **stages}
+           "threads": torch.get_num_threads(), "compile_warmup_s": warm_s, **stages}
     if dev.startswith("cuda"):
         out["cuda_max_allocated_gb"] = torch.cuda.max_memory_allocated() / 1024**3
     print(json.dumps(out))
@@ -177,7 +187,7 @@ def _child_engine(args) -> None:
 def _run_child(mode: str, args, extra: list[str]) -> dict:
     cmd = [sys.executable, str(Path(__file__).resolve()), f"--_child={mode}", "--child-dir", args.child_dir,
            "--big-frames", str(args.big_frames), "--cameras", str(args.cameras), "--seed", str(args.seed),
-           "--device", args.device, "--threads", str(args.threads), *extra]
+           "--device", args.device, "--threads", str(args.threads), *(["--compile"] if args.compile else []), *extra]
     p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     if p.returncode != 0:
         raise RuntimeError(f"child {mode} failed ({p.returncode}):\n{p.stderr[-4000:]}")
@@ -253,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
     ap.add_argument("--repeat", type=int, default=2, help="engine runs per size (the fastest counts)")
     ap.add_argument("--skip-ref", action="store_true")
+    ap.add_argument("--compile", action="store_true",
+                    help="EngineOptions(compile=True): torch.compile'd pose kernel (compile time reported apart)")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results" / "bench_engine.json"))
     ap.add_argument("--_child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-dir", default=None, help=argparse.SUPPRESS)
@@ -267,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.threads:
         torch.set_num_threads(args.threads)
+    global COMPILE
+    COMPILE = args.compile
     warnings.simplefilter("ignore")  # the engine's input warnings (e.g. cameras without detections)
 
     meta = {
@@ -281,7 +295,10 @@ def main(argv: list[str] | None = None) -> int:
         meta["gpu"] = torch.cuda.get_device_name()
     # warm-up: first-call costs (imports, allocator, kernels) out of the timings
     w = _sim(120, args.cameras, args.seed + 1)
-    run_engine(w.detections, w.rig, w.layout, EngineOptions(device=args.device))
+    t0 = time.perf_counter()
+    run_engine(w.detections, w.rig, w.layout, EngineOptions(device=args.device, compile=args.compile))
+    meta["warmup_s"] = time.perf_counter() - t0  # includes torch.compile's one-off compilation with --compile
+    meta["compile"] = args.compile
 
     rows = []
     for F in args.frames:

@@ -51,7 +51,11 @@ class EngineOptions:
         device: torch device, e.g. ``"cpu"`` or ``"cuda"``.
         chunk_frames: frames per chunk for pose solving and Algorithm 1.
         progress: show tqdm progress bars.
-        undistort_iters: fixed-point iterations of the undistortion.
+        undistort_iters: fixed-point iterations of the undistortion (models
+            with more than 5 coefficients).
+        compile: fuse the pose arithmetic with ``torch.compile`` (faster on
+            long sessions; one-off compilation, see
+            :func:`tensorhand.pose.solve_marker_poses`).
     """
 
     methods: Sequence[str] = METHODS
@@ -63,6 +67,7 @@ class EngineOptions:
     chunk_frames: int = 2048
     progress: bool = False
     undistort_iters: int = 20
+    compile: bool = False
 
     def variant(self, method: str) -> str:
         return self.variants.get(method, DEFAULT_VARIANTS[method])
@@ -173,7 +178,8 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
         starts = tqdm(starts, desc="poses + Algorithm 1", unit="chunk")
     for f0 in starts:  # chunks bound the memory of Algorithm 1's angle table
         sl = slice(f0, min(F, f0 + opt.chunk_frames))
-        ps = solve_marker_poses(corners[sl], rt.K, rt.dist, rt.marker_size_mm, opt.undistort_iters)
+        ps = solve_marker_poses(corners[sl], rt.K, rt.dist, rt.marker_size_mm, opt.undistort_iters,
+                                compile=opt.compile)
         R[sl], t[sl], err[sl] = ps.R, ps.t, ps.reproj_err
         choice[sl] = select_across_cameras(normals_in_reference(ps.R, rt.R), ps.visible, rt.has_extrinsics)
     visible = torch.isfinite(corners).all(-1).all(-1)

@@ -279,6 +279,30 @@ def _solve_block(c: torch.Tensor, cam: torch.Tensor, K: torch.Tensor, dist: torc
             torch.where(swap, err.flip(1), err))
 
 
+_COMPILED = None
+
+
+def _compiled_block_solver():
+    """``torch.compile`` of :func:`_solve_block` (static shapes), or the eager function if that fails."""
+    global _COMPILED
+    if _COMPILED is None:
+        fn = torch.compile(_solve_block, dynamic=False)
+
+        def guarded(*args):
+            global _COMPILED
+            try:
+                return fn(*args)
+            except Exception as e:  # no C++ compiler, unsupported backend, …
+                import warnings
+
+                warnings.warn(f"torch.compile of the pose kernel failed ({type(e).__name__}: {e}); using eager mode")
+                _COMPILED = _solve_block
+                return _solve_block(*args)
+
+        _COMPILED = guarded
+    return _COMPILED
+
+
 def solve_marker_poses(
     corners_px: torch.Tensor,
     K: torch.Tensor,
@@ -286,6 +310,7 @@ def solve_marker_poses(
     marker_size_mm: float,
     num_iters: int = UNDISTORT_ITERS,
     block: int | None = None,
+    compile: bool = False,
 ) -> PoseSolutions:
     """Both planar-pose solutions of every (frame, camera, marker) entry.
 
@@ -303,6 +328,10 @@ def solve_marker_poses(
             allocating and faulting in fresh memory for every operation).
             Default: 8192 on the CPU (each operation then stays below torch's
             parallel grain size and in cache), 2**21 on accelerators.
+        compile: run the per-block arithmetic through ``torch.compile``
+            (fused kernels; about 5× faster on the CPU after a one-off
+            compilation of ~30–60 s, cached on disk by torch). Falls back to
+            eager with a warning if compilation is not possible.
 
     Returns:
         PoseSolutions with R (F, C, M, 2, 3, 3), t (F, C, M, 2, 3),
@@ -326,8 +355,14 @@ def solve_marker_poses(
     idx = visible.nonzero(as_tuple=True)
     n = idx[0].numel()
     block = block or (8192 if dev.type == "cpu" else 1 << 21)
+    solve = _compiled_block_solver() if compile else _solve_block
     for b0 in range(0, n, block):  # cache-sized blocks of entries: the elementwise chain stays in cache
         bi = tuple(i[b0 : b0 + block] for i in idx)
-        R, t, err = _solve_block(corners[bi], bi[1], K, dist, marker_size_mm, num_iters)
-        R_out[bi], t_out[bi], e_out[bi] = R, t, err
+        c, cam = corners[bi], bi[1]
+        m = c.shape[0]
+        if compile and m < block:  # one static shape for the compiled kernel: pad with copies of an entry
+            c = torch.cat([c, c[:1].expand(block - m, 4, 2)])
+            cam = torch.cat([cam, cam[:1].expand(block - m)])
+        R, t, err = solve(c, cam, K, dist, marker_size_mm, num_iters)
+        R_out[bi], t_out[bi], e_out[bi] = R[:m], t[:m], err[:m]
     return PoseSolutions(R_out, t_out, e_out, visible)

@@ -44,6 +44,8 @@ def add_engine_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--delta", type=int, default=15, help="Algorithm 2 half window in frames (default 15)")
     p.add_argument("--device", default="cpu", help="torch device: cpu (default), cuda, cuda:1, …")
     p.add_argument("--chunk-frames", type=int, default=2048, help="frames per chunk (memory bound)")
+    p.add_argument("--compile", action="store_true",
+                   help="fuse the pose arithmetic with torch.compile (long sessions; one-off compile of ~30-60 s)")
 
 
 def engine_options(args: argparse.Namespace) -> EngineOptions:
@@ -51,7 +53,7 @@ def engine_options(args: argparse.Namespace) -> EngineOptions:
     return EngineOptions(
         methods=methods, variants=parse_variants(args.variant), zero=parse_zero(args.zero),
         overrides=load_overrides(args.overrides) if args.overrides else (), delta=args.delta,
-        device=args.device, chunk_frames=args.chunk_frames, progress=True,
+        device=args.device, chunk_frames=args.chunk_frames, progress=True, compile=args.compile,
     )
 
 
