@@ -34,8 +34,10 @@ def parse_variants(items: list[str]) -> dict[str, str]:
     return out
 
 
-def add_engine_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--layout", default="right_hand", help="bundled layout name or YAML path (default right_hand)")
+def add_engine_options(p: argparse.ArgumentParser, layout: bool = True, chunks: bool = True) -> None:
+    """The engine's options, shared by ``angles`` and ``process`` (which has its own layout and chunks)."""
+    if layout:
+        p.add_argument("--layout", default="right_hand", help="bundled layout name or YAML path (default right_hand)")
     p.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of pos,orient_x,orient_mat")
     p.add_argument("--variant", action="append", default=[], metavar="METHOD=VARIANT",
                    help="pos/orient_x: paper|projected; orient_mat: mean|rotavg|median (repeatable)")
@@ -43,17 +45,20 @@ def add_engine_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overrides", type=Path, help="manual-override CSV: camera,marker,first_frame,last_frame,u")
     p.add_argument("--delta", type=int, default=15, help="Algorithm 2 half window in frames (default 15)")
     p.add_argument("--device", default="cpu", help="torch device: cpu (default), cuda, cuda:1, …")
-    p.add_argument("--chunk-frames", type=int, default=2048, help="frames per chunk (memory bound)")
+    if chunks:
+        p.add_argument("--chunk-frames", type=int, default=2048, help="frames per chunk (memory bound)")
     p.add_argument("--compile", action="store_true",
                    help="fuse the pose arithmetic with torch.compile (long sessions; one-off compile of ~30-60 s)")
 
 
-def engine_options(args: argparse.Namespace) -> EngineOptions:
+def engine_options(args: argparse.Namespace, progress: bool = True, chunks: bool = True) -> EngineOptions:
+    """EngineOptions from the options :func:`add_engine_options` added (same ``chunks``)."""
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    extra = {"chunk_frames": args.chunk_frames} if chunks else {}
     return EngineOptions(
         methods=methods, variants=parse_variants(args.variant), zero=parse_zero(args.zero),
         overrides=load_overrides(args.overrides) if args.overrides else (), delta=args.delta,
-        device=args.device, chunk_frames=args.chunk_frames, progress=True, compile=args.compile,
+        device=args.device, progress=progress, compile=args.compile, **extra,
     )
 
 

@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from .angles import add_engine_options
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -25,31 +27,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(2 is several times faster on 5K video; default 1 = off)")
     p.add_argument("--subpix-window", type=float, default=0.3,
                    help="sub-pixel window as a fraction of a marker cell (OpenCV's default 0.3)")
-    p.add_argument("--methods", default="pos,orient_x,orient_mat", help="comma-separated angle methods")
-    p.add_argument("--variant", action="append", default=[], metavar="METHOD=VARIANT",
-                   help="pos/orient_x: paper|projected; orient_mat: mean|rotavg|median (repeatable)")
-    p.add_argument("--zero", default="first", help="resting pose: first (default), absolute, or F0:F1")
-    p.add_argument("--overrides", type=Path, help="manual-override CSV: camera,marker,first_frame,last_frame,u")
-    p.add_argument("--delta", type=int, default=15, help="Algorithm 2 half window in frames (default 15)")
-    p.add_argument("--device", default="cpu", help="torch device for the engine")
+    add_engine_options(p, layout=False, chunks=False)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--stop-after-chunks", type=int, default=None, help=argparse.SUPPRESS)  # test hook
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..engine import EngineOptions
-    from ..selection import load_overrides
     from ..video.detect import DetectorSettings
     from ..video.process import ProcessOptions, process_session
-    from .angles import parse_variants, parse_zero
+    from .angles import engine_options
 
-    eopt = EngineOptions(
-        methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
-        variants=parse_variants(args.variant), zero=parse_zero(args.zero),
-        overrides=load_overrides(args.overrides) if args.overrides else (), delta=args.delta,
-        device=args.device, progress=not args.quiet,
-    )
+    eopt = engine_options(args, progress=not args.quiet, chunks=False)
     opt = ProcessOptions(jobs=args.jobs, chunk_frames=args.chunk_frames,
                          allow_low_sync_confidence=args.allow_low_sync_confidence, engine=eopt,
                          plots=not args.no_plots, progress=not args.quiet, max_new_chunks=args.stop_after_chunks,
