@@ -179,8 +179,7 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
     for f0 in starts:  # chunks bound the memory of Algorithm 1's angle table
         sl = slice(f0, min(F, f0 + opt.chunk_frames))
         ps = solve_marker_poses(corners[sl], rt.K, rt.dist, rt.marker_size_mm, opt.undistort_iters,
-                                compile=opt.compile)
-        R[sl], t[sl], err[sl] = ps.R, ps.t, ps.reproj_err
+                                compile=opt.compile, out=PoseSolutions(R[sl], t[sl], err[sl], None))
         choice[sl] = select_across_cameras(normals_in_reference(ps.R, rt.R), ps.visible, rt.has_extrinsics)
     visible = torch.isfinite(corners).all(-1).all(-1)
     decided_by = torch.where(choice >= 0, STAGE_ACROSS, STAGE_NONE).to(torch.int8)

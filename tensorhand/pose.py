@@ -311,6 +311,7 @@ def solve_marker_poses(
     num_iters: int = UNDISTORT_ITERS,
     block: int | None = None,
     compile: bool = False,
+    out: PoseSolutions | None = None,
 ) -> PoseSolutions:
     """Both planar-pose solutions of every (frame, camera, marker) entry.
 
@@ -332,6 +333,8 @@ def solve_marker_poses(
             (fused kernels; about 5× faster on the CPU after a one-off
             compilation of ~30–60 s, cached on disk by torch). Falls back to
             eager with a warning if compilation is not possible.
+        out: optional NaN-initialised float64 tensors of the output shapes
+            to write into (no second copy of a session's block).
 
     Returns:
         PoseSolutions with R (F, C, M, 2, 3, 3), t (F, C, M, 2, 3),
@@ -349,9 +352,12 @@ def solve_marker_poses(
     dist = dist.to(device=dev, dtype=dt)
     visible = torch.isfinite(corners).all(-1).all(-1)
 
-    R_out = torch.full((F, C, M, 2, 3, 3), float("nan"), dtype=dt, device=dev)
-    t_out = torch.full((F, C, M, 2, 3), float("nan"), dtype=dt, device=dev)
-    e_out = torch.full((F, C, M, 2), float("nan"), dtype=dt, device=dev)
+    if out is None:
+        R_out = torch.full((F, C, M, 2, 3, 3), float("nan"), dtype=dt, device=dev)
+        t_out = torch.full((F, C, M, 2, 3), float("nan"), dtype=dt, device=dev)
+        e_out = torch.full((F, C, M, 2), float("nan"), dtype=dt, device=dev)
+    else:  # write into the caller's (NaN-initialised) tensors, e.g. a chunk of a whole session's
+        R_out, t_out, e_out = out.R, out.t, out.reproj_err
     idx = visible.nonzero(as_tuple=True)
     n = idx[0].numel()
     block = block or (8192 if dev.type == "cpu" else 1 << 21)
