@@ -1,0 +1,24 @@
+"""Bundle adjustment of camera extrinsics, marker sizes and poses (SPEC §7).
+
+JAX + optimistix, float64: importing this package turns on
+``jax_enable_x64`` before any JAX array is made.
+
+=====================  ====================================================
+``model``              OpenCV projection with distortion, SO(3) exp, robust loss
+``problem``            state (``theta`` cameras, ``xi`` object poses), residuals
+``solver``             variable-projection LM (optimistix outer, batched inner)
+``priors``             plug-in residuals; the joint-limit prior
+``bridge``             torch ↔ JAX through DLPack
+``api``                :func:`refine_board_session`, :func:`refine_hand_session`
+=====================  ====================================================
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from .api import BARefinement, refine_board_session, refine_hand_session  # noqa: E402
+from .priors import PriorTerm, joint_limit_prior, orient_mat_angles  # noqa: E402
+
+__all__ = ["refine_board_session", "refine_hand_session", "BARefinement", "PriorTerm", "joint_limit_prior",
+           "orient_mat_angles"]
