@@ -389,5 +389,190 @@ def _report(det, rig, new, board, a, cfg, sol, meta, pre_warn, table2) -> dict[s
             "warnings": pre_warn + meta["warnings"]}
 
 
-def refine_hand_session(*args, **kwargs):  # replaced below when implemented
-    raise NotImplementedError
+def _marker_square(size_mm: float) -> np.ndarray:
+    """(4, 3) marker corners in the marker frame (SPEC §2 order)."""
+    h = size_mm / 2.0
+    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+def _project_np(Y: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """(..., P, 3) camera points with (..., 3, 3) / (..., 14) per-leading-entry intrinsics → (..., P, 2)."""
+    from .model import project_opencv
+
+    return np.asarray(project_opencv(jnp.asarray(Y), jnp.asarray(K[..., 0, 0]), jnp.asarray(K[..., 1, 1]),
+                                     jnp.asarray(K[..., 0, 2]), jnp.asarray(K[..., 1, 2]), jnp.asarray(dist)))
+
+
+def refine_hand_session(det: Detections, rig: Rig, layout=None, *, marker_size_mm: float | None = None,
+                        refine_cameras: bool = True, refine_sizes: bool = True,
+                        priors: Sequence[PriorTerm] = (), joint_limits: bool = False,
+                        joint_limit_weight: float = 1.0, joint_limit_scale_deg: float = 2.0,
+                        loss: str = "huber", loss_scale_px: float = 2.0, max_steps: int = 60,
+                        min_shared: int = 12, source: str = "detections",
+                        cfg: BAConfig | None = None) -> BARefinement:
+    """Bundle-adjust a hand session: one pose per (frame, marker) in the reference frame.
+
+    Starting poses: both planar-pose solutions of every camera
+    (:func:`tensorhand.pose.solve_marker_poses`) mapped to the reference
+    frame; each marker takes the candidate with the lowest reprojection
+    error over all cameras that see it.
+
+    Args:
+        det: hand detections; rig: with extrinsics (cameras without are left out).
+        layout: hand layout (needed for the joint-limit prior).
+        marker_size_mm: true printed marker size (fixes the scale); default
+            the rig's nominal size.
+        refine_cameras, refine_sizes: free the extrinsics / size factors
+            (else only the marker poses are adjusted).
+        priors: extra plug-in residuals (:class:`~tensorhand.ba.problem.PriorTerm`,
+            acting on the (frame, marker) poses; they make each frame one dense group).
+        joint_limits: add :func:`~tensorhand.ba.priors.joint_limit_prior` of ``layout``.
+        joint_limit_weight, joint_limit_scale_deg: its weight and scale.
+        min_shared: (frame, marker) observations a camera must share with
+            the reference's camera group to have its extrinsics refined.
+
+    Returns:
+        :class:`BARefinement`; ``R_obj``/``t_obj`` are (G, P, …) with
+        ``meta["objects"]`` (frame, marker slot) of every object.
+    """
+    from ..pose import solve_marker_poses
+    from .priors import joint_limit_prior
+
+    names = list(det.camera_names)
+    C = len(names)
+    if rig.reference_camera not in names:
+        raise InputError(f"{source}: the rig's reference camera {rig.reference_camera!r} is not among the "
+                         f"detections' cameras {names}")
+    ref = names.index(rig.reference_camera)
+    corners = np.asarray(det.corners, np.float64)
+    F, _, M = corners.shape[:3]
+    s0 = rig.marker_size_mm
+    s_true = float(marker_size_mm or s0)
+    warn: list[str] = []
+    K, dist, sigma0 = _camera_arrays(rig, names)
+    has_ext = np.array([rig.cameras[n].has_extrinsics or j == ref for j, n in enumerate(names)])
+    for j, n in enumerate(names):
+        if not has_ext[j]:
+            warn.append(f"camera {n!r} has no extrinsics in the rig: left out of the refinement")
+    R_to = np.stack([rig.cameras[n].R_to_ref if has_ext[j] and j != ref else np.eye(3) for j, n in enumerate(names)])
+    T_to = np.stack([rig.cameras[n].T_to_ref if has_ext[j] and j != ref else np.zeros(3) for j, n in enumerate(names)])
+    vis = np.isfinite(corners).all((-1, -2)) & has_ext[None, :, None]
+    for j, n in enumerate(names):
+        if has_ext[j] and not vis[:, j].any():
+            warn.append(f"camera {n!r} saw no marker: left unrefined")
+    focal = sigma0 * s0 / s_true
+    Ks = K.copy()
+    Ks[:, 0, 0] *= focal
+    Ks[:, 1, 1] *= focal
+    sol = solve_marker_poses(torch.as_tensor(np.where(vis[..., None, None], corners, np.nan)),
+                             torch.as_tensor(Ks), torch.as_tensor(dist), s_true)
+    Rm = sol.R.numpy()                                                  # (F, C, M, 2, 3, 3) marker → camera
+    tm = sol.t.numpy()
+    Rcand = np.einsum("cij,fcmujk->fmcuik", R_to, Rm).reshape(F, M, 2 * C, 3, 3)
+    tcand = (np.einsum("cij,fcmuj->fmcui", R_to, tm) - T_to[None, None, :, None]).reshape(F, M, 2 * C, 3)
+    # score every candidate in every camera (robustly clipped squared error)
+    sq = _marker_square(s_true)
+    Xc = np.einsum("fmkij,pj->fmkpi", np.nan_to_num(Rcand), sq) + np.nan_to_num(tcand)[..., None, :]
+    Rc0 = np.swapaxes(R_to, 1, 2)
+    tc0 = np.einsum("cji,cj->ci", R_to, T_to)
+    Y = np.einsum("cij,fmkpj->fmkcpi", Rc0, Xc) + tc0[None, None, None, :, None, :]
+    uv = _project_np(Y, np.broadcast_to(Ks, Y.shape[:4] + (3, 3)), np.broadcast_to(pad_dist(dist), Y.shape[:4] + (14,)))
+    obs_uv = np.moveaxis(corners, 1, 2)[:, :, None]                     # (F, M, 1, C, 4, 2)
+    e2 = np.minimum(np.nansum((uv - obs_uv) ** 2, axis=-1), 2500.0).sum(-1)   # (F, M, 2C, C)
+    score = np.where(np.moveaxis(vis, 1, 2)[:, :, None, :], e2, 0.0).sum(-1)
+    score = np.where(np.isfinite(Rcand).all((-1, -2)), score, np.inf)
+    best = np.argmin(score, axis=2)
+    R0 = np.take_along_axis(Rcand, best[..., None, None, None], 2)[:, :, 0]   # (F, M, 3, 3)
+    t0 = np.take_along_axis(tcand, best[..., None, None], 2)[:, :, 0]
+    seen = vis.any(1)                                                   # (F, M)
+
+    # camera graph over shared (frame, marker) observations
+    v2 = vis.reshape(F, C, M).transpose(1, 0, 2).reshape(C, -1).astype(np.int64)
+    linked = _connected(v2 @ v2.T, ref, min_shared) & has_ext & vis.any((0, 2))
+    for j, n in enumerate(names):
+        if has_ext[j] and vis[:, j].any() and not linked[j]:
+            warn.append(f"camera {n!r} shares fewer than {min_shared} marker observations with the reference's "
+                        "camera group: extrinsics left unrefined")
+    terms = list(priors)
+    if joint_limits:
+        if layout is None:
+            from ..layout import load_layout
+            layout = load_layout("right_hand")
+        terms.append(joint_limit_prior(layout, det.marker_ids, weight=joint_limit_weight,
+                                       scale_deg=joint_limit_scale_deg))
+    if terms:                                   # one dense group per frame, P = M
+        frames = np.flatnonzero(seen.any(1))
+        gi = {int(f): g for g, f in enumerate(frames)}
+        f_idx, c_idx, m_idx = np.nonzero(vis)
+        keep = np.isin(f_idx, frames)
+        f_idx, c_idx, m_idx = f_idx[keep], c_idx[keep], m_idx[keep]
+        g_idx = np.array([gi[int(f)] for f in f_idx], dtype=np.int64)
+        o_idx = m_idx
+        Ro0 = np.where(seen[frames][..., None, None], np.nan_to_num(R0[frames]), np.eye(3))
+        to0 = np.where(seen[frames][..., None], np.nan_to_num(t0[frames]), 0.0)
+        objects = np.stack(np.meshgrid(frames, np.arange(M), indexing="ij"), -1)
+        # the joint-limit term skips joints with an unseen marker in a frame
+        terms = [_with_seen(t, seen[frames]) for t in terms]
+    else:                                       # one group per seen (frame, marker), P = 1
+        fm = np.argwhere(seen)
+        gid = -np.ones((F, M), np.int64)
+        gid[fm[:, 0], fm[:, 1]] = np.arange(len(fm))
+        f_idx, c_idx, m_idx = np.nonzero(vis)
+        g_idx = gid[f_idx, m_idx]
+        o_idx = np.zeros_like(g_idx)
+        Ro0 = R0[fm[:, 0], fm[:, 1]][:, None]
+        to0 = t0[fm[:, 0], fm[:, 1]][:, None]
+        frames = fm[:, 0]
+        objects = fm[:, None, :]
+    if g_idx.size == 0:
+        raise InputError(f"{source}: no marker is seen by a camera with extrinsics; nothing to refine")
+    n_obs = np.bincount(c_idx, minlength=C)
+    ext_free = np.array([j for j in range(C) if refine_cameras and linked[j] and j != ref], dtype=np.int64)
+    size_free = np.array([j for j in range(C) if refine_sizes and refine_cameras and linked[j] and n_obs[j] >= 12],
+                         dtype=np.int64)
+    base = cfg or BAConfig()
+    cfg = BAConfig(**{**base.__dict__, "loss": loss, "loss_scale_px": float(loss_scale_px),
+                      "outer_max_steps": int(max_steps), "priors": tuple(terms),
+                      "tilt": dist.shape[1] >= 14 and bool(np.any(dist[:, 12:14] != 0))})
+    uvs = corners[f_idx, c_idx, m_idx]
+    G, P = Ro0.shape[:2]
+    o_flat = g_idx * P + o_idx
+    a = BAArrays(
+        obs_group=jnp.asarray(g_idx), obs_obj=jnp.asarray(o_idx), obs_cam=jnp.asarray(c_idx),
+        obs_part=jnp.zeros_like(jnp.asarray(g_idx)), obs_uv=jnp.asarray(np.transpose(uvs, (2, 1, 0))),
+        obs_w=jnp.ones(len(g_idx)), geometry=jnp.asarray(sq.T[:, :, None]), fx=jnp.asarray(K[:, 0, 0]),
+        fy=jnp.asarray(K[:, 1, 1]), cx=jnp.asarray(K[:, 0, 2]), cy=jnp.asarray(K[:, 1, 2]),
+        dist=jnp.asarray(pad_dist(dist).T), Rc0=jnp.asarray(Rc0), tc0=jnp.asarray(tc0), sigma0=jnp.asarray(sigma0),
+        focal_per_sigma=jnp.asarray(s0 / s_true), Ro0=jnp.asarray(Ro0), to0=jnp.asarray(to0),
+        Ro0_obs=jnp.asarray(np.transpose(Ro0.reshape(-1, 3, 3)[o_flat], (1, 2, 0))),
+        to0_obs=jnp.asarray(to0.reshape(-1, 3)[o_flat].T), ext_free=jnp.asarray(ext_free),
+        size_free=jnp.asarray(size_free), loss_scale=jnp.asarray(float(loss_scale_px)),
+        prior_data=tuple(t.data for t in terms),
+    )
+    refined = [bool(j in set(ext_free.tolist())) for j in range(C)]
+    sized = [bool(j in set(size_free.tolist())) for j in range(C)]
+    meta = dict(names=names, ref=ref, frames=frames, objects=objects, refined=refined, sized=sized, n_obs=n_obs,
+                n_frames_cam=(vis.sum(2) > 0).sum(0), warnings=warn, s_true=s_true)
+    solu = solve(a, cfg)
+    _finite_or_raise(solu, source)
+    new = rig_from_theta(rig, names, solu.theta, a, refined, sized)
+    report = _report(det, rig, new, None, a, cfg, solu, meta, [], False)
+    if terms:
+        pr = np.asarray(jax_prior_residuals(jnp.asarray(solu.xi), a, cfg))
+        report["priors"] = {"residual_rms_after": float(np.sqrt(np.mean(pr ** 2))) if pr.size else 0.0}
+    new.extra["bundle_adjustment"] = report
+    R, t = (np.asarray(v) for v in object_poses(jnp.asarray(solu.xi), a.Ro0, a.to0))
+    return BARefinement(new, report, solu, frames, R, t, meta)
+
+
+def jax_prior_residuals(xi, a, cfg):
+    from .problem import prior_residuals
+
+    return prior_residuals(xi, a, cfg)
+
+
+def _with_seen(term: PriorTerm, seen: np.ndarray) -> PriorTerm:
+    """Add the per-frame marker visibility to a joint-limit term's data (other terms unchanged)."""
+    if term.name != "joint_limits" or not isinstance(term.data, dict) or "pair_seen" in term.data:
+        return term
+    return PriorTerm(term.name, term.fn, term.weight, {**term.data, "seen": jnp.asarray(seen.astype(np.float64))})

@@ -115,6 +115,8 @@ def joint_limit_prior(
         r = (jnp.maximum(d["lo"] - ang, 0.0) + jnp.maximum(ang - d["hi"], 0.0)) * d["has"] / s
         if "pair_seen" in d:
             r = r * d["pair_seen"][..., None]
+        if "seen" in d:  # (G, M) added by refine_hand_session
+            r = r * (d["seen"][:, prx_j] * d["seen"][:, dis_j])[..., None]
         return r.reshape(R.shape[0], -1)
 
     return PriorTerm("joint_limits", fn, float(weight), data)

@@ -14,6 +14,7 @@ from ..errors import TensorhandError
 SUBCOMMAND_MODULES = [
     "tensorhand.cli.angles",
     "tensorhand.cli.intercalibrate",
+    "tensorhand.cli.refine",
     "tensorhand.cli.simulate",
     "tensorhand.cli.demo",
     "tensorhand.cli.process",

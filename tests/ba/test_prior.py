@@ -1,0 +1,66 @@
+"""The joint-limit prior moves a deliberately out-of-range joint angle back inside its range."""
+
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+import tensorhand.ba as ba
+import jax.numpy as jnp
+
+from tensorhand.io.detections import Detections
+from tensorhand.io.rig import CameraModel, Rig
+from tensorhand.layout import layout_from_dict
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _fixture import rig_geometry  # noqa: E402
+
+LAYOUT = {
+    "name": "two_segments", "handedness": "right",
+    "hand_frame": {"x_segment": "A", "plane_segment": "B"},
+    "segments": {"A": {"ray": "index", "proximal": 0, "distal": 1}, "B": {"ray": "index", "proximal": 2, "distal": 3}},
+    "joints": [{"name": "index_PIPJ", "proximal": "A", "distal": "B", "dofs": ["flex_ext"],
+                "limits_deg": {"flex_ext": [-10, 10]}}],
+}
+
+
+def _session(flex_deg=30.0, n_cams=2, noise=0.3, seed=0):
+    Rc, tc, target, ref = rig_geometry(n_cams, span_deg=25.0)
+    K = np.array([[1800.0, 0, 2560.0], [0, 1800.0, 1440.0], [0, 0, 1]])
+    dist = np.array([-0.30, 0.10, 0.0, 0.0, 0.0])
+    face = np.diag([1.0, -1.0, -1.0])                    # marker z toward the reference camera
+    c, s = np.cos(np.radians(flex_deg)), np.sin(np.radians(flex_deg))
+    Ry = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    R = [face, face, face @ Ry, face @ Ry]
+    p = [target + np.array(v) for v in ([-30.0, 0, 0], [-12.0, 0, 0], [10.0, 0, 0], [25.0, 0, 0])]
+    h = 4.5
+    sq = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
+    rng = np.random.default_rng(seed)
+    corners = np.full((1, n_cams, 4, 4, 2), np.nan)
+    for j in range(n_cams):
+        for m in range(4):
+            X = sq @ R[m].T + p[m]
+            uv, _ = cv2.projectPoints(X, cv2.Rodrigues(Rc[j])[0], tc[j], K, dist)
+            corners[0, j, m] = uv.reshape(4, 2) + rng.normal(scale=noise, size=(4, 2))
+    names = [f"cam{j}" for j in range(n_cams)]
+    cams = {n: CameraModel(n, K, dist, 5120, 2880, Rc[j].T, Rc[j].T @ tc[j], 9.0) for j, n in enumerate(names)}
+    return Detections(corners.astype(np.float32), np.arange(4), names, 30.0), Rig(names[ref], 9.0, cams)
+
+
+def _flexion(res):
+    R = res.R_obj[0]                                       # (P = 4 markers, 3, 3)
+    return float(np.asarray(ba.orient_mat_angles(jnp.asarray(R[0]), jnp.asarray(R[2])))[0])
+
+
+def test_joint_limit_prior_pulls_angle_into_range():
+    layout = layout_from_dict(LAYOUT)
+    det, rig = _session(flex_deg=30.0)
+    free = ba.refine_hand_session(det, rig, layout, refine_cameras=False,
+                                  priors=[ba.PriorTerm("none", lambda R, t, d: jnp.zeros((R.shape[0], 1)), 0.0)])
+    assert abs(_flexion(free) - 30.0) < 3.0                 # data alone: out of the [-10, 10] range
+    pri = ba.refine_hand_session(det, rig, layout, refine_cameras=False, joint_limits=True,
+                                 joint_limit_weight=20.0, joint_limit_scale_deg=0.5)
+    beta = _flexion(pri)
+    assert -10.0 - 0.5 <= beta <= 10.0 + 0.5, beta
+    assert pri.report["solver"]["inner_converged"] == 1.0
