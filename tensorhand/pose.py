@@ -358,17 +358,24 @@ def solve_marker_poses(
         e_out = torch.full((F, C, M, 2), float("nan"), dtype=dt, device=dev)
     else:  # write into the caller's (NaN-initialised) tensors, e.g. a chunk of a whole session's
         R_out, t_out, e_out = out.R, out.t, out.reproj_err
-    idx = visible.nonzero(as_tuple=True)
-    n = idx[0].numel()
+    flat = visible.reshape(-1).nonzero()[:, 0]  # linear indices of the visible entries
+    n = flat.numel()
+    cams = (flat // M) % C
+    cv = corners.reshape(-1, 4, 2).index_select(0, flat)  # (n, 4, 2), one gather
+    Rv = torch.empty((n, 2, 3, 3), dtype=dt, device=dev)
+    tv = torch.empty((n, 2, 3), dtype=dt, device=dev)
+    ev = torch.empty((n, 2), dtype=dt, device=dev)
     block = block or (8192 if dev.type == "cpu" else 1 << 21)
     solve = _compiled_block_solver() if compile else _solve_block
     for b0 in range(0, n, block):  # cache-sized blocks of entries: the elementwise chain stays in cache
-        bi = tuple(i[b0 : b0 + block] for i in idx)
-        c, cam = corners[bi], bi[1]
+        c, cam = cv[b0 : b0 + block], cams[b0 : b0 + block]
         m = c.shape[0]
         if compile and m < block:  # one static shape for the compiled kernel: pad with copies of an entry
             c = torch.cat([c, c[:1].expand(block - m, 4, 2)])
             cam = torch.cat([cam, cam[:1].expand(block - m)])
         R, t, err = solve(c, cam, K, dist, marker_size_mm, num_iters)
-        R_out[bi], t_out[bi], e_out[bi] = R[:m], t[:m], err[:m]
+        Rv[b0 : b0 + m], tv[b0 : b0 + m], ev[b0 : b0 + m] = R[:m], t[:m], err[:m]
+    R_out.view(-1, 2, 3, 3).index_copy_(0, flat, Rv)  # one scatter each
+    t_out.view(-1, 2, 3).index_copy_(0, flat, tv)
+    e_out.view(-1, 2).index_copy_(0, flat, ev)
     return PoseSolutions(R_out, t_out, e_out, visible)
