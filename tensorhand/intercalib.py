@@ -419,7 +419,7 @@ def calibrate_rig_from_board(
             "pair_observations": int(n_pairs[j]),
             "registered": okj,
             "path": [det.camera_names[k] for k in ic.path[j]],
-            "residuals": res[j] if j != rt.reference else None,
+            "residuals": res[j] if j != rt.reference and okj else None,
             "board_observations": int(n_vis[j]),
         }
     for w in warn:

@@ -29,7 +29,8 @@ def format_table(report: dict) -> str:
     rows = ["camera   size factor  s_j (mm)   n        mean±SD (mm)      mean±SD (deg)   path"]
     for name, c in report["cameras"].items():
         r = c["residuals"] or {}
-        mm = f"{r.get('mean_mm', float('nan')):6.2f}±{r.get('sd_mm', float('nan')):5.2f}" if r else "  (reference)  "
+        label = "  (reference)  " if c["path"] == [name] else "       —       "
+        mm = f"{r.get('mean_mm', float('nan')):6.2f}±{r.get('sd_mm', float('nan')):5.2f}" if r else label
         dg = f"{r.get('mean_deg', float('nan')):6.2f}±{r.get('sd_deg', float('nan')):5.2f}" if r else ""
         rows.append(f"{name:8s} {c['size_factor']:11.4f} {c['marker_size_mm']:9.3f} {r.get('n', 0):6d}   {mm:16s}  "
                     f"{dg:14s}  {'→'.join(c['path']) or 'not registered'}")
