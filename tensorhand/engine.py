@@ -162,10 +162,13 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
     dev = torch.device(opt.device)
     F, C, _ = det.shape
     M = len(slots)
-    corners = torch.full((F, C, M, 4, 2), float("nan"), dtype=torch.float32)
-    have = [i for i, s in enumerate(slots) if s >= 0]
-    corners[:, :, have] = torch.from_numpy(det.corners[:, :, [slots[i] for i in have]])
-    corners = corners.to(dev)
+    if slots == list(range(det.shape[2])):  # the detections hold exactly the layout's markers, in order: no copy
+        corners = torch.from_numpy(det.corners).to(dev)
+    else:
+        corners = torch.full((F, C, M, 4, 2), float("nan"), dtype=torch.float32)
+        have = [i for i, s in enumerate(slots) if s >= 0]
+        corners[:, :, have] = torch.from_numpy(det.corners[:, :, [slots[i] for i in have]])
+        corners = corners.to(dev)
     rt = rig.tensors(det.camera_names, device=dev, source=source)
 
     R = torch.full((F, C, M, 2, 3, 3), float("nan"), dtype=torch.float64, device=dev)
