@@ -83,18 +83,23 @@ def select_across_cameras(
     check_shape(visible, "F C M", "visible", s)
     C = s["C"]
     vis = visible if registered is None else visible & registered.to(visible.device)[None, :, None]
-    n = vis.sum(1, keepdim=True)  # (F, 1, M)
-    F, M = s["F"], s["M"]
+    # only (frame, marker) pairs seen by >= 2 registered cameras take part (the paper's K1)
+    f, m = (vis.sum(1) >= 2).nonzero(as_tuple=True)
+    X = normals[f, :, m]  # (P, C, 2, 3)
+    V = vis[f, :, m]  # (P, C)
+    P = X.shape[0]
     # Gram matrix of all candidate normals of a (frame, marker): rows (a, u), columns (b, v), one batched matmul
-    X = normals.permute(0, 2, 1, 3, 4).reshape(F * M, 2 * C, 3)
-    G = torch.bmm(X, X.transpose(1, 2)).reshape(F, M, 2 * C, 2 * C)
-    col_vis = vis.permute(0, 2, 1).repeat_interleave(2, dim=-1)[:, :, None, :]  # (F, M, 1, 2C): camera b sees it
+    X = X.reshape(P, 2 * C, 3)
+    G = torch.bmm(X, X.transpose(1, 2))  # (P, 2C, 2C)
+    col_vis = V.repeat_interleave(2, dim=-1)[:, None, :]  # (P, 1, 2C): camera b sees it
     other = ~torch.eye(C, dtype=torch.bool, device=vis.device).repeat_interleave(2, 0).repeat_interleave(2, 1)  # b != a
     G = G.masked_fill(~(col_vis & other) | torch.isnan(G), -torch.inf)
-    best = G.amax(-1).reshape(F, M, C, 2).permute(0, 2, 1, 3)  # (F, C, M, 2): smallest angle per (a, u)
-    choice = (best[..., 1] > best[..., 0]).to(torch.int8)
-    decided = vis & (n >= 2)
-    return torch.where(decided, choice, torch.full_like(choice, -1))
+    best = G.amax(-1).reshape(P, C, 2)  # smallest angle per (a, u)
+    ch = torch.where(V, (best[..., 1] > best[..., 0]).to(torch.int8), torch.tensor(-1, dtype=torch.int8,
+                                                                                   device=vis.device))
+    choice = torch.full(vis.shape, -1, dtype=torch.int8, device=vis.device)
+    choice[f, :, m] = ch
+    return choice
 
 
 def select_along_time(
