@@ -124,13 +124,19 @@ def _strip_audio(src: Path, dst: Path) -> None:
             o.mux(pkt)
 
 
-def test_bad_input_named_and_rest_computed(processed, rendered, tmp_path, capsys):
-    out, _ = processed
-    d = rendered["dir"]
+def _session_absolute(d):
+    """The rendered session.yaml as a dict, its per-camera paths made absolute (so it can be written elsewhere)."""
     sess = yaml.safe_load((d / "session.yaml").read_text())
     for c in sess["cameras"].values():
         for k in list(c):
             c[k] = str(d / c[k])
+    return sess
+
+
+def test_bad_input_named_and_rest_computed(processed, rendered, tmp_path, capsys):
+    out, _ = processed
+    d = rendered["dir"]
+    sess = _session_absolute(d)
     _strip_audio(d / "videos" / "cam0_board.mp4", tmp_path / "cam0_board_silent.mp4")
     sess["cameras"]["cam0"]["board_video"] = str(tmp_path / "cam0_board_silent.mp4")
     sess["cameras"]["cam2"]["hand_video"] = str(tmp_path / "missing_cam2.mp4")
@@ -162,12 +168,8 @@ def test_bad_input_named_and_rest_computed(processed, rendered, tmp_path, capsys
 
 
 def test_reference_camera_without_video_is_fatal(rendered, tmp_path, capsys):
-    sess = yaml.safe_load((rendered["dir"] / "session.yaml").read_text())
+    sess = _session_absolute(rendered["dir"])
     sess["cameras"][sess["reference_camera"]]["hand_video"] = str(tmp_path / "gone.mp4")
-    for n, c in sess["cameras"].items():
-        for k in list(c):
-            if not Path(c[k]).is_absolute():
-                c[k] = str(rendered["dir"] / c[k])
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(sess))
     assert main(["process", str(tmp_path / "s.yaml"), "--out", str(tmp_path / "o"), "--quiet"]) == 2
     err = capsys.readouterr().err
@@ -177,10 +179,7 @@ def test_reference_camera_without_video_is_fatal(rendered, tmp_path, capsys):
 def test_explicit_offsets_give_the_same_detections(processed, rendered, tmp_path):
     out, _ = processed
     d = rendered["dir"]
-    sess = yaml.safe_load((d / "session.yaml").read_text())
-    for c in sess["cameras"].values():
-        for k in list(c):
-            c[k] = str(d / c[k])
+    sess = _session_absolute(d)
     sess["sync"] = {"offsets": rendered["offsets"]}
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(sess))
     res = tmp_path / "out"
@@ -195,10 +194,7 @@ def test_explicit_offsets_give_the_same_detections(processed, rendered, tmp_path
 def test_board_never_seen_by_a_camera(processed, rendered, tmp_path):
     out, _ = processed
     d = rendered["dir"]
-    sess = yaml.safe_load((d / "session.yaml").read_text())
-    for c in sess["cameras"].values():
-        for k in list(c):
-            c[k] = str(d / c[k])
+    sess = _session_absolute(d)
     sess["cameras"]["cam2"]["board_video"] = str(d / "videos" / "cam0_checker.mp4")  # no ArUco marker in it
     sess["sync"] = {"offsets": rendered["offsets"]}
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(sess))
