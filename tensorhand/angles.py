@@ -36,6 +36,8 @@ __all__ = [
     "pos_angles",
     "orient_x_angles",
     "project_to_so3",
+    "relative_rotations",
+    "combine_orient_mat",
     "orient_mat_angles",
     "zero_reference",
     "ORIENT_MAT_VARIANTS",
@@ -190,6 +192,54 @@ def project_to_so3(A: torch.Tensor) -> torch.Tensor:
     return torch.where(finite[..., None, None], R, torch.full_like(R, float("nan")))
 
 
+def relative_rotations(R_prx: torch.Tensor, R_dis: torch.Tensor) -> torch.Tensor:
+    """``J = R_prxᵀ R_dis`` for batches of rotations (elementwise under ``torch.compile``, so that it fuses).
+
+    Args:
+        R_prx, R_dis: (..., 3, 3) marker→camera rotations of a joint's proximal and distal segments.
+
+    Returns:
+        (..., 3, 3).
+    """
+    if torch.compiler.is_compiling():  # fused into one loop by inductor
+        return (R_prx[..., :, :, None] * R_dis[..., :, None, :]).sum(-3)
+    return R_prx.transpose(-1, -2) @ R_dis  # eager: one batched matmul, no (…, 3, 3, 3) temporary
+
+
+def combine_orient_mat(
+    J: torch.Tensor, ok: torch.Tensor, handedness_sign: float = 1.0, variant: str = "mean"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Combine per-camera relative rotations into orient-mat angles (SPEC §4.6).
+
+    Args:
+        J: (F, C, J, 3, 3) per-camera ``R_prxᵀ R_dis``.
+        ok: bool (F, C, J) cameras that see both markers (decided).
+        handedness_sign: +1 right hand, −1 left (flips rad_uln and self_rot).
+        variant: ``"mean"``, ``"median"`` or ``"rotavg"`` (see :func:`orient_mat_angles`).
+
+    Returns:
+        angles: (F, J, 3) degrees, NaN where no camera sees both markers;
+        n_cameras: int (F, J).
+    """
+    s = check_shape(J, "F C J 3 3", "J")
+    check_shape(ok, "F C J", "ok", s)
+    if variant not in ORIENT_MAT_VARIANTS:
+        raise ValueError(f"orient-mat variant must be one of {ORIENT_MAT_VARIANTS}, got {variant!r}")
+    dev = J.device
+    n = ok.sum(1)
+    flip = torch.tensor([1.0, handedness_sign, handedness_sign], dtype=J.dtype, device=dev)
+    nan = torch.tensor(float("nan"), dtype=J.dtype, device=dev)
+    if variant == "rotavg":
+        Jm = torch.where(ok[..., None, None], J, torch.zeros_like(J)).sum(1) / n[..., None, None]
+        ang = yzx_angles(project_to_so3(Jm))
+    else:
+        a = torch.where(ok[..., None], yzx_angles(J), nan)  # (F, C, J, 3)
+        # nanquantile(0.5) averages the two middle values for an even camera count (nanmedian takes the lower)
+        ang = a.nanmean(1) if variant == "mean" else a.nanquantile(0.5, dim=1)
+        ang = torch.where((n > 0)[..., None], ang, nan)
+    return torch.rad2deg(ang) * flip, n
+
+
 def orient_mat_angles(
     R: torch.Tensor, valid: torch.Tensor, idx: LayoutIndices, variant: str = "mean"
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -215,20 +265,9 @@ def orient_mat_angles(
     sp = torch.as_tensor(idx.seg_prox, device=dev)
     mp = sp[torch.as_tensor(idx.joint_prox, device=dev)]  # (J,) marker slots
     md = sp[torch.as_tensor(idx.joint_dist, device=dev)]
-    J = R[:, :, mp].transpose(-1, -2) @ R[:, :, md]  # (F, C, J, 3, 3)
+    J = relative_rotations(R[:, :, mp], R[:, :, md])  # (F, C, J, 3, 3)
     ok = valid[:, :, mp] & valid[:, :, md]  # (F, C, J)
-    n = ok.sum(1)
-    flip = torch.tensor([1.0, idx.handedness_sign, idx.handedness_sign], dtype=R.dtype, device=dev)
-    nan = torch.tensor(float("nan"), dtype=R.dtype, device=dev)
-    if variant == "rotavg":
-        Jm = torch.where(ok[..., None, None], J, torch.zeros_like(J)).sum(1) / n[..., None, None]
-        ang = yzx_angles(project_to_so3(Jm))
-    else:
-        a = torch.where(ok[..., None], yzx_angles(J), nan)  # (F, C, J, 3)
-        # nanquantile(0.5) averages the two middle values for an even camera count (nanmedian takes the lower)
-        ang = a.nanmean(1) if variant == "mean" else a.nanquantile(0.5, dim=1)
-        ang = torch.where((n > 0)[..., None], ang, nan)
-    return torch.rad2deg(ang) * flip, n
+    return combine_orient_mat(J, ok, idx.handedness_sign, variant)
 
 
 def zero_reference(angles: torch.Tensor, mode: str | tuple[int, int] = "first") -> tuple[torch.Tensor, torch.Tensor]:

@@ -11,7 +11,7 @@ loop over frames, cameras or markers.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -26,8 +26,8 @@ from .io.rig import Rig
 from .layout import DOFS, HandLayout, LayoutIndices
 from .pose import PoseSolutions, solve_marker_poses
 from .selection import (
-    STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_TIME, Override, apply_overrides, normals_in_reference,
-    select_across_cameras, select_along_time, selection_report,
+    STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_TIME, Override, across_cameras_from_rotations, apply_overrides,
+    select_along_time, selection_report,
 )
 
 __all__ = ["EngineOptions", "EngineResult", "SessionTensors", "prepare", "run_engine", "METHODS"]
@@ -183,7 +183,7 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
         sl = slice(f0, min(F, f0 + opt.chunk_frames))
         ps = solve_marker_poses(corners[sl], rt.K, rt.dist, rt.marker_size_mm, opt.undistort_iters,
                                 compile=opt.compile, out=PoseSolutions(R[sl], t[sl], err[sl], None))
-        choice[sl] = select_across_cameras(normals_in_reference(ps.R, rt.R), ps.visible, rt.has_extrinsics)
+        choice[sl] = across_cameras_from_rotations(ps.R, rt.R, ps.visible, rt.has_extrinsics, compile=opt.compile)
     visible = torch.isfinite(corners).all(-1).all(-1)
     decided_by = torch.where(choice >= 0, STAGE_ACROSS, STAGE_NONE).to(torch.int8)
     normals = R[..., :, 2]  # camera frame: Algorithm 2 compares within one camera
@@ -250,37 +250,108 @@ def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOption
     return out, ncam, zeros
 
 
+def _per_camera(R: torch.Tensor, t: torch.Tensor, choice: torch.Tensor, vis: torch.Tensor, reg: torch.Tensor,
+                size_factor: torch.Tensor, R_cam: torch.Tensor, T_cam: torch.Tensor, sp: torch.Tensor,
+                jp: torch.Tensor, jd: torch.Tensor, want_pos: bool, want_x: bool,
+                want_mat: bool) -> dict[str, torch.Tensor]:
+    """The per-camera part of the angle methods for a chunk of frames (the heavy, elementwise part).
+
+    Args:
+        R: (f, C, M, 2, 3, 3), t: (f, C, M, 2, 3) both solutions; choice: int8 (f, C, M);
+        vis: bool (f, C, M); reg: bool (C,); size_factor: (C,); R_cam, T_cam: (C, 3, 3), (C, 3);
+        sp: (S,) marker slots of the segments' proximal markers (only those carry orientations);
+        jp, jd: (J,) segment indices of each joint's proximal and distal segments.
+
+    Returns:
+        ``P`` (f, M, 3) camera-mean marker positions in the reference frame (mm) and ``nP`` (f, M);
+        ``X`` (f, S, 3) camera-mean proximal x-axes (unit) and ``nX`` (f, S); ``J`` (f, C, J, 3, 3) per-camera
+        relative rotations of the joints (NaN where undecided) and ``ok`` (f, C, J) — each only when asked for.
+    """
+    out: dict[str, torch.Tensor] = {}
+    one = choice == 1  # u = 0 where undecided (the two solutions' positions barely differ)
+    decided = choice >= 0
+    regm = reg[None, :, None]
+    if want_pos:
+        ts = torch.where(one[..., None], t[..., 1, :], t[..., 0, :]) * size_factor[None, :, None, None]
+        P = torch.einsum("cij,fcmj->fcmi", R_cam, ts) - T_cam[None, :, None, :]
+        w = vis & regm
+        n = w.sum(1)
+        out["P"] = torch.where(w[..., None], P, torch.zeros_like(P)).sum(1) / n[..., None]
+        out["nP"] = n
+    if want_x or want_mat:
+        onep, decp = one[:, :, sp], decided[:, :, sp]
+        Rsp = R[:, :, sp]
+        Rp = torch.where(onep[..., None, None], Rsp[..., 1, :, :], Rsp[..., 0, :, :])
+        if want_x:
+            w = decp & regm
+            X = torch.einsum("cij,fcsj->fcsi", R_cam, Rp[..., :, 0])
+            n = w.sum(1)
+            Xm = torch.where(w[..., None], X, torch.zeros_like(X)).sum(1) / n[..., None]
+            out["X"] = Xm / torch.linalg.norm(Xm, dim=-1, keepdim=True)
+            out["nX"] = n
+        if want_mat:
+            Rn = torch.where(decp[..., None, None], Rp, torch.full_like(Rp, float("nan")))
+            out["J"] = A.relative_rotations(Rn[:, :, jp], Rn[:, :, jd])
+            out["ok"] = decp[:, :, jp] & decp[:, :, jd]
+    return out
+
+
+_PER_CAMERA_COMPILED = None
+
+
+def _per_camera_fn(compile: bool):
+    """:func:`_per_camera`, through ``torch.compile`` (dynamic frame count) when asked (eager if that fails)."""
+    global _PER_CAMERA_COMPILED
+    if not compile:
+        return _per_camera
+    if _PER_CAMERA_COMPILED is None:
+        fn = torch.compile(_per_camera)
+
+        def guarded(*args):
+            global _PER_CAMERA_COMPILED
+            try:
+                return fn(*args)
+            except Exception as e:  # no C++ compiler, unsupported backend, …
+                warnings.warn(f"torch.compile of the angle kernel failed ({type(e).__name__}: {e}); using eager")
+                _PER_CAMERA_COMPILED = _per_camera
+                return _per_camera(*args)
+
+        _PER_CAMERA_COMPILED = guarded
+    return _PER_CAMERA_COMPILED
+
+
 def _chunk_angles(st: SessionTensors, sl: slice, idx: LayoutIndices, options: EngineOptions) -> dict:
     """Absolute angles (f, J, 3) and n_cameras (f, J) of each method for the frames ``sl``."""
-    R, t, decided = selected(st, sl)
-    vis = st.poses.visible[sl]
-    reg = st.registered[None, :, None]
-    dev = R.device
+    dev = st.choice.device
     sp = torch.as_tensor(idx.seg_prox, device=dev)
     sd = torch.as_tensor(idx.seg_dist, device=dev)
     jp, jd = torch.as_tensor(idx.joint_prox, device=dev), torch.as_tensor(idx.joint_dist, device=dev)
     hand = torch.as_tensor([idx.hand_x, idx.hand_plane], device=dev)
+    ms = set(options.methods)
+    pc = _per_camera_fn(options.compile)(
+        st.poses.R[sl], st.poses.t[sl], st.choice[sl], st.poses.visible[sl], st.registered, st.size_factor,
+        st.R_cam, st.T_cam, sp, jp, jd, "pos" in ms, "orient_x" in ms, "orient_mat" in ms)
+    # the segments' proximal markers, re-indexed 0..S-1 (orientation methods only use those)
+    idx_p = replace(idx, seg_prox=np.arange(len(idx.seg_prox)))
 
     def vector_ncam(n_marker: torch.Tensor, markers_of_seg: list[torch.Tensor]) -> torch.Tensor:
         # cameras behind a joint's vector angle = fewest cameras of any marker it uses
-        per_seg = torch.stack([n_marker[:, m] for m in markers_of_seg], -1).amin(-1)  # (f, S)
-        need = torch.stack([per_seg[:, jp], per_seg[:, jd]], -1).amin(-1)
-        return torch.minimum(need, per_seg[:, hand].amin(-1, keepdim=True))
+        per_seg = n_marker[:, markers_of_seg[0]]
+        for m in markers_of_seg[1:]:
+            per_seg = torch.minimum(per_seg, n_marker[:, m])  # (f, S)
+        need = torch.minimum(per_seg[:, jp], per_seg[:, jd])
+        return torch.minimum(need, torch.minimum(per_seg[:, hand[0]], per_seg[:, hand[1]])[:, None])
 
     out = {}
+    arange_s = torch.arange(len(idx.seg_prox), device=dev)
     for method in options.methods:
         variant = options.variant(method)
         if method == "pos":
-            P = to_reference(t, st.R_cam, st.T_cam)
-            Pm, n = _camera_mean(P, vis & reg)
-            out[method] = (A.pos_angles(Pm, idx, variant), vector_ncam(n, [sp, sd]))
+            out[method] = (A.pos_angles(pc["P"], idx, variant), vector_ncam(pc["nP"], [sp, sd]))
         elif method == "orient_x":
-            X = torch.einsum("cij,fcmj->fcmi", st.R_cam, R[..., :, 0])
-            Xm, n = _camera_mean(X, decided & reg)
-            Xm = Xm / torch.linalg.norm(Xm, dim=-1, keepdim=True)
-            out[method] = (A.orient_x_angles(Xm, idx, variant), vector_ncam(n, [sp]))
+            out[method] = (A.orient_x_angles(pc["X"], idx_p, variant), vector_ncam(pc["nX"], [arange_s]))
         else:
-            out[method] = A.orient_mat_angles(R, decided, idx, variant)
+            out[method] = A.combine_orient_mat(pc["J"], pc["ok"], idx.handedness_sign, variant)
     return out
 
 

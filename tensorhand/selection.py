@@ -39,6 +39,7 @@ __all__ = [
     "STAGE_NONE", "STAGE_ACROSS", "STAGE_TIME", "STAGE_OVERRIDE",
     "normals_in_reference",
     "select_across_cameras",
+    "across_cameras_from_rotations",
     "select_along_time",
     "Override",
     "load_overrides",
@@ -102,6 +103,70 @@ def select_across_cameras(
     return choice
 
 
+def _across_cameras_dense(R: torch.Tensor, R_cam: torch.Tensor, visible: torch.Tensor,
+                          registered: torch.Tensor) -> torch.Tensor:
+    """Algorithm 1 from the rotations, densely over every (frame, marker): written to fuse under torch.compile.
+
+    Same result as ``select_across_cameras(normals_in_reference(R, R_cam), visible, registered)``; in eager
+    mode it would materialise an (F, M, C, 2, C, 2) Gram table — use that pair there instead.
+    """
+    C = R.shape[1]
+    nz = R[..., :, 2]  # (F, C, M, 2, 3) normals in the camera frames
+    N = (R_cam[None, :, None, None, :, :] * nz[..., None, :]).sum(-1)  # (F, C, M, 2, 3) in the reference frame
+    v = visible & registered[None, :, None]  # (F, C, M)
+    # G[f, a, m, u, b, v] = normal (a, u) · normal (b, v), written pointwise so that it fuses into the max
+    Na = N[:, :, :, :, None, None, :]
+    Nb = N.permute(0, 2, 1, 3, 4)[:, None, :, None, :, :, :]
+    G = Na[..., 0] * Nb[..., 0] + Na[..., 1] * Nb[..., 1] + Na[..., 2] * Nb[..., 2]
+    eye = torch.eye(C, dtype=torch.bool, device=R.device)
+    ok = v.permute(0, 2, 1)[:, None, :, None, :, None] & ~eye[None, :, None, None, :, None]
+    G = torch.where(ok & ~torch.isnan(G), G, -torch.inf)
+    best = G.amax((-1, -2))  # (F, C, M, 2): smallest angle per (a, u)
+    k1 = (v.sum(1) >= 2)[:, None, :]  # the paper's K1: seen by >= 2 registered cameras
+    return torch.where(v & k1, (best[..., 1] > best[..., 0]).to(torch.int8),
+                       torch.full_like(v, -1, dtype=torch.int8))
+
+
+_ACROSS_COMPILED = None
+
+
+def across_cameras_from_rotations(
+    R: torch.Tensor, R_cam: torch.Tensor, visible: torch.Tensor, registered: torch.Tensor, compile: bool = False
+) -> torch.Tensor:
+    """Algorithm 1 straight from both solutions' rotations (the engine's entry point).
+
+    Args:
+        R: (F, C, M, 2, 3, 3) both marker→camera solutions.
+        R_cam: (C, 3, 3) camera→reference rotations.
+        visible: bool (F, C, M).
+        registered: bool (C,).
+        compile: one fused kernel over all (frame, marker) pairs through
+            ``torch.compile`` (no temporaries); otherwise
+            :func:`normals_in_reference` + :func:`select_across_cameras`.
+
+    Returns:
+        int8 (F, C, M) choice as :func:`select_across_cameras`.
+    """
+    global _ACROSS_COMPILED
+    s = check_shape(R, "F C M 2 3 3", "R")
+    check_shape(R_cam, "C 3 3", "R_cam", s)
+    check_shape(visible, "F C M", "visible", s)
+    R_cam = R_cam.to(R.dtype)
+    registered = registered.to(visible.device)
+    if compile:
+        if _ACROSS_COMPILED is None:
+            _ACROSS_COMPILED = torch.compile(_across_cameras_dense)
+        try:
+            return _ACROSS_COMPILED(R, R_cam, visible, registered)
+        except Exception as e:  # no C++ compiler, unsupported backend, …
+            import warnings
+
+            warnings.warn(f"torch.compile of Algorithm 1 failed ({type(e).__name__}: {e}); using eager mode")
+            _ACROSS_COMPILED = lambda R, Rc, v, r: select_across_cameras(normals_in_reference(R, Rc), v, r)  # noqa
+            return _ACROSS_COMPILED(R, R_cam, visible, registered)
+    return select_across_cameras(normals_in_reference(R, R_cam), visible, registered)
+
+
 def select_along_time(
     normals: torch.Tensor,
     visible: torch.Tensor,
@@ -131,33 +196,37 @@ def select_along_time(
     choice = choice.clone()
     dev = normals.device
     offsets = torch.arange(-delta, delta + 1, device=dev)
+    C, M = s["C"], s["M"]
+    # only entries undecided at the start can change: iterate on that (usually small) set, not the whole block
+    todo = (visible & (choice < 0)).reshape(-1).nonzero()[:, 0]  # linear indices (f·C + c)·M + m
+    flat_n = normals.flatten(0, 2)  # (F·C·M, 2, 3), a view for the engine's strided normals
+    flat_ch = choice.view(-1)
+    step = offsets * (C * M)  # window offsets in linear index
     iters = 0
     for _ in range(max_iters):
-        decided = choice >= 0
-        # windowed count of decided entries along time (cumsum), to find candidates
-        cs = torch.nn.functional.pad(decided.to(torch.int32).cumsum(0), (0, 0, 0, 0, 1, 0))
-        lo = (torch.arange(F, device=dev) - delta).clamp(min=0)
-        hi = (torch.arange(F, device=dev) + delta + 1).clamp(max=F)
-        count = cs[hi] - cs[lo]
-        cand = visible & ~decided & (count > 0)
-        idx = cand.nonzero()
-        if idx.shape[0] == 0:
+        if todo.shape[0] == 0:
             break
-        iters += 1
-        new_u = torch.empty(idx.shape[0], dtype=torch.int8, device=dev)
-        for b0 in range(0, idx.shape[0], batch):  # bounded memory; not a loop over frames/markers
-            f, c, m = idx[b0 : b0 + batch].unbind(-1)
+        has_ref = torch.empty(todo.shape[0], dtype=torch.bool, device=dev)
+        new_u = torch.empty(todo.shape[0], dtype=torch.int8, device=dev)
+        for b0 in range(0, todo.shape[0], batch):  # bounded memory; not a loop over frames/markers
+            lin = todo[b0 : b0 + batch]
+            f = lin // (C * M)
             fw = f[:, None] + offsets[None, :]  # (n, W)
             inside = (fw >= 0) & (fw < F)
-            fw = fw.clamp(0, F - 1)
-            cw, mw = c[:, None].expand_as(fw), m[:, None].expand_as(fw)
-            ok = inside & decided[fw, cw, mw]
-            ref = normals[fw, cw, mw, choice[fw, cw, mw].clamp(min=0).long()]  # (n, W, 3) decided normals
-            cand_n = normals[f, c, m]  # (n, 2, 3)
+            lw = torch.where(inside, lin[:, None] + step[None, :], lin[:, None])
+            chw = flat_ch[lw]  # Jacobi order: the choices at the start of this iteration
+            ok = inside & (chw >= 0)
+            ref = flat_n[lw, chw.clamp(min=0).long()]  # (n, W, 3) decided normals
+            cand_n = flat_n[lin]  # (n, 2, 3)
             cosang = torch.einsum("nux,nwx->nuw", cand_n, ref).clamp(-1.0, 1.0)
             ang = torch.where(ok[:, None, :], torch.arccos(cosang), torch.zeros_like(cosang)).sum(-1)  # (n, 2)
+            has_ref[b0 : b0 + batch] = ok.any(-1)
             new_u[b0 : b0 + batch] = (ang[:, 1] < ang[:, 0]).to(torch.int8)
-        choice[idx[:, 0], idx[:, 1], idx[:, 2]] = new_u
+        if not bool(has_ref.any()):
+            break
+        iters += 1
+        flat_ch[todo[has_ref]] = new_u[has_ref]
+        todo = todo[~has_ref]
     return choice, iters
 
 
