@@ -24,7 +24,7 @@ from .intercalib import to_reference
 from .io.detections import Detections
 from .io.rig import Rig
 from .layout import DOFS, HandLayout, LayoutIndices
-from .pose import PoseSolutions, solve_marker_poses
+from .pose import PoseSolutions, corners_visible, solve_marker_poses
 from .selection import (
     STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_TIME, Override, across_cameras_from_rotations, apply_overrides,
     select_along_time, selection_report,
@@ -124,7 +124,8 @@ class EngineResult:
     warnings: list[str]
 
 
-def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str) -> tuple[list[int], list[str]]:
+def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str,
+              vis: np.ndarray) -> tuple[list[int], list[str]]:
     msgs: list[str] = []
     unknown = [n for n in det.camera_names if n not in rig.cameras]
     if unknown:
@@ -141,7 +142,6 @@ def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str) -> tup
     extra = sorted(set(int(m) for m in det.marker_ids) - set(layout.marker_ids))
     if extra:
         msgs.append(f"marker IDs {extra} in the detections are not in layout {layout.name!r}: ignored")
-    vis = det.visible
     for j, n in enumerate(det.camera_names):
         if not vis[:, j].any():
             msgs.append(f"camera {n!r} detected no marker in any frame: it contributes nothing")
@@ -156,7 +156,8 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
             source: str = "detections") -> tuple[SessionTensors, list[str]]:
     """Poses and solution selection for a whole session (SPEC §4.2, §4.5)."""
     opt = options or EngineOptions()
-    slots, msgs = _validate(det, rig, layout, source)
+    vis_np = det.visible
+    slots, msgs = _validate(det, rig, layout, source, vis_np)
     for m in msgs:
         warnings.warn(m, stacklevel=3)
     dev = torch.device(opt.device)
@@ -164,11 +165,13 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
     M = len(slots)
     if slots == list(range(det.shape[2])):  # the detections hold exactly the layout's markers, in order: no copy
         corners = torch.from_numpy(det.corners).to(dev)
+        visible = torch.from_numpy(vis_np).to(dev)
     else:
         corners = torch.full((F, C, M, 4, 2), float("nan"), dtype=torch.float32)
         have = [i for i, s in enumerate(slots) if s >= 0]
         corners[:, :, have] = torch.from_numpy(det.corners[:, :, [slots[i] for i in have]])
         corners = corners.to(dev)
+        visible = corners_visible(corners)
     rt = rig.tensors(det.camera_names, device=dev, source=source)
 
     R = torch.full((F, C, M, 2, 3, 3), float("nan"), dtype=torch.float64, device=dev)
@@ -182,9 +185,8 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
     for f0 in starts:  # chunks bound the memory of Algorithm 1's angle table
         sl = slice(f0, min(F, f0 + opt.chunk_frames))
         ps = solve_marker_poses(corners[sl], rt.K, rt.dist, rt.marker_size_mm, opt.undistort_iters,
-                                compile=opt.compile, out=PoseSolutions(R[sl], t[sl], err[sl], None))
+                                compile=opt.compile, out=PoseSolutions(R[sl], t[sl], err[sl], None), visible=visible[sl])
         choice[sl] = across_cameras_from_rotations(ps.R, rt.R, ps.visible, rt.has_extrinsics, compile=opt.compile)
-    visible = torch.isfinite(corners).all(-1).all(-1)
     decided_by = torch.where(choice >= 0, STAGE_ACROSS, STAGE_NONE).to(torch.int8)
     normals = R[..., :, 2]  # camera frame: Algorithm 2 compares within one camera
     choice, it = select_along_time(normals, visible, choice, delta=opt.delta)
@@ -380,14 +382,13 @@ def angles_table(
             "time_s": frames / fps,
             "joint": pd.Categorical.from_codes(np.tile(jj, F), joint_names),
             "dof": pd.Categorical.from_codes(np.tile(dd, F), list(DOFS)),
-            "method": method,
+            "method": pd.Categorical.from_codes(np.full(F * len(pairs), METHODS.index(method), dtype=np.int8),
+                                                list(METHODS)),
             "variant": options.variant(method),
             "angle_deg": a.reshape(-1),
             "n_cameras": n.reshape(-1).astype(np.int16),
         }))
-    df = pd.concat(parts, ignore_index=True)
-    df["method"] = pd.Categorical(df["method"], categories=list(METHODS))
-    return df
+    return pd.concat(parts, ignore_index=True)  # same categories in every part: stays categorical
 
 
 def run_engine(

@@ -44,6 +44,7 @@ __all__ = [
     "ippe_square",
     "reprojection_rmse",
     "solve_marker_poses",
+    "corners_visible",
 ]
 
 
@@ -71,6 +72,22 @@ class PoseSolutions:
     def to(self, *args, **kwargs) -> "PoseSolutions":
         return PoseSolutions(self.R.to(*args, **kwargs), self.t.to(*args, **kwargs),
                              self.reproj_err.to(*args, **kwargs), self.visible.to(kwargs.get("device", self.visible.device)))
+
+
+def corners_visible(corners_px: torch.Tensor) -> torch.Tensor:
+    """Entries whose four corners are all finite.
+
+    Args:
+        corners_px: (..., 4, 2) pixel corners, NaN where not detected.
+
+    Returns:
+        bool (...). (Computed as "the float64 sum of the 8 coordinates is finite" — exact, since the sum of
+        finite float32 values cannot overflow float64 — which is ~4× faster than ``isfinite(...).all(...)``
+        over the two small trailing axes.)
+    """
+    check_shape(corners_px, "* 4 2", "corners_px")
+    lead = corners_px.shape[:-2]
+    return torch.isfinite(corners_px.reshape(-1, 8).sum(-1, dtype=torch.float64)).reshape(lead)
 
 
 def square_object_points(marker_size_mm: float, dtype=torch.float64, device=None) -> torch.Tensor:
@@ -312,6 +329,7 @@ def solve_marker_poses(
     block: int | None = None,
     compile: bool = False,
     out: PoseSolutions | None = None,
+    visible: torch.Tensor | None = None,
 ) -> PoseSolutions:
     """Both planar-pose solutions of every (frame, camera, marker) entry.
 
@@ -335,6 +353,8 @@ def solve_marker_poses(
             eager with a warning if compilation is not possible.
         out: optional NaN-initialised float64 tensors of the output shapes
             to write into (no second copy of a session's block).
+        visible: optional bool (F, C, M) = :func:`corners_visible` of the
+            corners, when the caller has it already.
 
     Returns:
         PoseSolutions with R (F, C, M, 2, 3, 3), t (F, C, M, 2, 3),
@@ -347,10 +367,9 @@ def solve_marker_poses(
     F, C, M = s["F"], s["C"], s["M"]
     dev = corners_px.device
     dt = torch.float64
-    corners = corners_px.to(dt)
     K = K.to(device=dev, dtype=dt)
     dist = dist.to(device=dev, dtype=dt)
-    visible = torch.isfinite(corners).all(-1).all(-1)
+    visible = corners_visible(corners_px) if visible is None else visible
 
     if out is None:
         R_out = torch.full((F, C, M, 2, 3, 3), float("nan"), dtype=dt, device=dev)
@@ -361,10 +380,8 @@ def solve_marker_poses(
     flat = visible.reshape(-1).nonzero()[:, 0]  # linear indices of the visible entries
     n = flat.numel()
     cams = (flat // M) % C
-    cv = corners.reshape(-1, 4, 2).index_select(0, flat)  # (n, 4, 2), one gather
-    Rv = torch.empty((n, 2, 3, 3), dtype=dt, device=dev)
-    tv = torch.empty((n, 2, 3), dtype=dt, device=dev)
-    ev = torch.empty((n, 2), dtype=dt, device=dev)
+    cv = corners_px.reshape(-1, 4, 2).index_select(0, flat).to(dt)  # (n, 4, 2), one gather of the visible ones
+    Rf, tf, ef = R_out.view(-1, 2, 3, 3), t_out.view(-1, 2, 3), e_out.view(-1, 2)
     block = block or (8192 if dev.type == "cpu" else 1 << 21)
     solve = _compiled_block_solver() if compile else _solve_block
     for b0 in range(0, n, block):  # cache-sized blocks of entries: the elementwise chain stays in cache
@@ -374,8 +391,8 @@ def solve_marker_poses(
             c = torch.cat([c, c[:1].expand(block - m, 4, 2)])
             cam = torch.cat([cam, cam[:1].expand(block - m)])
         R, t, err = solve(c, cam, K, dist, marker_size_mm, num_iters)
-        Rv[b0 : b0 + m], tv[b0 : b0 + m], ev[b0 : b0 + m] = R[:m], t[:m], err[:m]
-    R_out.view(-1, 2, 3, 3).index_copy_(0, flat, Rv)  # one scatter each
-    t_out.view(-1, 2, 3).index_copy_(0, flat, tv)
-    e_out.view(-1, 2).index_copy_(0, flat, ev)
+        idx = flat[b0 : b0 + m]
+        Rf.index_copy_(0, idx, R[:m])  # scatter straight from the block (still in cache)
+        tf.index_copy_(0, idx, t[:m])
+        ef.index_copy_(0, idx, err[:m])
     return PoseSolutions(R_out, t_out, e_out, visible)

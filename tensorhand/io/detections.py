@@ -67,7 +67,9 @@ class Detections:
     @property
     def visible(self) -> np.ndarray:
         """bool (F, C, M): all four corners finite."""
-        return np.isfinite(self.corners).all(axis=(-1, -2))
+        F, C, M = self.shape
+        # the float64 sum of the 8 coordinates is finite iff all are (cannot overflow); ~4x faster than all()
+        return np.isfinite(self.corners.reshape(F, C, M, 8).sum(-1, dtype=np.float64))
 
     def camera_index(self, name: str) -> int:
         try:
