@@ -32,6 +32,7 @@ __all__ = [
     "yzx_angles",
     "signed_vector_angle",
     "hand_frame",
+    "segment_vector_angles",
     "vector_method_angles",
     "pos_angles",
     "orient_x_angles",
@@ -113,6 +114,32 @@ def hand_frame(v_x: torch.Tensor, v_plane: torch.Tensor, handedness_sign: float 
     return torch.stack([x, y, z], -2)
 
 
+def segment_vector_angles(
+    seg_vectors: torch.Tensor, joint_prox: torch.Tensor, joint_dist: torch.Tensor, hand_x: int, hand_plane: int,
+    handedness_sign: float = 1.0, variant: str = "paper",
+) -> torch.Tensor:
+    """Joint angles from segment vectors, the layout given as index tensors (see :func:`vector_method_angles`).
+
+    Args:
+        seg_vectors: (F, S, 3) segment vectors in the reference frame, NaN where not measured.
+        joint_prox, joint_dist: long (J,) segment index of each joint's proximal / distal segment.
+        hand_x, hand_plane: segments defining CS_hand (MC3, MC4).
+        handedness_sign: +1 right hand, −1 left.
+        variant: ``"paper"`` (Eq. 3) or ``"projected"``.
+
+    Returns:
+        (F, J, 3) degrees; ``self_rot`` is NaN.
+    """
+    if variant not in VECTOR_VARIANTS:
+        raise ValueError(f"vector-method variant must be one of {VECTOR_VARIANTS}, got {variant!r}")
+    hf = hand_frame(seg_vectors[:, hand_x], seg_vectors[:, hand_plane], handedness_sign)  # (F, 3, 3)
+    vp, vd = seg_vectors[:, joint_prox], seg_vectors[:, joint_dist]  # (F, J, 3)
+    proj = variant == "projected"
+    flex = signed_vector_angle(vp, vd, hf[:, None, 1].expand_as(vp), proj)
+    dev = signed_vector_angle(vp, vd, hf[:, None, 2].expand_as(vp), proj) * handedness_sign
+    return torch.rad2deg(torch.stack([flex, dev, torch.full_like(flex, float("nan"))], -1))
+
+
 def vector_method_angles(seg_vectors: torch.Tensor, idx: LayoutIndices, variant: str = "paper") -> torch.Tensor:
     """Joint angles from segment vectors (the common core of pos and orient-x).
 
@@ -126,16 +153,10 @@ def vector_method_angles(seg_vectors: torch.Tensor, idx: LayoutIndices, variant:
         (F, J, 3) degrees; ``self_rot`` is NaN.
     """
     check_shape(seg_vectors, "F S 3", "seg_vectors")
-    if variant not in VECTOR_VARIANTS:
-        raise ValueError(f"vector-method variant must be one of {VECTOR_VARIANTS}, got {variant!r}")
-    hf = hand_frame(seg_vectors[:, idx.hand_x], seg_vectors[:, idx.hand_plane], idx.handedness_sign)  # (F, 3, 3)
-    jp = torch.as_tensor(idx.joint_prox, device=seg_vectors.device)
-    jd = torch.as_tensor(idx.joint_dist, device=seg_vectors.device)
-    vp, vd = seg_vectors[:, jp], seg_vectors[:, jd]  # (F, J, 3)
-    proj = variant == "projected"
-    flex = signed_vector_angle(vp, vd, hf[:, None, 1].expand_as(vp), proj)
-    dev = signed_vector_angle(vp, vd, hf[:, None, 2].expand_as(vp), proj) * idx.handedness_sign
-    return torch.rad2deg(torch.stack([flex, dev, torch.full_like(flex, float("nan"))], -1))
+    dev = seg_vectors.device
+    return segment_vector_angles(seg_vectors, torch.as_tensor(idx.joint_prox, device=dev),
+                                 torch.as_tensor(idx.joint_dist, device=dev), idx.hand_x, idx.hand_plane,
+                                 idx.handedness_sign, variant)
 
 
 def pos_angles(positions: torch.Tensor, idx: LayoutIndices, variant: str = "paper") -> torch.Tensor:

@@ -11,7 +11,7 @@ loop over frames, cameras or markers.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
@@ -252,74 +252,85 @@ def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOption
     return out, ncam, zeros
 
 
-def _per_camera(R: torch.Tensor, t: torch.Tensor, choice: torch.Tensor, vis: torch.Tensor, reg: torch.Tensor,
-                size_factor: torch.Tensor, R_cam: torch.Tensor, T_cam: torch.Tensor, sp: torch.Tensor,
-                jp: torch.Tensor, jd: torch.Tensor, want_pos: bool, want_x: bool,
-                want_mat: bool) -> dict[str, torch.Tensor]:
-    """The per-camera part of the angle methods for a chunk of frames (the heavy, elementwise part).
+def _angles_block(R: torch.Tensor, t: torch.Tensor, choice: torch.Tensor, vis: torch.Tensor, reg: torch.Tensor,
+                  size_factor: torch.Tensor, R_cam: torch.Tensor, T_cam: torch.Tensor, sp: torch.Tensor,
+                  sd: torch.Tensor, jp: torch.Tensor, jd: torch.Tensor, hand_x: int, hand_plane: int,
+                  handedness_sign: float, methods: tuple[tuple[str, str], ...]) -> dict[str, tuple]:
+    """Absolute angles of the requested methods for a chunk of frames; pure tensor maths (fuses under compile).
 
     Args:
         R: (f, C, M, 2, 3, 3), t: (f, C, M, 2, 3) both solutions; choice: int8 (f, C, M);
         vis: bool (f, C, M); reg: bool (C,); size_factor: (C,); R_cam, T_cam: (C, 3, 3), (C, 3);
-        sp: (S,) marker slots of the segments' proximal markers (only those carry orientations);
-        jp, jd: (J,) segment indices of each joint's proximal and distal segments.
+        sp, sd: (S,) marker slots of the segments' proximal / distal markers (orientations use the proximal);
+        jp, jd: (J,) segment indices of each joint's proximal and distal segments;
+        hand_x, hand_plane: segments of CS_hand; handedness_sign: ±1;
+        methods: ``(method, variant)`` pairs.
 
     Returns:
-        ``P`` (f, M, 3) camera-mean marker positions in the reference frame (mm) and ``nP`` (f, M);
-        ``X`` (f, S, 3) camera-mean proximal x-axes (unit) and ``nX`` (f, S); ``J`` (f, C, J, 3, 3) per-camera
-        relative rotations of the joints (NaN where undecided) and ``ok`` (f, C, J) — each only when asked for.
+        per method: (angles (f, J, 3) degrees, n_cameras (f, J)).
     """
-    out: dict[str, torch.Tensor] = {}
     one = choice == 1  # u = 0 where undecided (the two solutions' positions barely differ)
     decided = choice >= 0
     regm = reg[None, :, None]
-    if want_pos:
-        ts = torch.where(one[..., None], t[..., 1, :], t[..., 0, :]) * size_factor[None, :, None, None]
-        P = torch.einsum("cij,fcmj->fcmi", R_cam, ts) - T_cam[None, :, None, :]
-        w = vis & regm
-        n = w.sum(1)
-        out["P"] = torch.where(w[..., None], P, torch.zeros_like(P)).sum(1) / n[..., None]
-        out["nP"] = n
-    if want_x or want_mat:
+
+    def vector_ncam(per_seg: torch.Tensor) -> torch.Tensor:
+        # cameras behind a joint's vector angle = fewest cameras of any marker it uses (per_seg: (f, S))
+        need = torch.minimum(per_seg[:, jp], per_seg[:, jd])
+        return torch.minimum(need, torch.minimum(per_seg[:, hand_x], per_seg[:, hand_plane])[:, None])
+
+    out: dict[str, tuple] = {}
+    names = [m for m, _ in methods]
+    if "orient_x" in names or "orient_mat" in names:
         onep, decp = one[:, :, sp], decided[:, :, sp]
         Rsp = R[:, :, sp]
-        Rp = torch.where(onep[..., None, None], Rsp[..., 1, :, :], Rsp[..., 0, :, :])
-        if want_x:
+        Rp = torch.where(onep[..., None, None], Rsp[..., 1, :, :], Rsp[..., 0, :, :])  # (f, C, S, 3, 3)
+    for method, variant in methods:
+        if method == "pos":
+            ts = torch.where(one[..., None], t[..., 1, :], t[..., 0, :]) * size_factor[None, :, None, None]
+            P = torch.einsum("cij,fcmj->fcmi", R_cam, ts) - T_cam[None, :, None, :]
+            w = vis & regm
+            n = w.sum(1)
+            Pm = torch.where(w[..., None], P, torch.zeros_like(P)).sum(1) / n[..., None]  # (f, M, 3)
+            ang = A.segment_vector_angles(Pm[:, sd] - Pm[:, sp], jp, jd, hand_x, hand_plane, handedness_sign,
+                                          variant)
+            out[method] = (ang, vector_ncam(torch.minimum(n[:, sp], n[:, sd])))
+        elif method == "orient_x":
             w = decp & regm
             X = torch.einsum("cij,fcsj->fcsi", R_cam, Rp[..., :, 0])
             n = w.sum(1)
             Xm = torch.where(w[..., None], X, torch.zeros_like(X)).sum(1) / n[..., None]
-            out["X"] = Xm / torch.linalg.norm(Xm, dim=-1, keepdim=True)
-            out["nX"] = n
-        if want_mat:
+            Xm = Xm / torch.linalg.norm(Xm, dim=-1, keepdim=True)
+            out[method] = (A.segment_vector_angles(Xm, jp, jd, hand_x, hand_plane, handedness_sign, variant),
+                           vector_ncam(n))
+        else:
             Rn = torch.where(decp[..., None, None], Rp, torch.full_like(Rp, float("nan")))
-            out["J"] = A.relative_rotations(Rn[:, :, jp], Rn[:, :, jd])
-            out["ok"] = decp[:, :, jp] & decp[:, :, jd]
+            J = A.relative_rotations(Rn[:, :, jp], Rn[:, :, jd])
+            out[method] = A.combine_orient_mat(J, decp[:, :, jp] & decp[:, :, jd], handedness_sign, variant)
     return out
 
 
-_PER_CAMERA_COMPILED = None
+_ANGLES_COMPILED = None
 
 
-def _per_camera_fn(compile: bool):
-    """:func:`_per_camera`, through ``torch.compile`` (dynamic frame count) when asked (eager if that fails)."""
-    global _PER_CAMERA_COMPILED
+def _angles_block_fn(compile: bool):
+    """:func:`_angles_block`, through ``torch.compile`` when asked (eager if that fails)."""
+    global _ANGLES_COMPILED
     if not compile:
-        return _per_camera
-    if _PER_CAMERA_COMPILED is None:
-        fn = torch.compile(_per_camera)
+        return _angles_block
+    if _ANGLES_COMPILED is None:
+        fn = torch.compile(_angles_block)
 
         def guarded(*args):
-            global _PER_CAMERA_COMPILED
+            global _ANGLES_COMPILED
             try:
                 return fn(*args)
             except Exception as e:  # no C++ compiler, unsupported backend, …
                 warnings.warn(f"torch.compile of the angle kernel failed ({type(e).__name__}: {e}); using eager")
-                _PER_CAMERA_COMPILED = _per_camera
-                return _per_camera(*args)
+                _ANGLES_COMPILED = _angles_block
+                return _angles_block(*args)
 
-        _PER_CAMERA_COMPILED = guarded
-    return _PER_CAMERA_COMPILED
+        _ANGLES_COMPILED = guarded
+    return _ANGLES_COMPILED
 
 
 def _chunk_angles(st: SessionTensors, sl: slice, idx: LayoutIndices, options: EngineOptions) -> dict:
@@ -328,33 +339,11 @@ def _chunk_angles(st: SessionTensors, sl: slice, idx: LayoutIndices, options: En
     sp = torch.as_tensor(idx.seg_prox, device=dev)
     sd = torch.as_tensor(idx.seg_dist, device=dev)
     jp, jd = torch.as_tensor(idx.joint_prox, device=dev), torch.as_tensor(idx.joint_dist, device=dev)
-    hand = torch.as_tensor([idx.hand_x, idx.hand_plane], device=dev)
-    ms = set(options.methods)
-    pc = _per_camera_fn(options.compile)(
+    methods = tuple((m, options.variant(m)) for m in options.methods)
+    return _angles_block_fn(options.compile)(
         st.poses.R[sl], st.poses.t[sl], st.choice[sl], st.poses.visible[sl], st.registered, st.size_factor,
-        st.R_cam, st.T_cam, sp, jp, jd, "pos" in ms, "orient_x" in ms, "orient_mat" in ms)
-    # the segments' proximal markers, re-indexed 0..S-1 (orientation methods only use those)
-    idx_p = replace(idx, seg_prox=np.arange(len(idx.seg_prox)))
-
-    def vector_ncam(n_marker: torch.Tensor, markers_of_seg: list[torch.Tensor]) -> torch.Tensor:
-        # cameras behind a joint's vector angle = fewest cameras of any marker it uses
-        per_seg = n_marker[:, markers_of_seg[0]]
-        for m in markers_of_seg[1:]:
-            per_seg = torch.minimum(per_seg, n_marker[:, m])  # (f, S)
-        need = torch.minimum(per_seg[:, jp], per_seg[:, jd])
-        return torch.minimum(need, torch.minimum(per_seg[:, hand[0]], per_seg[:, hand[1]])[:, None])
-
-    out = {}
-    arange_s = torch.arange(len(idx.seg_prox), device=dev)
-    for method in options.methods:
-        variant = options.variant(method)
-        if method == "pos":
-            out[method] = (A.pos_angles(pc["P"], idx, variant), vector_ncam(pc["nP"], [sp, sd]))
-        elif method == "orient_x":
-            out[method] = (A.orient_x_angles(pc["X"], idx_p, variant), vector_ncam(pc["nX"], [arange_s]))
-        else:
-            out[method] = A.combine_orient_mat(pc["J"], pc["ok"], idx.handedness_sign, variant)
-    return out
+        st.R_cam, st.T_cam, sp, sd, jp, jd, int(idx.hand_x), int(idx.hand_plane), float(idx.handedness_sign),
+        methods)
 
 
 def angles_table(
