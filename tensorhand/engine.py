@@ -125,7 +125,7 @@ class EngineResult:
 
 
 def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str,
-              vis: np.ndarray) -> tuple[list[int], list[str]]:
+              cam_seen: Sequence[bool]) -> tuple[list[int], list[str]]:
     msgs: list[str] = []
     unknown = [n for n in det.camera_names if n not in rig.cameras]
     if unknown:
@@ -143,7 +143,7 @@ def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str,
     if extra:
         msgs.append(f"marker IDs {extra} in the detections are not in layout {layout.name!r}: ignored")
     for j, n in enumerate(det.camera_names):
-        if not vis[:, j].any():
+        if not cam_seen[j]:
             msgs.append(f"camera {n!r} detected no marker in any frame: it contributes nothing")
         if n != rig.reference_camera and not rig.cameras[n].has_extrinsics:
             msgs.append(f"camera {n!r} has no extrinsics in the rig: it is left out of Algorithm 1, pos and "
@@ -156,8 +156,8 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
             source: str = "detections") -> tuple[SessionTensors, list[str]]:
     """Poses and solution selection for a whole session (SPEC §4.2, §4.5)."""
     opt = options or EngineOptions()
-    vis_np = det.visible
-    slots, msgs = _validate(det, rig, layout, source, vis_np)
+    vis_all = corners_visible(torch.from_numpy(det.corners))  # (F, C, M) over all detected IDs, on the CPU
+    slots, msgs = _validate(det, rig, layout, source, vis_all.any(2).any(0).tolist())
     for m in msgs:
         warnings.warn(m, stacklevel=3)
     dev = torch.device(opt.device)
@@ -165,7 +165,7 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
     M = len(slots)
     if slots == list(range(det.shape[2])):  # the detections hold exactly the layout's markers, in order: no copy
         corners = torch.from_numpy(det.corners).to(dev)
-        visible = torch.from_numpy(vis_np).to(dev)
+        visible = vis_all.to(dev)
     else:
         corners = torch.full((F, C, M, 4, 2), float("nan"), dtype=torch.float32)
         have = [i for i, s in enumerate(slots) if s >= 0]
