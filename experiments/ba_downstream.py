@@ -33,8 +33,11 @@ A noise-free copy of each session (``pixel_noise_px = 0``) run with the
 ``true_K`` and ``truth`` rigs separates pixel noise from the model error of
 the focal-error rig.
 
+A sweep over the size error (Kabsch with sizes wrong by ±x %, no BA) shows
+how large the rig error must be before the pos method notices it.
+
 Usage: python experiments/ba_downstream.py [--seeds 0 1 2] [--frames 300] [--board-frames 300]
-       [--focal-error 0.01] [--size-error 0.05]
+       [--focal-error 0.01] [--size-error 0.05] [--sweep 0.005 0.01 0.02 0.05 0.1]
 Writes experiments/results/ba_downstream.json and ba_downstream.md.
 """
 
@@ -201,6 +204,18 @@ def run_seed(seed: int, a) -> dict:
         rows, pos = evaluate(sim, rigs[name])
         out["rigs"][name] = {"rmse": rows, "rig_errors": rig_errors(
             rigs[name], tr, np.ones(len(names)) if name == "true_K" else tr["size_factor_ideal"]), "positions": pos}
+    out["sweep"] = []
+    for level in a.sweep:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rig, _ = calibrate_rig_from_board(board.detections, with_sizes(
+                base, tr["size_factor_ideal"] * (1 + level * signs), names), board.board, estimate_sizes=False)
+        rows, pos = evaluate(sim, rig)
+        out["sweep"].append({"size_error": level, "rmse": [r for r in rows if r["method"] == "pos"],
+                             "translation_mm_mean": float(np.mean([c["translation_mm"] for c in rig_errors(
+                                 rig, tr, tr["size_factor_ideal"])])),
+                             "seg_direction_rms_deg_diff_cams": pos["seg_direction_rms_deg_diff_cams"],
+                             "seg_direction_rms_deg": pos["seg_direction_rms_deg"]})
     clean = simulate_session(replace(cfg, pixel_noise_px=0.0))
     out["noise_free"] = {}
     for name in ("true_K", "truth"):
@@ -276,6 +291,23 @@ def markdown(a, runs, table) -> str:
           *pos_header]
     for n in ("true_K", "truth"):
         L.append(prow(n, lambda r: r["noise_free"]).replace(f"| {n} |", f"| {n} (noise-free) |", 1))
+    keys = [(x["method"], x["variant"], x["dof"]) for x in runs[0]["sweep"][0]["rmse"]] if runs[0]["sweep"] else []
+    L += ["", "## Size-error sweep: Kabsch with per-camera sizes wrong by ±x % (same signs), no BA; mean over seeds",
+          "", "The BA converges to the same rig from every start here (the cf+ba / pert+ba rows above).", "",
+          "| size error | mean translation error (mm) | segment direction RMS (deg) | different camera sets (deg) | "
+          + " | ".join(f"{m} {v} {d}" for m, v, d in keys) + " |",
+          "| ---: | ---: | ---: | ---: | " + " | ".join("---:" for _ in keys) + " |"]
+    for i, lev in enumerate(a.sweep):
+        g = lambda k: mean(lambda r: r["sweep"][i][k])  # noqa: E731
+        L.append(f"| {100 * lev:g} % | {g('translation_mm_mean'):.2f} | {g('seg_direction_rms_deg'):.2f} | "
+                 f"{g('seg_direction_rms_deg_diff_cams'):.2f} | " + " | ".join(
+                     f"{mean(lambda r: r['sweep'][i]['rmse'][k]['rmse_deg']):.2f}" for k in range(len(keys))) + " |")
+    ref = [next(x for x in table if (x["method"], x["variant"], x["dof"]) == k)["pert+ba"]["mean"] for k in keys]
+    if keys:
+        pb = lambda k: mean(lambda r: r["rigs"]["pert+ba"]["positions"][k])  # noqa: E731
+        tb = mean(lambda r: np.mean([c["translation_mm"] for c in r["rigs"]["pert+ba"]["rig_errors"]]))
+        L.append(f"| after BA | {tb:.2f} | {pb('seg_direction_rms_deg'):.2f} | "
+                 f"{pb('seg_direction_rms_deg_diff_cams'):.2f} | " + " | ".join(f"{v:.2f}" for v in ref) + " |")
     nf = {n: {(x["method"], x["variant"], x["dof"]): x["rmse_deg"] for x in runs[0]["noise_free"][n]["rmse"]}
           for n in ("true_K", "truth")}
     L += ["", "Noise-free angle RMSE (deg), mean over seeds:", "",
@@ -301,6 +333,8 @@ def main() -> None:
     ap.add_argument("--board-frames", type=int, default=300)
     ap.add_argument("--focal-error", type=float, default=0.01)
     ap.add_argument("--size-error", type=float, default=0.05)
+    ap.add_argument("--sweep", type=float, nargs="*", default=[0.005, 0.01, 0.02, 0.05, 0.1],
+                    help="size errors (relative) for the no-BA sweep of Kabsch with wrong sizes")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "ba_downstream.json")
     a = ap.parse_args()
     torch.set_num_threads(max(1, torch.get_num_threads()))
