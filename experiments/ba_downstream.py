@@ -4,7 +4,7 @@ Issue 4's downstream criterion: pos-based angle RMSE against the truth drops
 after refinement. Per seed, a simulated 5-camera hand session + board video
 (tensorhand.synth, 0.3 px noise, focal error ``--focal-error`` in the rig
 handed to the engine, so the true per-camera size factors s_j/s0 ≠ 1) and
-five rigs, each fed to the engine (tensorhand.engine.run_engine) with the
+six rigs, each fed to the engine (tensorhand.engine.run_engine) with the
 RMSE of every method/variant against the truth (tensorhand.demo's comparison):
 
 * ``true_K``     — the simulator's true intrinsics and extrinsics, no size
@@ -24,10 +24,11 @@ RMSE of every method/variant against the truth (tensorhand.demo's comparison):
 
 Besides the angle RMSE it reports, per rig, the extrinsic / size errors per
 camera and the error of the engine's mean marker positions P̄ (SPEC §4.6,
-what the pos method uses) against the true marker centres, split into the
-part common to the two markers of a segment (cancels in the segment vector)
-and the segment-vector error itself (mm and deg), to show which error
-dominates the pos-based angles, and the per-camera PnP position error in
+what the pos method uses) against the true marker centres: per camera, the
+camera mean, and the segment vector P̄_dis − P̄_pro (mm and direction in deg,
+split by whether the two markers are averaged over the same camera set —
+there an error common to a camera cancels — or not), to show which error
+dominates the pos-based angles; and the per-camera PnP position error in
 camera coordinates split into depth (along the line of sight) and lateral.
 A noise-free copy of each session (``pixel_noise_px = 0``) run with the
 ``true_K`` and ``truth`` rigs separates pixel noise from the model error of
