@@ -1,35 +1,47 @@
 """Levenberg–Marquardt bundle adjustment by variable projection (SPEC §7).
 
-Why variable projection (and not a Schur-complement step)
----------------------------------------------------------
+Why variable projection (and not a Schur-complement step on the joint problem)
+------------------------------------------------------------------------------
 The unknowns split into a few camera parameters ``theta`` (6 per free
 camera + 1 size factor each: 29 for five cameras) and very many per-object
 poses ``xi`` (6 per board frame, or per marker per frame), and every
 residual touches exactly one object. We eliminate the poses:
 
-* **inner problem** — for the current cameras, every group of objects is
-  solved independently: a vmapped, batched Levenberg–Marquardt on its 6
-  (or 6P) pose parameters, the 6×6 normal blocks assembled with
-  ``segment_sum`` over the observations and solved all at once; no
-  Jacobian over poses is ever formed beyond the per-observation (8 × 6)
-  blocks;
+* **inner problem** — for the current cameras every group of objects is
+  solved independently: a batched Levenberg–Marquardt (IRLS Gauss–Newton)
+  on its 6 (or 6P) pose parameters, the 6×6 normal blocks assembled with
+  ``segment_sum`` from per-observation (8 × 6) Jacobians and solved all at
+  once (an unrolled batched Cholesky);
 * **outer problem** — ``optimistix.LevenbergMarquardt`` on ``theta`` only,
-  with residuals ``r(theta, xi*(theta))``. Its Jacobian (N·8 × 29, dense
-  but narrow) is materialised by forward mode; the derivative of the inner
-  optimum comes from the implicit function theorem in Gauss–Newton form
-  (Kaufman's variable projection), ``dxi = −H_xi⁻¹ J_xiᵀ J_theta dtheta``,
-  with the same block-diagonal ``H_xi`` — a ``jax.custom_jvp`` on the inner
-  solve, so nothing is differentiated through its iterations. At the inner
-  optimum (``J_xiᵀ r = 0``) this gives the exact gradient of the reduced
-  cost.
+  for the reduced cost ``½|r(theta, xi*(theta))|²``. Its Gauss–Newton
+  model uses Kaufman's variable-projection Jacobian
+  ``J_red = J_c − J_x H⁻¹ J_xᵀ J_c``, never formed: its normal matrix is
+  the Schur complement ``J_cᵀ J_c − Bᵀ H⁻¹ B`` (``B = J_xᵀ J_c``) and its
+  gradient ``J_cᵀ r − Bᵀ H⁻¹ J_xᵀ r``, both assembled from the analytic
+  per-observation (8 × 13) Jacobians (own camera + own object) with
+  segment sums (:func:`reduced_system`). optimistix receives them in
+  square-root information form (:func:`_sqrt_form`): the function it
+  minimises returns ``y = [L⁻¹ g; sqrt(2 cost − |L⁻¹ g|²)]`` (``S = L Lᵀ``)
+  with the Jacobian ``[Lᵀ; 0]`` supplied by a ``jax.custom_jvp``, so that
+  ``½|y|²`` is the true reduced cost at every point and ``½|y + J δ|²`` is
+  exactly the Gauss–Newton model ``½|r + J_red δ|²``: the LM iterates,
+  damping, step acceptance and result codes are optimistix's, but each
+  Jacobian costs one pass over the observations instead of 29 forward
+  tangents through the whole pipeline (and a dense N·8 × 29 matrix).
 
-Compared with a hand-written Schur-complement LM this keeps the solver
-(damping, acceptance, termination, result codes) in optimistix, keeps the
-fixed reference camera out of the optimised vector by construction, and
-the reduced problem is smaller and better conditioned (poses are always at
-their optimum, so LM steps on the cameras are not limited by pose
-nonlinearity). The cost per outer step is O(N) — one inner solve plus 29
-forward-mode tangents — hence linear in the number of frames.
+Compared with a hand-written Schur-complement LM on the joint problem this
+keeps the solver (damping, acceptance, termination, result codes) in
+optimistix, keeps the fixed reference camera out of the optimised vector by
+construction, and every outer step sees poses at their optimum (steps on
+the cameras are not limited by pose nonlinearity). The two share the
+linear algebra: the reduced normal matrix *is* the Schur complement. The
+cost per outer step is O(N) — a few inner Gauss–Newton passes plus one
+13-column linearisation — hence linear in the number of frames.
+
+Termination: optimistix's Cauchy test acts on ``theta`` (rad, mm, log size;
+``outer_rtol``/``outer_atol``) and on ``y``: its last entry is
+``sqrt(2 cost)``, so the ``y`` test includes a relative cost-change test,
+and its first entries (the gradient in whitened coordinates) go to zero.
 
 With plug-in residuals that couple the objects of a group (the joint-limit
 prior couples the markers of a frame), the inner blocks become dense
@@ -41,7 +53,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -49,27 +61,175 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from .problem import (BAArrays, BAConfig, cameras, full_residuals, gather_xi, n_theta, obs_errors_at, obs_residuals,
-                      obs_residuals_at, prior_residuals)
+from .model import MIN_DEPTH_MM, distort_project_cf, hat, mm, mv, robust_factor_sq
+from .problem import BAArrays, BAConfig, cameras, full_residuals, n_theta, object_poses, prior_residuals
 
-__all__ = ["BASolution", "solve", "solve_inner", "make_solver", "inner_solution"]
+__all__ = ["BASolution", "ObsConst", "obs_constants", "solve", "solve_inner", "reduced_system", "make_solver"]
 
 
-def _obs_lin(xi: jnp.ndarray, cams: tuple, a: BAArrays, cfg: BAConfig):
-    """Residuals (8, N) and their Jacobian (6, 8, N) wrt each observation's own object."""
-    xi_obs = gather_xi(xi, a)
-    # IRLS form: the robust factors are held fixed in the Jacobian (J = s · de/dxi),
-    # which converges much faster than differentiating the factor; the cost
-    # checks use the true robust cost. Linearize once and push the 6 unit
-    # tangents through separately (on CPU ~4x faster than vmapping the JVP).
-    (e, s), f_lin = jax.linearize(lambda x: obs_errors_at(x, cams, a, cfg), xi_obs)
-    r = e * s
-    J = jnp.stack([f_lin(jnp.zeros_like(xi_obs).at[k].set(1.0))[0] * s for k in range(6)])
-    return r, J
+def _cross(p, q):
+    return [p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]]
+
+
+class ObsConst(NamedTuple):
+    """Per-observation constants, gathered once per solve (component first, N last).
+
+    Attributes:
+        X: (3, 4, N) corners in the object frame (mm). uv: (2, 4, N) observed pixels.
+        w: (N,) weights. fx, fy: (N,) focal lengths × ``focal_per_sigma`` (px; × σ_c at
+        use). cx, cy: (N,) principal point. k: 14 × (N,) distortion coefficients.
+        cam: (N,) camera; obj: (N,) object (``group · P + object``); objcam: ``obj · C + cam``.
+    """
+
+    X: jnp.ndarray
+    uv: jnp.ndarray
+    w: jnp.ndarray
+    fx: jnp.ndarray
+    fy: jnp.ndarray
+    cx: jnp.ndarray
+    cy: jnp.ndarray
+    k: tuple
+    cam: jnp.ndarray
+    obj: jnp.ndarray
+    objcam: jnp.ndarray
+
+
+def obs_constants(a: BAArrays) -> ObsConst:
+    """Gather the loop-invariant per-observation data of ``a`` (see :class:`ObsConst`)."""
+    P = a.Ro0.shape[1]
+    C = a.fx.shape[0]
+    c = a.obs_cam
+    obj = a.obs_group * P + a.obs_obj
+    return ObsConst(X=a.geometry[:, :, a.obs_part], uv=a.obs_uv, w=a.obs_w,
+                    fx=a.fx[c] * a.focal_per_sigma, fy=a.fy[c] * a.focal_per_sigma, cx=a.cx[c], cy=a.cy[c],
+                    k=tuple(a.dist[i, c] for i in range(a.dist.shape[0])), cam=c, obj=obj, objcam=obj * C + c)
+
+
+def _cam_obs(theta: jnp.ndarray, a: BAArrays, ob: ObsConst):
+    """Each observation's camera: R_c (3, 3, N), t_c (3, N), focal lengths fx, fy (N,) (px)."""
+    R_c, t_c, sigma = cameras(theta, a)
+    s = sigma[ob.cam]
+    return jnp.moveaxis(R_c, 0, -1)[..., ob.cam], t_c.T[:, ob.cam], ob.fx * s, ob.fy * s
+
+
+def _obj_obs(xi: jnp.ndarray, a: BAArrays, ob: ObsConst):
+    """Each observation's object pose (object→reference): R (3, 3, N), t (3, N)."""
+    R, t = object_poses(xi.reshape(-1, 6), a.Ro0.reshape(-1, 3, 3), a.to0.reshape(-1, 3))
+    return jnp.moveaxis(R, 0, -1)[..., ob.obj], t.T[:, ob.obj]
+
+
+def _linearize(obj, camo, ob: ObsConst, cfg: BAConfig, loss_scale, with_cam: bool):
+    """Corner errors and their analytic Jacobians.
+
+    Returns ``(e, s, ds, J)``: pixel errors e (8, N) (u of corners 0–3, then
+    v), robust × weight factor ``s(n²)`` and its derivative ``ds/dn²`` (8, N)
+    (per corner, repeated for u and v), and the Jacobian of ``e`` (k, 8, N)
+    with k columns: 6 for the object's local pose perturbation
+    (``R_o ← exp(φ) R_o``, ``t_o ← t_o + dt``, reference frame), then with
+    ``with_cam`` 7 for the camera's (``R_c ← exp(φ_c) R_c``, ``t_c ← t_c + ε``,
+    ``σ_c ← σ_c e^{du}``). Only the distortion's 2 × 2 Jacobian comes from
+    forward-mode AD (so every OpenCV term, tilt included, is covered); the
+    rest is the chain rule written out.
+    """
+    Ro, to = obj
+    Rc, tc, fx, fy = camo
+    X = ob.X
+    Q = [Ro[i, 0] * X[0] + Ro[i, 1] * X[1] + Ro[i, 2] * X[2] for i in range(3)]     # R_o X (reference frame)
+    Pr = [Q[i] + to[i] for i in range(3)]
+    Yr = [Rc[i, 0] * Pr[0] + Rc[i, 1] * Pr[1] + Rc[i, 2] * Pr[2] for i in range(3)]  # R_c P
+    z = Yr[2] + tc[2]
+    front = z > MIN_DEPTH_MM
+    iz = 1.0 / jnp.where(front, z, MIN_DEPTH_MM)
+    x, y = (Yr[0] + tc[0]) * iz, (Yr[1] + tc[1]) * iz
+
+    def dist(x_, y_):
+        return distort_project_cf(x_, y_, 1.0, 1.0, 1.0, 0.0, 0.0, ob.k, tilt=cfg.tilt)
+
+    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
+    (xd, yd), (xdx, ydx) = jax.jvp(dist, (x, y), (one, zero))
+    _, (xdy, ydy) = jax.jvp(dist, (x, y), (zero, one))
+    u = fx * xd + ob.cx
+    v = fy * yd + ob.cy
+    eu, ev = u - ob.uv[0], v - ob.uv[1]
+    au = [fx * xdx * iz, fx * xdy * iz]
+    au.append(-(au[0] * x + au[1] * y) * front)
+    av = [fy * ydx * iz, fy * ydy * iz]
+    av.append(-(av[0] * x + av[1] * y) * front)
+    bu = [au[0] * Rc[0, j] + au[1] * Rc[1, j] + au[2] * Rc[2, j] for j in range(3)]   # a R_c
+    bv = [av[0] * Rc[0, j] + av[1] * Rc[1, j] + av[2] * Rc[2, j] for j in range(3)]
+    Ju = _cross(Q, bu) + bu
+    Jv = _cross(Q, bv) + bv
+    if with_cam:
+        Ju = Ju + _cross(Yr, au) + au + [u - ob.cx]
+        Jv = Jv + _cross(Yr, av) + av + [v - ob.cy]
+    n2 = eu * eu + ev * ev
+    s, ds = jax.jvp(lambda q: robust_factor_sq(q, cfg.loss, loss_scale), (n2,), (jnp.ones_like(n2),))
+    s, ds = s * ob.w, ds * ob.w
+    J = jnp.concatenate([jnp.stack(Ju), jnp.stack(Jv)], axis=1)                     # (k, 8, N)
+    # Materialise here: otherwise XLA fuses the whole projection into each of the
+    # sums that consume these columns and recomputes it for every one.
+    return jax.lax.optimization_barrier((jnp.concatenate([eu, ev]), jnp.concatenate([s, s]),
+                                         jnp.concatenate([ds, ds]), J))
+
+
+def _pose_chart(xi: jnp.ndarray) -> jnp.ndarray:
+    """(B, 6) increments → (B, 6, 6) d(local perturbation)/d(xi) = diag(J_l(w), I).
+
+    ``exp(w + dw) ≈ exp(J_l(w) dw) exp(w)`` with the SO(3) left Jacobian
+    ``J_l = I + (1 − cos θ)/θ² [w]× + (θ − sin θ)/θ³ [w]×²``.
+    """
+    w = xi[:, :3]
+    th2 = jnp.sum(w * w, axis=-1)
+    small = th2 < 1e-8
+    th2s = jnp.where(small, 1.0, th2)
+    th = jnp.sqrt(th2s)
+    ca = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
+    cb = jnp.where(small, 1.0 / 6.0 - th2 / 120.0, (th - jnp.sin(th)) / (th2s * th))
+    W = hat(w)
+    Jl = jnp.eye(3, dtype=xi.dtype) + ca[:, None, None] * W + cb[:, None, None] * mm(W, W)
+    L = jnp.zeros((xi.shape[0], 6, 6), xi.dtype).at[:, :3, :3].set(Jl)
+    return L.at[:, 3:, 3:].set(jnp.eye(3, dtype=xi.dtype))
+
+
+def _mT(A):
+    return jnp.swapaxes(A, -1, -2)
+
+
+def _spd_solve(A: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """Solve SPD systems A (B, n, n) x = b (B, n, k).
+
+    For n ≤ 6 an unrolled Cholesky on (B,) component arrays (XLA on CPU runs
+    batched LAPACK calls one small matrix at a time); larger n (dense groups
+    with plug-ins) ``jnp.linalg.solve``.
+    """
+    n, k = A.shape[-1], b.shape[-1]
+    if n > 6:
+        return jnp.linalg.solve(A, b)
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = A[:, j, j] - sum(L[j][m] * L[j][m] for m in range(j))
+        L[j][j] = jnp.sqrt(jnp.maximum(d, 1e-300))
+        inv = 1.0 / L[j][j]
+        for i in range(j + 1, n):
+            L[i][j] = (A[:, i, j] - sum(L[i][m] * L[j][m] for m in range(j))) * inv
+    y = [None] * n
+    for i in range(n):
+        y[i] = (b[:, i, :] - sum(L[i][m][:, None] * y[m] for m in range(i))) / L[i][i][:, None]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[m][i][:, None] * x[m] for m in range(i + 1, n))) / L[i][i][:, None]
+    return jnp.stack(x, axis=1)
+
+
+def _damped(H: jnp.ndarray, lam: jnp.ndarray) -> jnp.ndarray:
+    """``H + λ (diag H + ε) + ε`` on the diagonal, λ (B,)."""
+    d = jnp.diagonal(H, axis1=-2, axis2=-1)
+    eps = 1e-9 * jnp.max(d, axis=-1, keepdims=True) + 1e-12
+    return H + jnp.eye(H.shape[-1], dtype=H.dtype) * (lam[:, None, None] * (d + eps)[..., None, :] + eps[..., None])
 
 
 def _prior_lin(xi: jnp.ndarray, a: BAArrays, cfg: BAConfig):
-    """Plug-in residuals (G, n) and their Jacobian (G, n, 6P) wrt the group's poses."""
+    """Plug-in residuals (G, n) and their Jacobian (G, n, 6P) wrt the group's increments."""
     G, P = xi.shape[:2]
 
     def jv(v):
@@ -80,72 +240,57 @@ def _prior_lin(xi: jnp.ndarray, a: BAArrays, cfg: BAConfig):
     return rp, Jp
 
 
-def _assemble(J: jnp.ndarray, v: jnp.ndarray, a: BAArrays, G: int, P: int):
-    """Σ over observations of Jᵀ J and Jᵀ v into per-object blocks (G·P, 6, 6), (G·P, 6)."""
-    o = a.obs_group * P + a.obs_obj
-    N = o.shape[0]
-    Jr = [J[:, k] for k in range(J.shape[1])]                           # 8 × (6, N); unrolled sums (see model.mm_cf)
-    JJ = sum(jk[:, None] * jk[None, :] for jk in Jr).reshape(36, N).T  # (N, 36)
-    Jv = sum(jk * v[k] for k, jk in enumerate(Jr)).T                    # (N, 6)
-    H = jax.ops.segment_sum(JJ, o, num_segments=G * P).reshape(G * P, 6, 6)
-    g = jax.ops.segment_sum(Jv, o, num_segments=G * P)
-    return H, g
+def _groups(xi, a, cfg, H, g, cost, B=None):
+    """Per-object blocks in xi coordinates → per-group systems (with plug-ins: dense 6P blocks).
 
-
-def _group_system(xi, cams, a, cfg, v=None):
-    """Normal equations per group.
-
-    Returns ``(H, g, cost)`` with H (G, 6P, 6P) — block-diagonal (G·P, 6, 6)
-    stored as (G, P, 6, 6) when there are no plug-ins — gradient (G, 6P)
-    (``Jᵀ v`` when ``v`` (8, N) is given instead of the residuals) and cost (G,).
+    H (GP, 6, 6), g (GP, 6), cost (GP,), B (GP, 6, m) in the objects' local
+    coordinates. Returns H (G', n, n), g (G', n), cost (G,), B (G', n, m)
+    with G' = G·P, n = 6 without plug-ins, G' = G, n = 6P with them.
     """
     G, P = xi.shape[:2]
-    r, J = _obs_lin(xi, cams, a, cfg)
-    Ho, go = _assemble(J, r if v is None else v, a, G, P)
-    cost = jax.ops.segment_sum(jnp.sum(r * r, axis=0), a.obs_group, num_segments=G)
+    Lo = _pose_chart(xi.reshape(-1, 6))
+    LT = _mT(Lo)
+    H = mm(mm(LT, H), Lo)
+    g = mv(LT, g)
+    B = None if B is None else mm(LT, B)
+    cost = cost.reshape(G, P).sum(axis=1)
     if not cfg.priors:
-        return Ho.reshape(G, P, 6, 6), go.reshape(G, P * 6), cost
+        return H, g, cost, B
     rp, Jp = _prior_lin(xi, a, cfg)
     eyeP = jnp.eye(P, dtype=xi.dtype)
-    H = jnp.einsum("gpij,pq->gpiqj", Ho.reshape(G, P, 6, 6), eyeP).reshape(G, 6 * P, 6 * P)
-    H = H + jnp.einsum("gki,gkj->gij", Jp, Jp)
-    g = go.reshape(G, 6 * P)
-    if v is None:
-        g = g + jnp.einsum("gki,gk->gi", Jp, rp)
-        cost = cost + jnp.sum(rp * rp, axis=1)
-    return H, g, cost
+    Hd = jnp.einsum("gpij,pq->gpiqj", H.reshape(G, P, 6, 6), eyeP).reshape(G, 6 * P, 6 * P)
+    Hd = Hd + jnp.einsum("gki,gkj->gij", Jp, Jp)
+    gd = g.reshape(G, 6 * P) + jnp.einsum("gki,gk->gi", Jp, rp)
+    cost = cost + 0.5 * jnp.sum(rp * rp, axis=1)
+    Bd = None if B is None else B.reshape(G, 6 * P, B.shape[-1])
+    return Hd, gd, cost, Bd
 
 
-def _solve_blocks(H: jnp.ndarray, g: jnp.ndarray, lam: jnp.ndarray, dense: bool) -> jnp.ndarray:
-    """Solve ``(H + λ (diag H + ε)) δ = g`` per group; H (G, P, 6, 6) or (G, n, n)."""
-    G = g.shape[0]
-    if dense:
-        d = jnp.diagonal(H, axis1=-2, axis2=-1)
-        eps = 1e-9 * jnp.max(d, axis=-1, keepdims=True) + 1e-12
-        A = H + jnp.eye(H.shape[-1], dtype=H.dtype) * (lam[:, None, None] * (d + eps)[..., None, :] + eps[..., None])
-        return jnp.linalg.solve(A, g[..., None])[..., 0]
-    P = H.shape[1]
-    d = jnp.diagonal(H, axis1=-2, axis2=-1)                          # (G, P, 6)
-    eps = 1e-9 * jnp.max(d, axis=-1, keepdims=True) + 1e-12
-    A = H + jnp.eye(6, dtype=H.dtype) * (lam[:, None, None, None] * (d + eps)[..., None, :] + eps[..., None])
-    L = jnp.linalg.cholesky(A)
-    b = g.reshape(G, P, 6, 1)
-    y = jax.scipy.linalg.solve_triangular(L, b, lower=True)
-    x = jax.scipy.linalg.solve_triangular(jnp.swapaxes(L, -1, -2), y, lower=False)
-    return x.reshape(G, P * 6)
+def _inner_system(xi, camo, a, cfg, ob, sorted_):
+    """IRLS normal equations of the pose problem at fixed cameras.
+
+    Weights ``w = ρ'(n)/n`` per corner (= ``s² + 2 n² s s'``) so the fixed
+    point is the robust cost's stationary point. Returns
+    ``(H, g, cost)`` per group (see :func:`_groups`), cost = ``0.5 Σ r²``.
+    """
+    G, P = xi.shape[:2]
+    e, s, ds, J = _linearize(_obj_obs(xi, a, ob), camo, ob, cfg, a.loss_scale, False)
+    w = s * s + 2.0 * (e[:4] ** 2 + e[4:] ** 2)[jnp.array([0, 1, 2, 3, 0, 1, 2, 3])] * s * ds
+    Jw = J * w[None]
+    H = sum(Jw[:, None, r] * J[None, :, r] for r in range(8)).reshape(36, -1)     # unrolled: one fused loop
+    g = sum(Jw[:, r] * e[r] for r in range(8))
+    c = 0.5 * sum(s[r] * s[r] * e[r] * e[r] for r in range(8))
+    V = jax.lax.optimization_barrier(jnp.concatenate([H, g, c[None]], axis=0))
+    S = jax.ops.segment_sum(V.T, ob.obj, num_segments=G * P, indices_are_sorted=sorted_)
+    return _groups(xi, a, cfg, S[:, :36].reshape(-1, 6, 6), S[:, 36:42], S[:, 42])[:3]
 
 
-def _group_cost(xi, cams, a, cfg):
-    G = xi.shape[0]
-    r = obs_residuals_at(gather_xi(xi, a), cams, a, cfg)
-    cost = jax.ops.segment_sum(jnp.sum(r * r, axis=0), a.obs_group, num_segments=G)
-    if cfg.priors:
-        cost = cost + jnp.sum(prior_residuals(xi, a, cfg) ** 2, axis=1)
-    return cost
+def solve_inner(theta: jnp.ndarray, xi0: jnp.ndarray, a: BAArrays, cfg: BAConfig,
+                ob: ObsConst | None = None, sorted_: bool = False):
+    """Per-group Levenberg–Marquardt (IRLS Gauss–Newton) on the object poses for fixed cameras.
 
-
-def solve_inner(theta: jnp.ndarray, xi0: jnp.ndarray, a: BAArrays, cfg: BAConfig):
-    """Per-group LM on the object poses for fixed cameras.
+    One linearisation per iteration: the trial point's system doubles as
+    the next step's when it is accepted.
 
     Args:
         theta: (n_theta,) camera parameters.
@@ -154,59 +299,128 @@ def solve_inner(theta: jnp.ndarray, xi0: jnp.ndarray, a: BAArrays, cfg: BAConfig
     Returns:
         ``(xi, n_iters, converged (G,))``.
     """
+    ob = obs_constants(a) if ob is None else ob
     G, P = xi0.shape[:2]
-    dense = bool(cfg.priors)
-    cams = cameras(theta, a)
-    cost0 = _group_cost(xi0, cams, a, cfg)
+    camo = _cam_obs(theta, a, ob)
+    nb = G if cfg.priors else G * P                     # independent blocks
+
+    def system(xi):
+        H, g, cost = _inner_system(xi, camo, a, cfg, ob, sorted_)
+        return H, g, cost
+
+    def to_blocks(v):                                   # (G,) group flags → (nb,)
+        return v if nb == G else jnp.repeat(v, P)
 
     def cond(s):
-        it, _, _, _, done = s
-        return (it < cfg.inner_max_iters) & ~jnp.all(done)
+        return (s[0] < cfg.inner_max_iters) & ~jnp.all(s[-1])
 
     def body(s):
-        it, xi, lam, cost, done = s
-        H, g, _ = _group_system(xi, cams, a, cfg)
-        delta = -_solve_blocks(H, g, lam, dense).reshape(G, P, 6)
+        it, xi, lam, cost, H, g, done = s
+        delta = -_spd_solve(_damped(H, to_blocks(lam)), g[..., None])[..., 0].reshape(G, P, 6)
         delta = jnp.where(done[:, None, None], 0.0, delta)
         xi_new = xi + delta
-        cost_new = _group_cost(xi_new, cams, a, cfg)
-        acc = (cost_new <= cost) & jnp.isfinite(cost_new) & ~done
+        H_n, g_n, cost_n = system(xi_new)
+        acc = (cost_n <= cost) & jnp.isfinite(cost_n) & ~done
         step = jnp.max(jnp.abs(delta), axis=(1, 2))
-        flat = jnp.abs(cost - cost_new) <= 1e-11 * cost
+        flat = jnp.abs(cost - cost_n) <= 1e-11 * cost
         done = done | (acc & (step < cfg.inner_tol)) | flat | (lam > 1e10) | (cost <= 1e-30)
+        ab = to_blocks(acc)
         xi = jnp.where(acc[:, None, None], xi_new, xi)
-        cost = jnp.where(acc, cost_new, cost)
+        H = jnp.where(ab[:, None, None], H_n, H)
+        g = jnp.where(ab[:, None], g_n, g)
+        cost = jnp.where(acc, cost_n, cost)
         lam = jnp.where(acc, jnp.maximum(lam / 3.0, 1e-9), lam * 5.0)
-        return it + 1, xi, lam, cost, done
+        return it + 1, xi, lam, cost, H, g, done
 
-    init = (jnp.asarray(0), xi0, jnp.full((G,), 1e-3, xi0.dtype), cost0, jnp.zeros((G,), bool))
-    it, xi, lam, cost, done = jax.lax.while_loop(cond, body, init)
+    H0, g0, c0 = system(xi0)
+    init = (jnp.asarray(0), xi0, jnp.full((G,), 1e-3, xi0.dtype), c0, H0, g0, jnp.zeros((G,), bool))
+    it, xi, _, _, _, _, done = jax.lax.while_loop(cond, body, init)
     return xi, it, done
 
 
-def inner_solution(cfg: BAConfig):
-    """``xi*(theta, xi0, a)`` with an implicit (Gauss–Newton) JVP in ``theta``.
+def _camera_chart(theta: jnp.ndarray, a: BAArrays) -> jnp.ndarray:
+    """(C·7, n_theta): d(camera local perturbation (φ_c, ε_c, du_c))/dθ at ``theta``."""
+    R0, _, _ = cameras(theta, a)
 
-    Tangents of ``xi0`` and of the arrays ``a`` are ignored (they are data).
+    def local(th):
+        R, t, sig = cameras(th, a)
+        M = mm(R, _mT(R0))
+        phi = 0.5 * jnp.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], -1)
+        return jnp.concatenate([phi, t, jnp.log(sig)[:, None]], axis=1)          # (C, 7)
+
+    J = jax.jacfwd(local)(theta)                                                 # (C, 7, n_theta)
+    return J.reshape(-1, theta.shape[0])
+
+
+def reduced_system(theta: jnp.ndarray, xi: jnp.ndarray, a: BAArrays, cfg: BAConfig, ob: ObsConst,
+                   sorted_: bool = False, sensitivity: bool = False):
+    """Gauss–Newton normal equations of the variable-projection problem at (theta, xi = xi*(theta)).
+
+    With ``J_c``, ``J_x`` the Jacobians of all residuals wrt cameras and poses,
+    the reduced Jacobian is ``J_red = J_c − J_x H⁻¹ B`` (``H = J_xᵀ J_x``
+    block-diagonal per group, ``B = J_xᵀ J_c``), so
+
+        ``J_redᵀ J_red = J_cᵀ J_c − Bᵀ H⁻¹ B``  (the Schur complement),
+        ``J_redᵀ r = J_cᵀ r − Bᵀ H⁻¹ J_xᵀ r``,
+
+    assembled from per-observation (8 × 13) blocks with segment sums; no
+    Jacobian over all residuals is ever formed. The residual Jacobian is the
+    exact one of ``r = s(|e|²) e`` (robust factor differentiated).
+
+    Returns:
+        ``S`` (n_theta, n_theta), ``grad`` (n_theta,), ``cost`` = 0.5 Σ r² (plug-ins included);
+        with ``sensitivity`` also ``dxi*/dtheta`` (G, P, 6, n_theta) (implicit
+        function theorem, Gauss–Newton form ``−H⁻¹ B``).
     """
+    G, P = xi.shape[:2]
+    C = a.fx.shape[0]
+    e, s, ds, J = _linearize(_obj_obs(xi, a, ob), _cam_obs(theta, a, ob), ob, cfg, a.loss_scale, True)
+    eu, ev, su, dsu = e[:4], e[4:], s[:4], ds[:4]
+    Wuu, Wuv, Wvv = su + 2.0 * dsu * eu * eu, 2.0 * dsu * eu * ev, su + 2.0 * dsu * ev * ev
+    Jr = jax.lax.optimization_barrier(jnp.concatenate([Wuu * J[:, :4] + Wuv * J[:, 4:], Wuv * J[:, :4] + Wvv * J[:, 4:]],
+                                                      axis=1))                       # (13, 8, N) of r = s e
+    r = s * e
+    Jp, Jc = Jr[:6], Jr[6:]
+    Vo = jnp.concatenate([sum(Jp[:, None, k] * Jp[None, :, k] for k in range(8)).reshape(36, -1),
+                          sum(Jp[:, k] * r[k] for k in range(8)), 0.5 * sum(r[k] * r[k] for k in range(8))[None]])
+    Vb = sum(Jp[:, None, k] * Jc[None, :, k] for k in range(8)).reshape(42, -1)
+    Vc = jnp.concatenate([sum(Jc[:, None, k] * Jc[None, :, k] for k in range(8)).reshape(49, -1),
+                          sum(Jc[:, k] * r[k] for k in range(8))])
+    Vo, Vb, Vc = jax.lax.optimization_barrier((Vo, Vb, Vc))
+    So = jax.ops.segment_sum(Vo.T, ob.obj, num_segments=G * P, indices_are_sorted=sorted_)
+    Sb = jax.ops.segment_sum(Vb.T, ob.objcam, num_segments=G * P * C, indices_are_sorted=sorted_)
+    Sc = jax.ops.segment_sum(Vc.T, ob.cam, num_segments=C)
+    Hx = So[:, :36].reshape(-1, 6, 6)
+    Bx = jnp.swapaxes(Sb.reshape(G * P, C, 6, 7), 1, 2).reshape(G * P, 6, C * 7)
+    Hg, gg, cost, Bg = _groups(xi, a, cfg, Hx, So[:, 36:42], So[:, 42], Bx)
+    U = Sc[:, :49].reshape(C, 7, 7)
+    Ublk = jnp.einsum("cij,cd->cidj", U, jnp.eye(C, dtype=U.dtype)).reshape(C * 7, C * 7)
+    gc = Sc[:, 49:56].reshape(-1)
+    sol = _spd_solve(Hg, jnp.concatenate([Bg, gg[..., None]], axis=-1))
+    M, h = sol[..., :-1], sol[..., -1]
+    S_loc = Ublk - jnp.einsum("gik,gil->kl", Bg, M)
+    g_loc = gc - jnp.einsum("gik,gi->k", Bg, h)
+    L = _camera_chart(theta, a)
+    S = L.T @ S_loc @ L
+    out = (0.5 * (S + S.T), L.T @ g_loc, jnp.sum(cost))
+    if sensitivity:
+        out = out + (-(M @ L).reshape(G, P, 6, -1),)
+    return out
 
-    @jax.custom_jvp
-    def xi_star(theta, xi0, a):
-        return solve_inner(theta, xi0, a, cfg)[0]
 
-    @xi_star.defjvp
-    def _jvp(primals, tangents):
-        theta, xi0, a = primals
-        dtheta = tangents[0]
-        xi = xi_star(theta, xi0, a)
-        G, P = xi.shape[:2]
-        cams = cameras(theta, a)
-        _, du = jax.jvp(lambda th: obs_residuals(th, xi, a, cfg), (theta,), (dtheta,))
-        H, rhs, _ = _group_system(xi, cams, a, cfg, v=du)
-        dxi = -_solve_blocks(H, rhs, jnp.zeros((G,), xi.dtype), bool(cfg.priors)).reshape(G, P, 6)
-        return xi, dxi
+def _sqrt_form(S: jnp.ndarray, grad: jnp.ndarray, cost: jnp.ndarray):
+    """Square-root information form: ``y = [Lᵀ-coordinates of the gradient; ρ]`` and ``L`` (S = L Lᵀ).
 
-    return xi_star
+    ``J_v = [Lᵀ; 0]`` and ``y = [L⁻¹ grad; sqrt(2 cost − |L⁻¹ grad|²)]``
+    satisfy ``J_vᵀ J_v = S``, ``J_vᵀ y = grad`` and ``½|y|² = cost``: the
+    Gauss–Newton model ``½|y + J_v δ|²`` equals ``½|r + J_red δ|²`` for all δ.
+    """
+    d = jnp.diagonal(S)
+    Sj = S + jnp.eye(S.shape[0], dtype=S.dtype) * (1e-12 * jnp.max(d) + 1e-300)
+    L = jnp.linalg.cholesky(Sj)
+    rt = jax.scipy.linalg.solve_triangular(L, grad, lower=True)
+    rho = jnp.sqrt(jnp.maximum(2.0 * cost - jnp.sum(rt * rt), 0.0))
+    return jnp.concatenate([rt, rho[None]]), L
 
 
 @dataclass
@@ -241,31 +455,64 @@ class BASolution:
     stages: list | None = None
 
 
-def make_solver(cfg: BAConfig):
-    """The jittable solve ``run(theta0, xi0, a) -> (theta, xi, result, n_steps, cost0, cost, conv, xi_start)``."""
-    xi_star = inner_solution(cfg)
+def make_solver(cfg: BAConfig, obs_sorted: bool = False):
+    """The jittable solve ``run(theta0, xi0, a) -> (theta, xi, result, n_steps, cost0, cost, conv, xi_start)``.
+
+    Args:
+        cfg: static settings.
+        obs_sorted: the observations are sorted by object (``obs_group · P +
+            obs_obj``) and, within an object, by camera (faster segment sums).
+    """
     lm = optx.LevenbergMarquardt(rtol=cfg.outer_rtol, atol=cfg.outer_atol,
                                  linear_solver=lx.Normal(lx.Cholesky()))
 
+    @jax.custom_jvp
+    def reduced(theta, start, a, ob):
+        return _reduced_primal(theta, start, a, ob)[0]
+
+    def _reduced_primal(theta, start, a, ob):
+        # inner start: the poses at theta_a moved by their first-order sensitivity
+        theta_a, xi_a, D = start
+        xi0 = xi_a + D @ (theta - theta_a)
+        xi = solve_inner(theta, xi0, a, cfg, ob, obs_sorted)[0]
+        S, grad, cost = reduced_system(theta, xi, a, cfg, ob, obs_sorted)
+        return _sqrt_form(S, grad, cost)
+
+    @reduced.defjvp
+    def _reduced_jvp(primals, tangents):
+        # Gauss–Newton Jacobian of the square-root form (see the module docstring);
+        # tangents of start / a / ob are data and ignored.
+        y, L = _reduced_primal(*primals)
+        dtheta = tangents[0]
+        return y, jnp.concatenate([L.T @ dtheta, jnp.zeros((1,), y.dtype)])
+
     def fn(theta, args):
-        xi0, a = args
-        xi = xi_star(theta, xi0, a)
-        return full_residuals(theta, xi, a, cfg), None
+        start, a, ob = args
+        return reduced(theta, start, a, ob), None
 
     def run(theta0, xi0, a):
-        xi_a = solve_inner(theta0, xi0, a, cfg)[0]
+        ob = obs_constants(a)
+        xi_a = solve_inner(theta0, xi0, a, cfg, ob, obs_sorted)[0]
         cost0 = 0.5 * jnp.sum(full_residuals(theta0, xi_a, a, cfg) ** 2)
         if theta0.shape[0] == 0:
             theta, result, steps = theta0, optx.RESULTS.successful, jnp.asarray(0)
         else:
-            sol = optx.least_squares(fn, lm, theta0, args=(xi_a, a), has_aux=True,
+            D = reduced_system(theta0, xi_a, a, cfg, ob, obs_sorted, sensitivity=True)[3]
+            sol = optx.least_squares(fn, lm, theta0, args=((theta0, xi_a, D), a, ob), has_aux=True,
                                      max_steps=cfg.outer_max_steps, throw=False)
             theta, result, steps = sol.value, sol.result, sol.stats["num_steps"]
-        xi, _, conv = solve_inner(theta, xi_a, a, cfg)
+        xi, _, conv = solve_inner(theta, xi_a, a, cfg, ob, obs_sorted)
         cost = 0.5 * jnp.sum(full_residuals(theta, xi, a, cfg) ** 2)
         return theta, xi, result, steps, cost0, cost, jnp.mean(conv.astype(theta.dtype)), xi_a
 
     return run
+
+
+def _obs_sorted(a: BAArrays) -> bool:
+    P = int(a.Ro0.shape[1])
+    C = int(a.fx.shape[0])
+    key = (np.asarray(a.obs_group) * P + np.asarray(a.obs_obj)) * C + np.asarray(a.obs_cam)
+    return bool(np.all(np.diff(key) >= 0))
 
 
 def solve(a: BAArrays, cfg: BAConfig, theta0: np.ndarray | None = None,
@@ -284,31 +531,38 @@ def solve(a: BAArrays, cfg: BAConfig, theta0: np.ndarray | None = None,
     stages = [float(cfg.loss_scale_px)]
     if cfg.loss != "linear" and cfg.warmup_scale_px > cfg.loss_scale_px:
         stages.insert(0, float(cfg.warmup_scale_px))
+    from .problem import raw_errors
+
+    def final_cost(t_, x_, a_):
+        return 0.5 * jnp.sum(full_residuals(t_, x_, a_, cfg) ** 2)
+
+    def max_err2(t_, x_, a_):
+        return jnp.max(jnp.sum(raw_errors(t_, x_, a_, cfg) ** 2, -1))
+
     t0 = time.perf_counter()
-    compiled = jax.jit(make_solver(cfg)).lower(theta0, xi0, dataclasses.replace(a, loss_scale=jnp.asarray(1.0))).compile()
+    a1 = dataclasses.replace(a, loss_scale=jnp.asarray(1.0))
+    compiled = jax.jit(make_solver(cfg, _obs_sorted(a))).lower(theta0, xi0, a1).compile()
+    cost_fn = jax.jit(final_cost).lower(theta0, xi0, a1).compile()
+    err_fn = jax.jit(max_err2).lower(theta0, xi0, a1).compile() if len(stages) > 1 else None
     t1 = time.perf_counter()
     theta, xi = theta0, xi0
     steps_total, xi_start = 0, None
-    from .problem import raw_errors
 
     run_stages = []
     for k, sc in enumerate(stages):
         if k > 0 and cfg.loss == "huber":
             # Huber equals least squares wherever every corner error is below δ: if that
             # holds at the warm-up optimum, it is the Huber optimum too (skip the stage).
-            e = jax.jit(lambda t_, x_, a_: jnp.max(jnp.sum(raw_errors(t_, x_, a_, cfg) ** 2, -1)))(theta, xi, a)
-            if float(e) < sc * sc:
+            if float(err_fn(theta, xi, a1)) < sc * sc:
                 continue
         out = jax.block_until_ready(compiled(theta, xi, dataclasses.replace(a, loss_scale=jnp.asarray(sc))))
         theta, xi, result, steps, c0, cost, conv, xa = out
         steps_total += int(steps)
         xi_start = xa if xi_start is None else xi_start
         run_stages.append(sc)
-    cost = float(jax.jit(lambda t_, x_, a_: 0.5 * jnp.sum(full_residuals(t_, x_, a_, cfg) ** 2))(
-        theta, xi, dataclasses.replace(a, loss_scale=jnp.asarray(stages[-1]))))
     a_final = dataclasses.replace(a, loss_scale=jnp.asarray(stages[-1]))
-    cost0 = float(jax.jit(lambda t_, x_, a_: 0.5 * jnp.sum(full_residuals(t_, x_, a_, cfg) ** 2))(
-        theta0, xi_start, a_final))
+    cost = float(cost_fn(theta, xi, a_final))
+    cost0 = float(cost_fn(theta0, xi_start, a_final))
     t2 = time.perf_counter()
     ok = bool(result == optx.RESULTS.successful)
     msg = "successful" if ok else _result_name(result)
