@@ -133,15 +133,16 @@ def square_homography(xy: torch.Tensor, half_size: float = 1.0) -> torch.Tensor:
 
 
 def _ippe_components(x: torch.Tensor, y: torch.Tensor, marker_size_mm: float):
-    """IPPE-square on planar layout: x, y are (4, n) normalised corner coordinates.
+    """IPPE-square on planar layout: x, y are the 4 corners' (n,) normalised coordinates (a (4, n) tensor or a
+    sequence of four (n,) tensors — separate tensors let ``torch.compile`` fuse the whole kernel into one loop).
 
     Returns the two solutions as ``R = Rc ± Rs`` (each (3, 3, n) stacks of
     components) and their translations (2, 3, n), plus the per-entry moments
     needed for the reprojection error. Flat, contiguous (n,) arithmetic only.
     """
     hs = marker_size_mm / 2.0
-    x0, x1, x2, x3 = x.unbind(0)
-    y0, y1, y2, y3 = y.unbind(0)
+    x0, x1, x2, x3 = x
+    y0, y1, y2, y3 = y
     # homography canonical square -> image (square_homography, inlined on components)
     dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
     dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
@@ -191,12 +192,12 @@ def _ippe_components(x: torch.Tensor, y: torch.Tensor, marker_size_mm: float):
     # translation: closed-form linear least squares over the corners, for both solutions
     ox = (-hs, hs, hs, -hs)
     oy = (hs, hs, -hs, -hs)
-    q2 = x * x + y * y
+    q2 = [x[i] * x[i] + y[i] * y[i] for i in range(4)]
     sux = sum(ox[i] * x[i] for i in range(4)); suy = sum(oy[i] * x[i] for i in range(4))
     svx = sum(ox[i] * y[i] for i in range(4)); svy = sum(oy[i] * y[i] for i in range(4))
     sqx = sum(ox[i] * q2[i] for i in range(4)); sqy = sum(oy[i] * q2[i] for i in range(4))
-    su, sv = x.sum(0), y.sum(0)
-    spread = q2.sum(0) - (su * su + sv * sv) / 4.0
+    su, sv = x0 + x1 + x2 + x3, y0 + y1 + y2 + y3
+    spread = q2[0] + q2[1] + q2[2] + q2[3] - (su * su + sv * sv) / 4.0
     Rsol, tsol = [], []
     for sgn in (1.0, -1.0):
         R = [[Rc[i][j] + sgn * Rs[i][j] for j in range(3)] for i in range(3)]
@@ -210,7 +211,7 @@ def _ippe_components(x: torch.Tensor, y: torch.Tensor, marker_size_mm: float):
 
 
 def _reproj_components(R, t, x, y, fx, fy, marker_size_mm: float) -> torch.Tensor:
-    """RMS error (px, undistorted image) of one solution: projections vs (4, n) normalised corners."""
+    """RMS error (px, undistorted image) of one solution: projections vs the 4 corners' (n,) normalised coords."""
     hs = marker_size_mm / 2.0
     e2 = 0.0
     for k, (ox, oy) in enumerate(((-hs, hs), (hs, hs), (hs, -hs), (-hs, -hs))):
@@ -244,7 +245,7 @@ def ippe_square(xy: torch.Tensor, marker_size_mm: float) -> tuple[torch.Tensor, 
     """
     check_shape(xy, "N 4 2", "xy")
     p = xy.permute(2, 1, 0)  # (2, 4, N)
-    Rsol, tsol = _ippe_components(p[0], p[1], marker_size_mm)
+    Rsol, tsol = _ippe_components(p[0].unbind(0), p[1].unbind(0), marker_size_mm)
     return _stack_solutions(Rsol, tsol)
 
 
@@ -278,14 +279,16 @@ def reprojection_rmse(
 def _solve_block(c: torch.Tensor, cam: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, marker_size_mm: float,
                  num_iters: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Poses of n entries: corners (n, 4, 2) px seen by cameras ``cam`` (n,); sorted by error."""
-    u, v = c[..., 0].T.contiguous(), c[..., 1].T.contiguous()  # planar (4, n): fast flat arithmetic
     fx, fy, cx, cy = K[cam, 0, 0], K[cam, 1, 1], K[cam, 0, 2], K[cam, 1, 2]
     if dist.shape[1] > 5 and bool((dist[:, 5:] != 0).any()):
         xy = undistort_to_normalized(c, K[cam], dist[cam], num_iters=num_iters)
-        x, y = xy[..., 0].T.contiguous(), xy[..., 1].T.contiguous()
+        x, y = xy[..., 0].unbind(1), xy[..., 1].unbind(1)
     else:
+        # each corner's coordinates as separate (n,) tensors: flat arithmetic of one shape, which torch.compile
+        # fuses into a single loop (a (4, n) layout splits it into many kernels with buffers in between)
         d5 = torch.nn.functional.pad(dist, (0, max(0, 5 - dist.shape[1])))[cam, :5].T  # (5, n)
-        x, y = undistort_components((u - cx) / fx, (v - cy) / fy, *d5.unbind(0))
+        und = [undistort_components((c[:, k, 0] - cx) / fx, (c[:, k, 1] - cy) / fy, *d5.unbind(0)) for k in range(4)]
+        x, y = [p[0] for p in und], [p[1] for p in und]
     Rsol, tsol = _ippe_components(x, y, marker_size_mm)
     e0 = _reproj_components(Rsol[0], tsol[0], x, y, fx, fy, marker_size_mm)
     e1 = _reproj_components(Rsol[1], tsol[1], x, y, fx, fy, marker_size_mm)
