@@ -216,12 +216,16 @@ def select_along_time(
             lw = torch.where(inside, lin[:, None] + step[None, :], lin[:, None])
             chw = flat_ch[lw]  # Jacobi order: the choices at the start of this iteration
             ok = inside & (chw >= 0)
-            ref = flat_n[lw, chw.clamp(min=0).long()]  # (n, W, 3) decided normals
-            cand_n = flat_n[lin]  # (n, 2, 3)
+            has = ok.any(-1)
+            has_ref[b0 : b0 + batch] = has
+            # the angles only for the entries that have a decided reference in their window
+            k = has.nonzero()[:, 0]
+            lw, chw, ok = lw[k], chw[k], ok[k]
+            ref = flat_n[lw, chw.clamp(min=0).long()]  # (k, W, 3) decided normals
+            cand_n = flat_n[lin[k]]  # (k, 2, 3)
             cosang = torch.einsum("nux,nwx->nuw", cand_n, ref).clamp(-1.0, 1.0)
-            ang = torch.where(ok[:, None, :], torch.arccos(cosang), torch.zeros_like(cosang)).sum(-1)  # (n, 2)
-            has_ref[b0 : b0 + batch] = ok.any(-1)
-            new_u[b0 : b0 + batch] = (ang[:, 1] < ang[:, 0]).to(torch.int8)
+            ang = torch.where(ok[:, None, :], torch.arccos(cosang), 0.0).sum(-1)  # (k, 2)
+            new_u[b0 + k] = (ang[:, 1] < ang[:, 0]).to(torch.int8)
         if not bool(has_ref.any()):
             break
         iters += 1
