@@ -5,13 +5,17 @@ tensorhand.synth, 0.3 px corner noise, 1 % focal error in the rig,
 starting extrinsics from the closed-form calibration and marker sizes
 perturbed by ±5 %) is solved
 
-* by ``tensorhand.ba.solver.solve`` (variable projection, optimistix LM), and
+* by ``tensorhand.ba.solver.solve`` (variable projection: batched inner
+  Gauss–Newton pose solves, optimistix LM on the cameras fed the
+  Schur-complement reduced system), and
 * by ``scipy.optimize.least_squares(method="trf", jac_sparsity=...)`` on the
   full joint problem (cameras + every board pose), with the same residual
   function (the JAX one, jitted; Huber δ = 2 px as a residual transform),
 
 from the same start; the final costs and wall times (compile time apart)
-are reported, then the BA's time at several session lengths.
+are reported, then the BA's time at several session lengths. Both use the
+machine's default threading (XLA's CPU thread pool; scipy/NumPy BLAS);
+the 1-minute load average before each run is recorded with the result.
 
 Usage::
 
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 import warnings
 from pathlib import Path
@@ -121,14 +126,19 @@ def main() -> None:
     results = json.loads(OUT.read_text()) if OUT.exists() else {}
     for F in sorted(set(args.frames) | set(args.scipy_frames)):
         a, cfg, meta = make_problem(F)
+        load0 = os.getloadavg()[0]
         sol = solve(a, cfg)
         row = {"frames": F, "frames_used": int(a.Ro0.shape[0]), "observations": int(a.obs_cam.shape[0]),
                "residuals": 8 * int(a.obs_cam.shape[0]), "n_theta": n_theta(a),
+               "machine": {"cpus": os.cpu_count(), "loadavg_1min_before_ba": load0,
+                           "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
+                           "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "")},
                "ba": {"cost": sol.cost, "cost0": sol.cost0, "wall_s": sol.solve_s, "compile_s": sol.compile_s,
                       "outer_steps": sol.n_steps, "result": sol.result, "stages": sol.stages}}
         print(f"F={F}: BA cost {sol.cost:.6g} in {sol.solve_s:.2f} s (+ compile {sol.compile_s:.1f} s), "
               f"{sol.n_steps} outer steps, {sol.result}", flush=True)
         if F in args.scipy_frames:
+            row["machine"]["loadavg_1min_before_scipy"] = os.getloadavg()[0]
             s = run_scipy(a, cfg, sol.xi_start)
             row["scipy_trf"] = s
             row["cost_ratio"] = sol.cost / s["cost"]

@@ -152,6 +152,8 @@ class BAConfig:
             ``BAArrays.prior_data``).
         inner_max_iters: LM iterations of the per-group pose solves.
         inner_tol: step size (rad / mm, max-norm) below which a group is converged.
+        inner_rtol: a group is converged when its next Gauss–Newton step
+            would lower its cost by less than this fraction.
         outer_max_steps, outer_rtol, outer_atol: optimistix LM settings; the
             tolerances act per residual element (px) and per parameter.
     """
@@ -163,6 +165,7 @@ class BAConfig:
     priors: tuple[PriorTerm, ...] = field(default=())
     inner_max_iters: int = 30
     inner_tol: float = 1e-8
+    inner_rtol: float = 1e-10
     outer_max_steps: int = 60
     outer_rtol: float = 1e-5
     outer_atol: float = 1e-5

@@ -286,15 +286,20 @@ def _inner_system(xi, camo, a, cfg, ob, sorted_):
 
 
 def solve_inner(theta: jnp.ndarray, xi0: jnp.ndarray, a: BAArrays, cfg: BAConfig,
-                ob: ObsConst | None = None, sorted_: bool = False):
+                ob: ObsConst | None = None, sorted_: bool = False, lam0: float = 1e-3):
     """Per-group Levenberg–Marquardt (IRLS Gauss–Newton) on the object poses for fixed cameras.
 
     One linearisation per iteration: the trial point's system doubles as
-    the next step's when it is accepted.
+    the next step's when it is accepted, and a group stops without trying a
+    step whose predicted decrease is below ``cfg.inner_rtol`` of its cost.
 
     Args:
         theta: (n_theta,) camera parameters.
         xi0: (G, P, 6) starting increments.
+        ob: :func:`obs_constants` of ``a`` (computed when not given).
+        sorted_: observations sorted by object (see :func:`make_solver`).
+        lam0: starting LM damping (relative to the diagonal); small for warm starts,
+            where a damped step would slow the otherwise quadratic convergence.
 
     Returns:
         ``(xi, n_iters, converged (G,))``.
@@ -311,30 +316,39 @@ def solve_inner(theta: jnp.ndarray, xi0: jnp.ndarray, a: BAArrays, cfg: BAConfig
     def to_blocks(v):                                   # (G,) group flags → (nb,)
         return v if nb == G else jnp.repeat(v, P)
 
+    def step(H, g, lam, cost, done):
+        """Damped GN step, and whether the group is done before trying it: the step's
+        predicted decrease is below ``inner_rtol`` of the cost, or the step below ``inner_tol``."""
+        delta = -_spd_solve(_damped(H, to_blocks(lam)), g[..., None])[..., 0]
+        pred = -jnp.sum(g * delta, -1) - 0.5 * jnp.einsum("bi,bij,bj->b", delta, H, delta)
+        pred = pred if nb == G else pred.reshape(G, P).sum(1)
+        delta = delta.reshape(G, P, 6)
+        small = (pred <= cfg.inner_rtol * cost + 1e-30) | (jnp.max(jnp.abs(delta), axis=(1, 2)) < cfg.inner_tol)
+        done = done | small | (lam > 1e10) | (cost <= 1e-30)
+        return jnp.where(done[:, None, None], 0.0, delta), done
+
     def cond(s):
         return (s[0] < cfg.inner_max_iters) & ~jnp.all(s[-1])
 
     def body(s):
-        it, xi, lam, cost, H, g, done = s
-        delta = -_spd_solve(_damped(H, to_blocks(lam)), g[..., None])[..., 0].reshape(G, P, 6)
-        delta = jnp.where(done[:, None, None], 0.0, delta)
+        it, xi, lam, cost, H, g, delta, done = s
         xi_new = xi + delta
         H_n, g_n, cost_n = system(xi_new)
         acc = (cost_n <= cost) & jnp.isfinite(cost_n) & ~done
-        step = jnp.max(jnp.abs(delta), axis=(1, 2))
-        flat = jnp.abs(cost - cost_n) <= 1e-11 * cost
-        done = done | (acc & (step < cfg.inner_tol)) | flat | (lam > 1e10) | (cost <= 1e-30)
         ab = to_blocks(acc)
         xi = jnp.where(acc[:, None, None], xi_new, xi)
         H = jnp.where(ab[:, None, None], H_n, H)
         g = jnp.where(ab[:, None], g_n, g)
         cost = jnp.where(acc, cost_n, cost)
         lam = jnp.where(acc, jnp.maximum(lam / 3.0, 1e-9), lam * 5.0)
-        return it + 1, xi, lam, cost, H, g, done
+        delta, done = step(H, g, lam, cost, done)
+        return it + 1, xi, lam, cost, H, g, delta, done
 
     H0, g0, c0 = system(xi0)
-    init = (jnp.asarray(0), xi0, jnp.full((G,), 1e-3, xi0.dtype), c0, H0, g0, jnp.zeros((G,), bool))
-    it, xi, _, _, _, _, done = jax.lax.while_loop(cond, body, init)
+    lam = jnp.full((G,), lam0, xi0.dtype)
+    d0, done0 = step(H0, g0, lam, c0, jnp.zeros((G,), bool))
+    init = (jnp.asarray(0), xi0, lam, c0, H0, g0, d0, done0)
+    it, xi, _, _, _, _, _, done = jax.lax.while_loop(cond, body, init)
     return xi, it, done
 
 
@@ -474,7 +488,7 @@ def make_solver(cfg: BAConfig, obs_sorted: bool = False):
         # inner start: the poses at theta_a moved by their first-order sensitivity
         theta_a, xi_a, D = start
         xi0 = xi_a + D @ (theta - theta_a)
-        xi = solve_inner(theta, xi0, a, cfg, ob, obs_sorted)[0]
+        xi = solve_inner(theta, xi0, a, cfg, ob, obs_sorted, lam0=1e-6)[0]
         S, grad, cost = reduced_system(theta, xi, a, cfg, ob, obs_sorted)
         return _sqrt_form(S, grad, cost)
 
@@ -492,7 +506,7 @@ def make_solver(cfg: BAConfig, obs_sorted: bool = False):
 
     def run(theta0, xi0, a):
         ob = obs_constants(a)
-        xi_a = solve_inner(theta0, xi0, a, cfg, ob, obs_sorted)[0]
+        xi_a = xi_s = solve_inner(theta0, xi0, a, cfg, ob, obs_sorted)[0]
         cost0 = 0.5 * jnp.sum(full_residuals(theta0, xi_a, a, cfg) ** 2)
         if theta0.shape[0] == 0:
             theta, result, steps = theta0, optx.RESULTS.successful, jnp.asarray(0)
@@ -501,9 +515,10 @@ def make_solver(cfg: BAConfig, obs_sorted: bool = False):
             sol = optx.least_squares(fn, lm, theta0, args=((theta0, xi_a, D), a, ob), has_aux=True,
                                      max_steps=cfg.outer_max_steps, throw=False)
             theta, result, steps = sol.value, sol.result, sol.stats["num_steps"]
-        xi, _, conv = solve_inner(theta, xi_a, a, cfg, ob, obs_sorted)
+            xi_a = xi_a + D @ (theta - theta0)
+        xi, _, conv = solve_inner(theta, xi_a, a, cfg, ob, obs_sorted, lam0=1e-6 if theta0.shape[0] else 1e-3)
         cost = 0.5 * jnp.sum(full_residuals(theta, xi, a, cfg) ** 2)
-        return theta, xi, result, steps, cost0, cost, jnp.mean(conv.astype(theta.dtype)), xi_a
+        return theta, xi, result, steps, cost0, cost, jnp.mean(conv.astype(theta.dtype)), xi_s
 
     return run
 
