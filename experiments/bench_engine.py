@@ -45,11 +45,12 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
-import torch
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+import tensorhand  # noqa: E402,F401  (first, as in the CLI: it sets torch's allocator options before torch loads)
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from tensorhand.engine import EngineOptions, compute_angles, prepare, run_engine  # noqa: E402
 from tensorhand.io._atomic import write_text_atomic  # noqa: E402

@@ -81,13 +81,13 @@ def corners_visible(corners_px: torch.Tensor) -> torch.Tensor:
         corners_px: (..., 4, 2) pixel corners, NaN where not detected.
 
     Returns:
-        bool (...). (Computed as "the float64 sum of the 8 coordinates is finite" — exact, since the sum of
-        finite float32 values cannot overflow float64 — which is ~4× faster than ``isfinite(...).all(...)``
-        over the two small trailing axes.)
+        bool (...). (Computed as "the sum of 0 × each coordinate is not NaN" — exact: 0 × x is 0 for finite
+        x and NaN for ±inf and NaN — and ~2.5× faster than ``isfinite(...).all(...)`` over the two small
+        trailing axes.)
     """
     check_shape(corners_px, "* 4 2", "corners_px")
     lead = corners_px.shape[:-2]
-    return torch.isfinite(corners_px.reshape(-1, 8).sum(-1, dtype=torch.float64)).reshape(lead)
+    return ~torch.isnan((corners_px.reshape(-1, 8) * 0).sum(-1)).reshape(lead)
 
 
 def square_object_points(marker_size_mm: float, dtype=torch.float64, device=None) -> torch.Tensor:

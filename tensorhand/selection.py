@@ -110,20 +110,24 @@ def _across_cameras_dense(R: torch.Tensor, R_cam: torch.Tensor, visible: torch.T
     Same result as ``select_across_cameras(normals_in_reference(R, R_cam), visible, registered)``; in eager
     mode it would materialise an (F, M, C, 2, C, 2) Gram table — use that pair there instead.
     """
-    C = R.shape[1]
+    F, C, M = visible.shape
     nz = R[..., :, 2]  # (F, C, M, 2, 3) normals in the camera frames
     N = (R_cam[None, :, None, None, :, :] * nz[..., None, :]).sum(-1)  # (F, C, M, 2, 3) in the reference frame
-    v = visible & registered[None, :, None]  # (F, C, M)
-    # G[f, a, m, u, b, v] = normal (a, u) · normal (b, v), written pointwise so that it fuses into the max
-    Na = N[:, :, :, :, None, None, :]
-    Nb = N.permute(0, 2, 1, 3, 4)[:, None, :, None, :, :, :]
-    G = Na[..., 0] * Nb[..., 0] + Na[..., 1] * Nb[..., 1] + Na[..., 2] * Nb[..., 2]
-    eye = torch.eye(C, dtype=torch.bool, device=R.device)
-    ok = v.permute(0, 2, 1)[:, None, :, None, :, None] & ~eye[None, :, None, None, :, None]
-    G = torch.where(ok & ~torch.isnan(G), G, -torch.inf)
-    best = G.amax((-1, -2))  # (F, C, M, 2): smallest angle per (a, u)
+    # candidates k = (camera, u) and the marker axis last, so that the kernel vectorises over markers
+    N = N.permute(0, 1, 3, 4, 2).reshape(F, 2 * C, 3, M)  # (F, K, 3, M)
+    vk = (visible & registered[None, :, None]).repeat_interleave(2, dim=1)  # (F, K, M)
+    valid = vk & ~torch.isnan(N).any(2)  # a usable candidate normal (a visible entry can have a NaN pose)
+    N = torch.where(valid[:, :, None], N, 0.0)
+    # G[f, k, l, m] = normal k · normal l, pointwise and read once, so that it fuses into the max (no buffer)
+    Na, Nb = N[:, :, None], N[:, None]  # (F, K, 1, 3, M), (F, 1, K, 3, M)
+    G = Na[:, :, :, 0] * Nb[:, :, :, 0] + Na[:, :, :, 1] * Nb[:, :, :, 1] + Na[:, :, :, 2] * Nb[:, :, :, 2]
+    cam = torch.arange(2 * C, device=R.device) // 2
+    other = (cam[:, None] != cam[None, :])[None, :, :, None]  # (1, K, K, 1): another camera
+    G = torch.where(other & valid[:, None], G, -torch.inf)
+    best = G.amax(2).reshape(F, C, 2, M)  # smallest angle per (a, u)
+    v = visible & registered[None, :, None]
     k1 = (v.sum(1) >= 2)[:, None, :]  # the paper's K1: seen by >= 2 registered cameras
-    return torch.where(v & k1, (best[..., 1] > best[..., 0]).to(torch.int8),
+    return torch.where(v & k1, (best[:, :, 1] > best[:, :, 0]).to(torch.int8),
                        torch.full_like(v, -1, dtype=torch.int8))
 
 

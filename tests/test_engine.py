@@ -172,3 +172,24 @@ def test_cuda_engine_matches_cpu(small):
     assert torch.equal(a.session.choice, b.session.choice.cpu())
     for m in a.angle_tensors:
         torch.testing.assert_close(b.angle_tensors[m].cpu(), a.angle_tensors[m], equal_nan=True, atol=1e-8, rtol=0)
+
+
+def test_compiled_engine_matches_eager(small):
+    """``compile=True`` (torch.compile of the pose, Algorithm 1 and angle kernels) = the eager engine."""
+    det, rig, layout = small.detections, small.rig, small.layout
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        eager = run_engine(det, rig, layout, EngineOptions())
+        fused = run_engine(det, rig, layout, EngineOptions(compile=True))
+    assert not any("torch.compile" in str(w) for w in fused.warnings)
+    assert torch.equal(eager.session.choice, fused.session.choice)
+    assert torch.equal(eager.session.decided_by, fused.session.decided_by)
+    for m, a in eager.angle_tensors.items():
+        b = fused.angle_tensors[m]
+        assert torch.equal(torch.isnan(a), torch.isnan(b)), m
+        assert float((a - b).nan_to_num().abs().max()) < 1e-8, m
+        assert torch.equal(eager.n_cameras[m], fused.n_cameras[m]), m
+    P, Q = eager.session.poses, fused.session.poses
+    assert torch.equal(P.visible, Q.visible)
+    torch.testing.assert_close(Q.R, P.R, rtol=0, atol=1e-10, equal_nan=True)
+    torch.testing.assert_close(Q.t, P.t, rtol=0, atol=1e-8, equal_nan=True)

@@ -5,7 +5,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from tensorhand.errors import ShapeError
-from tensorhand.pose import ippe_square, solve_marker_poses, square_homography, square_object_points
+from tensorhand.pose import corners_visible, ippe_square, solve_marker_poses, square_homography, square_object_points
 
 S = 9.0
 OBJ = square_object_points(S).numpy()
@@ -113,3 +113,15 @@ def test_cuda_matches_cpu():
     Rg, tg = ippe_square(xy.cuda(), S)
     torch.testing.assert_close(Rg.cpu(), Rc, atol=1e-10, rtol=0)
     torch.testing.assert_close(tg.cpu(), tc, atol=1e-8, rtol=0)
+
+
+def test_corners_visible_is_all_finite():
+    c = torch.randn(7, 4, 2, dtype=torch.float32)
+    c[1, 2, 0] = float("nan")
+    c[2, 0, 1] = float("inf")
+    c[3, 3, 1] = -float("inf")
+    c[4] = 3e38  # finite but huge: a plain sum would overflow
+    c[5] = float("nan")
+    assert corners_visible(c).tolist() == torch.isfinite(c).all(-1).all(-1).tolist() == [
+        True, False, False, False, True, False, True]
+    assert corners_visible(c.reshape(7, 1, 1, 4, 2)).shape == (7, 1, 1)
