@@ -118,19 +118,9 @@ def _obj_obs(xi: jnp.ndarray, a: BAArrays, ob: ObsConst):
     return jnp.moveaxis(R, 0, -1)[..., ob.obj], t.T[:, ob.obj]
 
 
-def _linearize(obj, camo, ob: ObsConst, cfg: BAConfig, loss_scale, with_cam: bool):
-    """Corner errors and their analytic Jacobians.
-
-    Returns ``(e, s, ds, J)``: pixel errors e (8, N) (u of corners 0–3, then
-    v), robust × weight factor ``s(n²)`` and its derivative ``ds/dn²`` (8, N)
-    (per corner, repeated for u and v), and the Jacobian of ``e`` (k, 8, N)
-    with k columns: 6 for the object's local pose perturbation
-    (``R_o ← exp(φ) R_o``, ``t_o ← t_o + dt``, reference frame), then with
-    ``with_cam`` 7 for the camera's (``R_c ← exp(φ_c) R_c``, ``t_c ← t_c + ε``,
-    ``σ_c ← σ_c e^{du}``). Only the distortion's 2 × 2 Jacobian comes from
-    forward-mode AD (so every OpenCV term, tilt included, is covered); the
-    rest is the chain rule written out.
-    """
+def _project_lin(obj, camo, ob: ObsConst, cfg: BAConfig):
+    """Per-corner pieces of :func:`_linearize` (all (4, N)): rows ``a_u``, ``a_v`` of
+    d(pixel)/d(camera-frame point), errors, ``R_o X``, ``R_c P``, ``u − c_x``, ``v − c_y``."""
     Ro, to = obj
     Rc, tc, fx, fy = camo
     X = ob.X
@@ -155,21 +145,53 @@ def _linearize(obj, camo, ob: ObsConst, cfg: BAConfig, loss_scale, with_cam: boo
     au.append(-(au[0] * x + au[1] * y) * front)
     av = [fy * ydx * iz, fy * ydy * iz]
     av.append(-(av[0] * x + av[1] * y) * front)
-    bu = [au[0] * Rc[0, j] + au[1] * Rc[1, j] + au[2] * Rc[2, j] for j in range(3)]   # a R_c
-    bv = [av[0] * Rc[0, j] + av[1] * Rc[1, j] + av[2] * Rc[2, j] for j in range(3)]
-    Ju = _cross(Q, bu) + bu
-    Jv = _cross(Q, bv) + bv
-    if with_cam:
-        Ju = Ju + _cross(Yr, au) + au + [u - ob.cx]
-        Jv = Jv + _cross(Yr, av) + av + [v - ob.cy]
-    n2 = eu * eu + ev * ev
-    s, ds = jax.jvp(lambda q: robust_factor_sq(q, cfg.loss, loss_scale), (n2,), (jnp.ones_like(n2),))
-    s, ds = s * ob.w, ds * ob.w
-    J = jnp.concatenate([jnp.stack(Ju), jnp.stack(Jv)], axis=1)                     # (k, 8, N)
-    # Materialise here: otherwise XLA fuses the whole projection into each of the
-    # sums that consume these columns and recomputes it for every one.
-    return jax.lax.optimization_barrier((jnp.concatenate([eu, ev]), jnp.concatenate([s, s]),
-                                         jnp.concatenate([ds, ds]), J))
+    return au, av, eu, ev, Q, Yr, u - ob.cx, v - ob.cy
+
+
+def _materialised(f, token, *args):
+    """``f(*args)`` with its outputs written to memory.
+
+    XLA on CPU fuses consumers with their producers and, where one
+    projection feeds ~100 Jacobian sums, recomputes it in every one
+    (``optimization_barrier`` is removed early in its CPU pipeline). The
+    outputs of a conditional are always materialised; ``token`` is a traced
+    boolean that is true at run time.
+    """
+    shapes = jax.eval_shape(f, *args)
+    return jax.lax.cond(token, f, lambda *_: jax.tree.map(lambda z: jnp.zeros(z.shape, z.dtype), shapes), *args)
+
+
+def _linearize(obj, camo, ob: ObsConst, cfg: BAConfig, loss_scale, with_cam: bool):
+    """Corner errors and their analytic Jacobians.
+
+    Returns ``(e, s, ds, J)``: pixel errors e (8, N) (u of corners 0–3, then
+    v), robust × weight factor ``s(n²)`` and its derivative ``ds/dn²`` (8, N)
+    (per corner, repeated for u and v), and the Jacobian of ``e`` (k, 8, N)
+    with k columns: 6 for the object's local pose perturbation
+    (``R_o ← exp(φ) R_o``, ``t_o ← t_o + dt``, reference frame), then with
+    ``with_cam`` 7 for the camera's (``R_c ← exp(φ_c) R_c``, ``t_c ← t_c + ε``,
+    ``σ_c ← σ_c e^{du}``). Only the distortion's 2 × 2 Jacobian comes from
+    forward-mode AD (so every OpenCV term, tilt included, is covered); the
+    rest is the chain rule written out.
+    """
+    token = loss_scale > -1.0
+    au, av, eu, ev, Q, Yr, du, dv = _materialised(lambda o, c, b: _project_lin(o, c, b, cfg), token, obj, camo, ob)
+
+    def columns(au, av, eu, ev, Q, Yr, du, dv, Rc, w):
+        bu = [au[0] * Rc[0, j] + au[1] * Rc[1, j] + au[2] * Rc[2, j] for j in range(3)]   # a R_c
+        bv = [av[0] * Rc[0, j] + av[1] * Rc[1, j] + av[2] * Rc[2, j] for j in range(3)]
+        Ju = _cross(Q, bu) + bu
+        Jv = _cross(Q, bv) + bv
+        if with_cam:
+            Ju = Ju + _cross(Yr, au) + au + [du]
+            Jv = Jv + _cross(Yr, av) + av + [dv]
+        n2 = eu * eu + ev * ev
+        s, ds = jax.jvp(lambda q: robust_factor_sq(q, cfg.loss, loss_scale), (n2,), (jnp.ones_like(n2),))
+        s, ds = s * w, ds * w
+        J = jnp.concatenate([jnp.stack(Ju), jnp.stack(Jv)], axis=1)                     # (k, 8, N)
+        return jnp.concatenate([eu, ev]), jnp.concatenate([s, s]), jnp.concatenate([ds, ds]), J
+
+    return _materialised(columns, token, au, av, eu, ev, Q, Yr, du, dv, camo[0], ob.w)
 
 
 def _pose_chart(xi: jnp.ndarray) -> jnp.ndarray:
@@ -275,12 +297,16 @@ def _inner_system(xi, camo, a, cfg, ob, sorted_):
     """
     G, P = xi.shape[:2]
     e, s, ds, J = _linearize(_obj_obs(xi, a, ob), camo, ob, cfg, a.loss_scale, False)
-    w = s * s + 2.0 * (e[:4] ** 2 + e[4:] ** 2)[jnp.array([0, 1, 2, 3, 0, 1, 2, 3])] * s * ds
-    Jw = J * w[None]
-    H = sum(Jw[:, None, r] * J[None, :, r] for r in range(8)).reshape(36, -1)     # unrolled: one fused loop
-    g = sum(Jw[:, r] * e[r] for r in range(8))
-    c = 0.5 * sum(s[r] * s[r] * e[r] * e[r] for r in range(8))
-    V = jax.lax.optimization_barrier(jnp.concatenate([H, g, c[None]], axis=0))
+
+    def sums(e, s, ds, J):
+        w = s * s + 2.0 * (e[:4] ** 2 + e[4:] ** 2)[jnp.array([0, 1, 2, 3, 0, 1, 2, 3])] * s * ds
+        Jw = J * w[None]
+        H = sum(Jw[:, None, r] * J[None, :, r] for r in range(8)).reshape(36, -1)   # unrolled: one fused loop
+        g = sum(Jw[:, r] * e[r] for r in range(8))
+        c = 0.5 * sum(s[r] * s[r] * e[r] * e[r] for r in range(8))
+        return jnp.concatenate([H, g, c[None]], axis=0)
+
+    V = _materialised(sums, a.loss_scale > -1.0, e, s, ds, J)
     S = jax.ops.segment_sum(V.T, ob.obj, num_segments=G * P, indices_are_sorted=sorted_)
     return _groups(xi, a, cfg, S[:, :36].reshape(-1, 6, 6), S[:, 36:42], S[:, 42])[:3]
 
@@ -389,18 +415,25 @@ def reduced_system(theta: jnp.ndarray, xi: jnp.ndarray, a: BAArrays, cfg: BAConf
     G, P = xi.shape[:2]
     C = a.fx.shape[0]
     e, s, ds, J = _linearize(_obj_obs(xi, a, ob), _cam_obs(theta, a, ob), ob, cfg, a.loss_scale, True)
-    eu, ev, su, dsu = e[:4], e[4:], s[:4], ds[:4]
-    Wuu, Wuv, Wvv = su + 2.0 * dsu * eu * eu, 2.0 * dsu * eu * ev, su + 2.0 * dsu * ev * ev
-    Jr = jax.lax.optimization_barrier(jnp.concatenate([Wuu * J[:, :4] + Wuv * J[:, 4:], Wuv * J[:, :4] + Wvv * J[:, 4:]],
-                                                      axis=1))                       # (13, 8, N) of r = s e
-    r = s * e
-    Jp, Jc = Jr[:6], Jr[6:]
-    Vo = jnp.concatenate([sum(Jp[:, None, k] * Jp[None, :, k] for k in range(8)).reshape(36, -1),
-                          sum(Jp[:, k] * r[k] for k in range(8)), 0.5 * sum(r[k] * r[k] for k in range(8))[None]])
-    Vb = sum(Jp[:, None, k] * Jc[None, :, k] for k in range(8)).reshape(42, -1)
-    Vc = jnp.concatenate([sum(Jc[:, None, k] * Jc[None, :, k] for k in range(8)).reshape(49, -1),
-                          sum(Jc[:, k] * r[k] for k in range(8))])
-    Vo, Vb, Vc = jax.lax.optimization_barrier((Vo, Vb, Vc))
+
+    def sums(e, s, ds, J):
+        eu, ev, su, dsu = e[:4], e[4:], s[:4], ds[:4]
+        Wuu, Wuv, Wvv = su + 2.0 * dsu * eu * eu, 2.0 * dsu * eu * ev, su + 2.0 * dsu * ev * ev
+        Jr = jnp.concatenate([Wuu * J[:, :4] + Wuv * J[:, 4:], Wuv * J[:, :4] + Wvv * J[:, 4:]], axis=1)  # of r = s e
+        return Jr, s * e
+
+    Jr, r = _materialised(sums, a.loss_scale > -1.0, e, s, ds, J)
+
+    def blocks(Jr, r):
+        Jp, Jc = Jr[:6], Jr[6:]
+        Vo = jnp.concatenate([sum(Jp[:, None, k] * Jp[None, :, k] for k in range(8)).reshape(36, -1),
+                              sum(Jp[:, k] * r[k] for k in range(8)), 0.5 * sum(r[k] * r[k] for k in range(8))[None]])
+        Vb = sum(Jp[:, None, k] * Jc[None, :, k] for k in range(8)).reshape(42, -1)
+        Vc = jnp.concatenate([sum(Jc[:, None, k] * Jc[None, :, k] for k in range(8)).reshape(49, -1),
+                              sum(Jc[:, k] * r[k] for k in range(8))])
+        return Vo, Vb, Vc
+
+    Vo, Vb, Vc = _materialised(blocks, a.loss_scale > -1.0, Jr, r)
     So = jax.ops.segment_sum(Vo.T, ob.obj, num_segments=G * P, indices_are_sorted=sorted_)
     Sb = jax.ops.segment_sum(Vb.T, ob.objcam, num_segments=G * P * C, indices_are_sorted=sorted_)
     Sc = jax.ops.segment_sum(Vc.T, ob.cam, num_segments=C)
