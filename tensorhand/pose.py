@@ -30,6 +30,7 @@ other.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -384,9 +385,33 @@ def solve_marker_poses(
     n = flat.numel()
     cams = (flat // M) % C
     cv = corners_px.reshape(-1, 4, 2).index_select(0, flat).to(dt)  # (n, 4, 2), one gather of the visible ones
-    Rf, tf, ef = R_out.view(-1, 2, 3, 3), t_out.view(-1, 2, 3), e_out.view(-1, 2)
     block = block or (8192 if dev.type == "cpu" else 1 << 21)
     solve = _compiled_block_solver() if compile else _solve_block
+    # eager CPU blocks: hundreds of small ops per block, too small to gain from threads; with several torch threads
+    # on a busy machine each op's OpenMP barrier can stall for milliseconds (measured: 7x slower on 2 loaded cores)
+    with _one_thread(dev.type == "cpu" and not compile):
+        _solve_blocks(solve, cv, cams, flat, block, compile, K, dist, marker_size_mm, num_iters,
+                      R_out.view(-1, 2, 3, 3), t_out.view(-1, 2, 3), e_out.view(-1, 2))
+    return PoseSolutions(R_out, t_out, e_out, visible)
+
+
+@contextlib.contextmanager
+def _one_thread(enabled: bool):
+    """Run the block with one torch CPU thread (restored afterwards)."""
+    n = torch.get_num_threads()
+    if not enabled or n == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+def _solve_blocks(solve, cv, cams, flat, block, compile, K, dist, marker_size_mm, num_iters, Rf, tf, ef) -> None:
+    """Solve the visible entries ``cv`` (n, 4, 2) block by block and scatter into the flat outputs."""
+    n = cv.shape[0]
     for b0 in range(0, n, block):  # cache-sized blocks of entries: the elementwise chain stays in cache
         c, cam = cv[b0 : b0 + block], cams[b0 : b0 + block]
         m = c.shape[0]
@@ -398,4 +423,3 @@ def solve_marker_poses(
         Rf.index_copy_(0, idx, R[:m])  # scatter straight from the block (still in cache)
         tf.index_copy_(0, idx, t[:m])
         ef.index_copy_(0, idx, err[:m])
-    return PoseSolutions(R_out, t_out, e_out, visible)

@@ -48,11 +48,19 @@ def add_engine_options(p: argparse.ArgumentParser, layout: bool = True, chunks: 
     if chunks:
         p.add_argument("--chunk-frames", type=int, default=2048, help="frames per chunk (memory bound)")
     p.add_argument("--compile", action="store_true",
-                   help="fuse the pose arithmetic with torch.compile (long sessions; one-off compile of ~30-60 s)")
+                   help="fuse the pose, Algorithm 1 and angle kernels with torch.compile (long sessions; one-off "
+                        "compile of ~30-60 s, cached)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch CPU threads (default: torch's, = cores); 1 is faster on a busy shared machine")
 
 
 def engine_options(args: argparse.Namespace, progress: bool = True, chunks: bool = True) -> EngineOptions:
     """EngineOptions from the options :func:`add_engine_options` added (same ``chunks``)."""
+    if getattr(args, "threads", 0):
+        import torch
+        if args.threads < 0:
+            raise InputError(f"--threads: expected a positive number, got {args.threads}")
+        torch.set_num_threads(args.threads)
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     extra = {"chunk_frames": args.chunk_frames} if chunks else {}
     return EngineOptions(
