@@ -38,10 +38,27 @@ linear algebra: the reduced normal matrix *is* the Schur complement. The
 cost per outer step is O(N) — a few inner Gauss–Newton passes plus one
 13-column linearisation — hence linear in the number of frames.
 
+Inner warm start: every outer evaluation starts the pose solves from the
+poses at the starting cameras moved by their first-order sensitivity
+``dxi*/dtheta = −H⁻¹ B`` (computed once), with little damping, and a group
+stops as soon as its next Gauss–Newton step would lower its cost by less
+than ``inner_rtol`` — typically 2–3 linearisations per outer evaluation.
+
 Termination: optimistix's Cauchy test acts on ``theta`` (rad, mm, log size;
 ``outer_rtol``/``outer_atol``) and on ``y``: its last entry is
 ``sqrt(2 cost)``, so the ``y`` test includes a relative cost-change test,
 and its first entries (the gradient in whitened coordinates) go to zero.
+Their absolute tolerance is not normalised by the number of residuals:
+at 8,000 frames the optimum is reached in 3 steps, but the test only
+passes after 8 (3 of them rejected on cost differences at float64 noise,
+~1e-15 relative), against 5 at 500 and 2,000 frames. Scaling ``y`` by
+``1/sqrt(n)`` changes the path instead (optimistix damps with ``λ I`` in
+absolute units: 12 steps at 2,000 frames), so it is not done.
+
+Performance note: XLA on CPU fuses consumers into producers and drops
+``optimization_barrier``; where one projection feeds ~100 Jacobian sums it
+recomputed the projection in each. :func:`_materialised` routes such
+intermediates through a conditional so they are written once.
 
 With plug-in residuals that couple the objects of a group (the joint-limit
 prior couples the markers of a frame), the inner blocks become dense
