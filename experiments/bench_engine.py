@@ -7,7 +7,9 @@ markers, 0.3 px noise, default rig):
    Algorithms 1 + 2, all three angle methods, the long table and the
    selection report) and of ``tensorhand.reference.reference_angles`` (the
    same pipeline as per-entry OpenCV / NumPy loops), in the same process,
-   and their ratio. The reference is timed on the first ``--ref-frames``
+   and their ratio. Engine and reference runs are interleaved (``--repeat``
+   engine runs, ``--ref-repeat`` reference runs) and the fastest of each
+   counts, so that a slow spell of a shared machine does not favour either. The reference is timed on the first ``--ref-frames``
    frames and, where that is fewer than F, **extrapolated linearly** to F
    (marked ``"ref_extrapolated": true`` and with a ``*`` in the table). On
    the timed subset the engine's result is also compared with the
@@ -48,7 +50,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import tensorhand  # noqa: E402,F401  (first, as in the CLI: it sets torch's allocator options before torch loads)
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
@@ -108,21 +109,29 @@ def _compare(res, ref) -> dict:
 
 
 def bench_ratio(F: int, args) -> dict:
+    """Engine vs reference on the same session. The runs are interleaved (engine, reference, engine, …) and the
+    fastest of each counts, so that a slow spell of a shared machine hits both sides alike."""
     sess = _sim(F, args.cameras, args.seed)
     det, rig, layout = sess.detections, sess.rig, sess.layout
-    t_eng, all_eng, _ = _time_engine(det, rig, layout, args.device, args.repeat)
-    row = {"frames": F, "cameras": det.shape[1], "markers": det.shape[2],
-           "visible_fraction": float(det.visible.mean()), "engine_s": t_eng, "engine_runs_s": all_eng}
-    if args.skip_ref:
-        return row
     n_ref = F if args.ref_frames <= 0 else min(F, args.ref_frames)
     sub = _subset(det, n_ref)
-    t0 = time.perf_counter()
-    ref = reference_angles(sub, rig, layout)
-    t_ref = time.perf_counter() - t0
+    eng_runs, ref_runs, ref = [], [], None
+    for i in range(max(args.repeat, 0 if args.skip_ref else args.ref_repeat)):
+        if i < args.repeat:
+            eng_runs += _time_engine(det, rig, layout, args.device, 1)[1]
+        if not args.skip_ref and i < args.ref_repeat:
+            t0 = time.perf_counter()
+            ref = reference_angles(sub, rig, layout)
+            ref_runs.append(time.perf_counter() - t0)
+    t_eng = min(eng_runs)
+    row = {"frames": F, "cameras": det.shape[1], "markers": det.shape[2],
+           "visible_fraction": float(det.visible.mean()), "engine_s": t_eng, "engine_runs_s": eng_runs}
+    if args.skip_ref:
+        return row
+    t_ref = min(ref_runs)
     res_sub = run_engine(sub, rig, layout, EngineOptions(device=args.device, compile=args.compile))
     row.update({
-        "ref_frames_timed": n_ref, "ref_timed_s": t_ref, "ref_extrapolated": n_ref < F,
+        "ref_frames_timed": n_ref, "ref_timed_s": t_ref, "ref_runs_s": ref_runs, "ref_extrapolated": n_ref < F,
         "ref_s": t_ref * F / n_ref, "speedup": t_ref * F / n_ref / t_eng,
         "agreement_on_ref_frames": _compare(res_sub, ref),
     })
@@ -262,7 +271,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
-    ap.add_argument("--repeat", type=int, default=2, help="engine runs per size (the fastest counts)")
+    ap.add_argument("--repeat", type=int, default=3, help="engine runs per size (the fastest counts)")
+    ap.add_argument("--ref-repeat", type=int, default=2,
+                    help="reference runs per size, interleaved with the engine's (the fastest counts)")
     ap.add_argument("--skip-ref", action="store_true")
     ap.add_argument("--compile", action="store_true",
                     help="EngineOptions(compile=True): torch.compile'd pose kernel (compile time reported apart)")

@@ -18,11 +18,4 @@ simulates sessions with known ground truth; ``tensorhand.reference`` is a plain
 per-entry NumPy implementation used by tests and benchmarks.
 """
 
-import os as _os
-
-# Large CPU tensors (a session's pose tables are hundreds of MB) in transparent huge pages: faulting them in is
-# ~1.5x faster. Read by torch's CPU allocator on its first large allocation (so only effective when tensorhand
-# is imported before torch allocates); set THP_MEM_ALLOC_ENABLE=0 to opt out. Linux only, a no-op elsewhere.
-_os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
-
 __version__ = "0.1.0"
