@@ -20,7 +20,6 @@ import torch
 
 from . import angles as A
 from .errors import InputError
-from .intercalib import to_reference
 from .io.detections import Detections
 from .io.rig import Rig
 from .layout import DOFS, HandLayout, LayoutIndices
@@ -217,13 +216,6 @@ def selected(st: SessionTensors, frames: slice = slice(None)) -> tuple[torch.Ten
     decided = choice >= 0
     R = torch.where(decided[..., None, None], R, torch.full_like(R, float("nan")))
     return R, t * st.size_factor[None, :, None, None], decided
-
-
-def _camera_mean(x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean over the camera axis of (F, C, M, 3) where mask (F, C, M); NaN where none."""
-    n = mask.sum(1)
-    s = torch.where(mask[..., None], x, torch.zeros_like(x)).sum(1)
-    return s / n[..., None], n
 
 
 def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOptions) -> tuple[dict, dict, dict]:
