@@ -19,6 +19,7 @@ import pandas as pd
 import torch
 
 from . import angles as A
+from ._compile import CompiledOrEager
 from .errors import InputError
 from .io.detections import Detections
 from .io.rig import Rig
@@ -301,28 +302,7 @@ def _angles_block(R: torch.Tensor, t: torch.Tensor, choice: torch.Tensor, vis: t
     return out
 
 
-_ANGLES_COMPILED = None
-
-
-def _angles_block_fn(compile: bool):
-    """:func:`_angles_block`, through ``torch.compile`` when asked (eager if that fails)."""
-    global _ANGLES_COMPILED
-    if not compile:
-        return _angles_block
-    if _ANGLES_COMPILED is None:
-        fn = torch.compile(_angles_block)
-
-        def guarded(*args):
-            global _ANGLES_COMPILED
-            try:
-                return fn(*args)
-            except Exception as e:  # no C++ compiler, unsupported backend, …
-                warnings.warn(f"torch.compile of the angle kernel failed ({type(e).__name__}: {e}); using eager")
-                _ANGLES_COMPILED = _angles_block
-                return _angles_block(*args)
-
-        _ANGLES_COMPILED = guarded
-    return _ANGLES_COMPILED
+_ANGLES_KERNEL = CompiledOrEager(_angles_block, "the angle kernel")
 
 
 def _chunk_angles(st: SessionTensors, sl: slice, idx: LayoutIndices, options: EngineOptions) -> dict:
@@ -332,7 +312,7 @@ def _chunk_angles(st: SessionTensors, sl: slice, idx: LayoutIndices, options: En
     sd = torch.as_tensor(idx.seg_dist, device=dev)
     jp, jd = torch.as_tensor(idx.joint_prox, device=dev), torch.as_tensor(idx.joint_dist, device=dev)
     methods = tuple((m, options.variant(m)) for m in options.methods)
-    return _angles_block_fn(options.compile)(
+    return (_ANGLES_KERNEL if options.compile else _angles_block)(
         st.poses.R[sl], st.poses.t[sl], st.choice[sl], st.poses.visible[sl], st.registered, st.size_factor,
         st.R_cam, st.T_cam, sp, sd, jp, jd, int(idx.hand_x), int(idx.hand_plane), float(idx.handedness_sign),
         methods)

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import torch
 
 from ._checks import check_shape
+from ._compile import CompiledOrEager
 from .geometry.camera import UNDISTORT_ITERS, distort_normalized, undistort_components, undistort_to_normalized
 
 __all__ = [
@@ -300,28 +301,7 @@ def _solve_block(c: torch.Tensor, cam: torch.Tensor, K: torch.Tensor, dist: torc
             torch.where(swap, err.flip(1), err))
 
 
-_COMPILED = None
-
-
-def _compiled_block_solver():
-    """``torch.compile`` of :func:`_solve_block` (static shapes), or the eager function if that fails."""
-    global _COMPILED
-    if _COMPILED is None:
-        fn = torch.compile(_solve_block, dynamic=False)
-
-        def guarded(*args):
-            global _COMPILED
-            try:
-                return fn(*args)
-            except Exception as e:  # no C++ compiler, unsupported backend, …
-                import warnings
-
-                warnings.warn(f"torch.compile of the pose kernel failed ({type(e).__name__}: {e}); using eager mode")
-                _COMPILED = _solve_block
-                return _solve_block(*args)
-
-        _COMPILED = guarded
-    return _COMPILED
+_POSE_KERNEL = CompiledOrEager(_solve_block, "the pose kernel", dynamic=False)  # static block shape
 
 
 def solve_marker_poses(
@@ -386,7 +366,7 @@ def solve_marker_poses(
     cams = (flat // M) % C
     cv = corners_px.reshape(-1, 4, 2).index_select(0, flat).to(dt)  # (n, 4, 2), one gather of the visible ones
     block = block or (8192 if dev.type == "cpu" else 1 << 21)
-    solve = _compiled_block_solver() if compile else _solve_block
+    solve = _POSE_KERNEL if compile else _solve_block
     # eager CPU blocks: hundreds of small ops per block, too small to gain from threads; with several torch threads
     # on a busy machine each op's OpenMP barrier can stall for milliseconds (measured: 7x slower on 2 loaded cores)
     with _one_thread(dev.type == "cpu" and not compile):

@@ -33,6 +33,7 @@ from typing import Any, Sequence
 import torch
 
 from ._checks import check_shape
+from ._compile import CompiledOrEager
 from .errors import InputError
 
 __all__ = [
@@ -131,7 +132,12 @@ def _across_cameras_dense(R: torch.Tensor, R_cam: torch.Tensor, visible: torch.T
                        torch.full_like(v, -1, dtype=torch.int8))
 
 
-_ACROSS_COMPILED = None
+def _across_cameras_eager(R: torch.Tensor, R_cam: torch.Tensor, visible: torch.Tensor,
+                          registered: torch.Tensor) -> torch.Tensor:
+    return select_across_cameras(normals_in_reference(R, R_cam), visible, registered)
+
+
+_ACROSS_KERNEL = CompiledOrEager(_across_cameras_dense, "Algorithm 1", fallback=_across_cameras_eager)
 
 
 def across_cameras_from_rotations(
@@ -151,24 +157,11 @@ def across_cameras_from_rotations(
     Returns:
         int8 (F, C, M) choice as :func:`select_across_cameras`.
     """
-    global _ACROSS_COMPILED
     s = check_shape(R, "F C M 2 3 3", "R")
     check_shape(R_cam, "C 3 3", "R_cam", s)
     check_shape(visible, "F C M", "visible", s)
-    R_cam = R_cam.to(R.dtype)
-    registered = registered.to(visible.device)
-    if compile:
-        if _ACROSS_COMPILED is None:
-            _ACROSS_COMPILED = torch.compile(_across_cameras_dense)
-        try:
-            return _ACROSS_COMPILED(R, R_cam, visible, registered)
-        except Exception as e:  # no C++ compiler, unsupported backend, …
-            import warnings
-
-            warnings.warn(f"torch.compile of Algorithm 1 failed ({type(e).__name__}: {e}); using eager mode")
-            _ACROSS_COMPILED = lambda R, Rc, v, r: select_across_cameras(normals_in_reference(R, Rc), v, r)  # noqa
-            return _ACROSS_COMPILED(R, R_cam, visible, registered)
-    return select_across_cameras(normals_in_reference(R, R_cam), visible, registered)
+    args = (R, R_cam.to(R.dtype), visible, registered.to(visible.device))
+    return _ACROSS_KERNEL(*args) if compile else _across_cameras_eager(*args)
 
 
 def select_along_time(
