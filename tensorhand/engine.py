@@ -24,9 +24,9 @@ from .errors import InputError
 from .io.detections import Detections
 from .io.rig import Rig
 from .layout import DOFS, HandLayout, LayoutIndices
-from .pose import PoseSolutions, corners_visible, solve_marker_poses
+from .pose import PackedPoses, PoseSolutions, corners_visible, solve_visible_poses
 from .selection import (
-    STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_TIME, Override, across_cameras_from_rotations, apply_overrides,
+    STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_TIME, Override, across_cameras_from_normals, apply_overrides,
     select_along_time, selection_report,
 )
 
@@ -75,19 +75,25 @@ class EngineOptions:
 
 @dataclass
 class SessionTensors:
-    """The session's dense block on the engine's device, restricted to layout markers.
+    """The session's block on the engine's device, restricted to layout markers.
 
     Attributes:
         corners: (F, C, M, 4, 2) raw pixel corners (float32, NaN = not detected).
-        poses: both solutions (F, C, M, 2, …), float64.
+        packed: both solutions of the visible entries (:class:`~tensorhand.pose.PackedPoses`), float64.
+        normals: (F, C, M, 2, 3) both solutions' z-axes in the camera frame (NaN where not visible): what
+            Algorithms 1 and 2 compare.
         choice: int8 (F, C, M) selected u, −1 undecided.
         decided_by: int8 (F, C, M) stage codes (:mod:`tensorhand.selection`).
         R_cam, T_cam: (C, 3, 3), (C, 3) extrinsics; registered: bool (C,).
         size_factor: (C,) s_j / s0.
+
+    ``poses`` gives the dense (F, C, M, 2, …) NaN-padded form, built on first use (26 float64 per entry:
+    0.4 GB per 10,000 frames of 5 cameras × 40 markers).
     """
 
     corners: torch.Tensor
-    poses: PoseSolutions
+    packed: PackedPoses
+    normals: torch.Tensor
     choice: torch.Tensor
     decided_by: torch.Tensor
     R_cam: torch.Tensor
@@ -98,6 +104,19 @@ class SessionTensors:
     camera_names: list[str]
     fps: float
     alg2_iterations: int = 0
+    _dense: PoseSolutions | None = field(default=None, init=False, repr=False, compare=False)
+
+    @property
+    def visible(self) -> torch.Tensor:
+        """bool (F, C, M) entries with four finite corners."""
+        return self.packed.visible
+
+    @property
+    def poses(self) -> PoseSolutions:
+        """Both solutions as dense (F, C, M, 2, …) tables, NaN where not visible (built once, on first use)."""
+        if self._dense is None:
+            self._dense = self.packed.dense()
+        return self._dense
 
 
 @dataclass
@@ -174,21 +193,20 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
         visible = corners_visible(corners)
     rt = rig.tensors(det.camera_names, device=dev, source=source)
 
-    R = torch.full((F, C, M, 2, 3, 3), float("nan"), dtype=torch.float64, device=dev)
-    t = torch.full((F, C, M, 2, 3), float("nan"), dtype=torch.float64, device=dev)
-    err = torch.full((F, C, M, 2), float("nan"), dtype=torch.float64, device=dev)
-    choice = torch.full((F, C, M), -1, dtype=torch.int8, device=dev)
+    pk = solve_visible_poses(corners, rt.K, rt.dist, rt.marker_size_mm, opt.undistort_iters, compile=opt.compile,
+                             visible=visible, progress=opt.progress)
+    normals = torch.full((F, C, M, 2, 3), float("nan"), dtype=torch.float64, device=dev)  # camera frames
+    normals.view(-1, 2, 3).index_copy_(0, pk.index, pk.R[..., :, 2])
+    choice = torch.empty((F, C, M), dtype=torch.int8, device=dev)
     starts = range(0, F, max(1, opt.chunk_frames))
     if opt.progress:
         from tqdm.auto import tqdm
-        starts = tqdm(starts, desc="poses + Algorithm 1", unit="chunk")
-    for f0 in starts:  # chunks bound the memory of Algorithm 1's angle table
+        starts = tqdm(starts, desc="Algorithm 1", unit="chunk")
+    for f0 in starts:  # chunks bound the memory of Algorithm 1's temporaries
         sl = slice(f0, min(F, f0 + opt.chunk_frames))
-        ps = solve_marker_poses(corners[sl], rt.K, rt.dist, rt.marker_size_mm, opt.undistort_iters,
-                                compile=opt.compile, out=PoseSolutions(R[sl], t[sl], err[sl], None), visible=visible[sl])
-        choice[sl] = across_cameras_from_rotations(ps.R, rt.R, ps.visible, rt.has_extrinsics, compile=opt.compile)
+        choice[sl] = across_cameras_from_normals(normals[sl], rt.R, visible[sl], rt.has_extrinsics,
+                                                 compile=opt.compile)
     decided_by = torch.where(choice >= 0, STAGE_ACROSS, STAGE_NONE).to(torch.int8)
-    normals = R[..., :, 2]  # camera frame: Algorithm 2 compares within one camera
     choice, it = select_along_time(normals, visible, choice, delta=opt.delta)
     decided_by = torch.where((choice >= 0) & (decided_by == STAGE_NONE), STAGE_TIME, decided_by).to(torch.int8)
     if opt.overrides:
@@ -199,7 +217,7 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
         decided_by = torch.where((choice >= 0) & (decided_by == STAGE_NONE), STAGE_TIME, decided_by).to(torch.int8)
         it += it2
     st = SessionTensors(
-        corners=corners, poses=PoseSolutions(R, t, err, visible), choice=choice, decided_by=decided_by,
+        corners=corners, packed=pk, normals=normals, choice=choice, decided_by=decided_by,
         R_cam=rt.R, T_cam=rt.T, registered=rt.has_extrinsics, size_factor=rt.size_factor,
         marker_ids=list(layout.marker_ids), camera_names=list(det.camera_names), fps=det.fps, alg2_iterations=it,
     )
@@ -209,14 +227,23 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
 def selected(st: SessionTensors, frames: slice = slice(None)) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Selected rotations (f, C, M, 3, 3) (NaN where undecided), size-scaled
     translations (f, C, M, 3) (mm; u = 0 where undecided — the two solutions'
-    positions barely differ) and the decided mask (f, C, M), for ``frames``."""
+    positions barely differ; NaN where not visible) and the decided mask (f, C, M), for ``frames``."""
     choice = st.choice[frames]
-    u = choice.clamp(min=0).long()
-    R = torch.take_along_dim(st.poses.R[frames], u[..., None, None, None], dim=3)[..., 0, :, :]
-    t = torch.take_along_dim(st.poses.t[frames], u[..., None, None], dim=3)[..., 0, :]
+    slot = st.packed.slots()[frames]
+    R, t = _gather_selected(st.packed, slot, choice)
     decided = choice >= 0
-    R = torch.where(decided[..., None, None], R, torch.full_like(R, float("nan")))
+    R = torch.where(decided[..., None, None], R, float("nan"))
+    t = torch.where((slot >= 0)[..., None], t, float("nan"))
     return R, t * st.size_factor[None, :, None, None], decided
+
+
+def _gather_selected(pk: PackedPoses, slot: torch.Tensor, choice: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """R (..., 3, 3), t (..., 3) of solution max(u, 0) at packed rows ``slot`` (...) (row 0 where slot < 0)."""
+    g, u = slot.clamp(min=0), (choice == 1).long()
+    if pk.R.shape[0] == 0:  # nothing visible: gather from one NaN row
+        return (torch.full(slot.shape + (3, 3), float("nan"), dtype=pk.R.dtype, device=pk.R.device),
+                torch.full(slot.shape + (3,), float("nan"), dtype=pk.t.dtype, device=pk.t.device))
+    return pk.R[g, u], pk.t[g, u]
 
 
 def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOptions) -> tuple[dict, dict, dict]:
@@ -230,12 +257,13 @@ def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOption
         if method not in METHODS:
             raise InputError(f"unknown method {method!r}; methods are {list(METHODS)}")
     F = st.choice.shape[0]
+    slots = st.packed.slots()
     parts: dict[str, list[torch.Tensor]] = {m: [] for m in options.methods}
     nparts: dict[str, list[torch.Tensor]] = {m: [] for m in options.methods}
     step = max(1, options.chunk_frames)
     for f0 in range(0, F, step):  # chunks bound the memory of the per-camera tensors
         sl = slice(f0, min(F, f0 + step))
-        for method, (ang, n) in _chunk_angles(st, sl, idx, options).items():
+        for method, (ang, n) in _chunk_angles(st, slots[sl], sl, idx, options).items():
             parts[method].append(ang)
             nparts[method].append(n)
     out, ncam, zeros = {}, {}, {}
@@ -245,15 +273,18 @@ def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOption
     return out, ncam, zeros
 
 
-def _angles_block(R: torch.Tensor, t: torch.Tensor, choice: torch.Tensor, vis: torch.Tensor, reg: torch.Tensor,
-                  size_factor: torch.Tensor, R_cam: torch.Tensor, T_cam: torch.Tensor, sp: torch.Tensor,
-                  sd: torch.Tensor, jp: torch.Tensor, jd: torch.Tensor, hand_x: int, hand_plane: int,
-                  handedness_sign: float, methods: tuple[tuple[str, str], ...]) -> dict[str, tuple]:
+def _angles_block(Rpk: torch.Tensor, tpk: torch.Tensor, slot: torch.Tensor, choice: torch.Tensor,
+                  vis: torch.Tensor, reg: torch.Tensor, size_factor: torch.Tensor, R_cam: torch.Tensor,
+                  T_cam: torch.Tensor, sp: torch.Tensor, sd: torch.Tensor, jp: torch.Tensor, jd: torch.Tensor,
+                  hand_x: int, hand_plane: int, handedness_sign: float,
+                  methods: tuple[tuple[str, str], ...]) -> dict[str, tuple]:
     """Absolute angles of the requested methods for a chunk of frames; pure tensor maths (fuses under compile).
 
     Args:
-        R: (f, C, M, 2, 3, 3), t: (f, C, M, 2, 3) both solutions; choice: int8 (f, C, M);
-        vis: bool (f, C, M); reg: bool (C,); size_factor: (C,); R_cam, T_cam: (C, 3, 3), (C, 3);
+        Rpk: (n, 2, 3, 3), tpk: (n, 2, 3) both solutions of the session's visible entries (packed, n ≥ 1);
+        slot: int64 (f, C, M) each entry's packed row (any row ≥ 0 where not visible: it is masked);
+        choice: int8 (f, C, M); vis: bool (f, C, M); reg: bool (C,); size_factor: (C,);
+        R_cam, T_cam: (C, 3, 3), (C, 3);
         sp, sd: (S,) marker slots of the segments' proximal / distal markers (orientations use the proximal);
         jp, jd: (J,) segment indices of each joint's proximal and distal segments;
         hand_x, hand_plane: segments of CS_hand; handedness_sign: ±1;
@@ -262,7 +293,7 @@ def _angles_block(R: torch.Tensor, t: torch.Tensor, choice: torch.Tensor, vis: t
     Returns:
         per method: (angles (f, J, 3) degrees, n_cameras (f, J)).
     """
-    one = choice == 1  # u = 0 where undecided (the two solutions' positions barely differ)
+    u = (choice == 1).long()  # u = 0 where undecided (the two solutions' positions barely differ)
     decided = choice >= 0
     regm = reg[None, :, None]
 
@@ -274,12 +305,11 @@ def _angles_block(R: torch.Tensor, t: torch.Tensor, choice: torch.Tensor, vis: t
     out: dict[str, tuple] = {}
     names = [m for m, _ in methods]
     if "orient_x" in names or "orient_mat" in names:
-        onep, decp = one[:, :, sp], decided[:, :, sp]
-        Rsp = R[:, :, sp]
-        Rp = torch.where(onep[..., None, None], Rsp[..., 1, :, :], Rsp[..., 0, :, :])  # (f, C, S, 3, 3)
+        decp = decided[:, :, sp]
+        Rp = Rpk[slot[:, :, sp], u[:, :, sp]]  # (f, C, S, 3, 3) the selected proximal rotations
     for method, variant in methods:
         if method == "pos":
-            ts = torch.where(one[..., None], t[..., 1, :], t[..., 0, :]) * size_factor[None, :, None, None]
+            ts = tpk[slot, u] * size_factor[None, :, None, None]  # (f, C, M, 3)
             P = torch.einsum("cij,fcmj->fcmi", R_cam, ts) - T_cam[None, :, None, :]
             w = vis & regm
             n = w.sum(1)
@@ -305,15 +335,20 @@ def _angles_block(R: torch.Tensor, t: torch.Tensor, choice: torch.Tensor, vis: t
 _ANGLES_KERNEL = CompiledOrEager(_angles_block, "the angle kernel")
 
 
-def _chunk_angles(st: SessionTensors, sl: slice, idx: LayoutIndices, options: EngineOptions) -> dict:
-    """Absolute angles (f, J, 3) and n_cameras (f, J) of each method for the frames ``sl``."""
+def _chunk_angles(st: SessionTensors, slot: torch.Tensor, sl: slice, idx: LayoutIndices,
+                  options: EngineOptions) -> dict:
+    """Absolute angles (f, J, 3) and n_cameras (f, J) of each method for the frames ``sl`` (slot: their rows)."""
     dev = st.choice.device
     sp = torch.as_tensor(idx.seg_prox, device=dev)
     sd = torch.as_tensor(idx.seg_dist, device=dev)
     jp, jd = torch.as_tensor(idx.joint_prox, device=dev), torch.as_tensor(idx.joint_dist, device=dev)
     methods = tuple((m, options.variant(m)) for m in options.methods)
+    Rpk, tpk = st.packed.R, st.packed.t
+    if Rpk.shape[0] == 0:  # nothing visible: one NaN row to gather from (every entry is masked)
+        Rpk = torch.full((1, 2, 3, 3), float("nan"), dtype=Rpk.dtype, device=dev)
+        tpk = torch.full((1, 2, 3), float("nan"), dtype=tpk.dtype, device=dev)
     return (_ANGLES_KERNEL if options.compile else _angles_block)(
-        st.poses.R[sl], st.poses.t[sl], st.choice[sl], st.poses.visible[sl], st.registered, st.size_factor,
+        Rpk, tpk, slot.clamp(min=0), st.choice[sl], st.visible[sl], st.registered, st.size_factor,
         st.R_cam, st.T_cam, sp, sd, jp, jd, int(idx.hand_x), int(idx.hand_plane), float(idx.handedness_sign),
         methods)
 
@@ -378,7 +413,7 @@ def run_engine(
                              f"orient_mat {A.ORIENT_MAT_VARIANTS}")
     st, msgs = prepare(det, rig, layout, opt, source)
     ang, ncam, zeros = compute_angles(st, layout, opt)
-    report = selection_report(st.poses.visible, st.decided_by, st.camera_names, st.marker_ids,
+    report = selection_report(st.visible, st.decided_by, st.camera_names, st.marker_ids,
                               alg2_iterations=st.alg2_iterations, delta=opt.delta)
     report["zero_frames"] = {
         m: {j.name: {d: int(zeros[m][ji, di]) for di, d in enumerate(DOFS) if d in j.dofs or m == "orient_mat"}

@@ -41,11 +41,13 @@ from .geometry.camera import UNDISTORT_ITERS, distort_normalized, undistort_comp
 
 __all__ = [
     "PoseSolutions",
+    "PackedPoses",
     "square_object_points",
     "square_homography",
     "ippe_square",
     "reprojection_rmse",
     "solve_marker_poses",
+    "solve_visible_poses",
     "corners_visible",
 ]
 
@@ -278,30 +280,154 @@ def reprojection_rmse(
     return torch.sqrt(d2 / 8.0)
 
 
-def _solve_block(c: torch.Tensor, cam: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, marker_size_mm: float,
-                 num_iters: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Poses of n entries: corners (n, 4, 2) px seen by cameras ``cam`` (n,); sorted by error."""
-    fx, fy, cx, cy = K[cam, 0, 0], K[cam, 1, 1], K[cam, 0, 2], K[cam, 1, 2]
-    if dist.shape[1] > 5 and bool((dist[:, 5:] != 0).any()):
-        xy = undistort_to_normalized(c, K[cam], dist[cam], num_iters=num_iters)
-        x, y = xy[..., 0].unbind(1), xy[..., 1].unbind(1)
-    else:
-        # each corner's coordinates as separate (n,) tensors: flat arithmetic of one shape, which torch.compile
-        # fuses into a single loop (a (4, n) layout splits it into many kernels with buffers in between)
-        d5 = torch.nn.functional.pad(dist, (0, max(0, 5 - dist.shape[1])))[cam, :5].T  # (5, n)
-        und = [undistort_components((c[:, k, 0] - cx) / fx, (c[:, k, 1] - cy) / fy, *d5.unbind(0)) for k in range(4)]
-        x, y = [p[0] for p in und], [p[1] for p in und]
+def _sorted_solutions(x, y, fx, fy, marker_size_mm: float) -> torch.Tensor:
+    """Both solutions of n entries from the 4 corners' (n,) undistorted normalised coordinates x, y, sorted by
+    error: (n, 26) rows ``[R_0 (9, row-major), R_1 (9), t_0 (3), t_1 (3), err_0, err_1]``."""
     Rsol, tsol = _ippe_components(x, y, marker_size_mm)
     e0 = _reproj_components(Rsol[0], tsol[0], x, y, fx, fy, marker_size_mm)
     e1 = _reproj_components(Rsol[1], tsol[1], x, y, fx, fy, marker_size_mm)
-    R, t = _stack_solutions(Rsol, tsol)
-    err = torch.stack([e0, e1], -1)
-    swap = (e1 < e0)[:, None]
-    return (torch.where(swap[..., None, None], R.flip(1), R), torch.where(swap[..., None], t.flip(1), t),
-            torch.where(swap, err.flip(1), err))
+    swap = e1 < e0  # elementwise selects only: the whole chain stays one loop under torch.compile
+    out = [torch.where(swap, Rsol[1 - u][i][j], Rsol[u][i][j]) for u in range(2) for i in range(3) for j in range(3)]
+    out += [torch.where(swap, tsol[1 - u][i], tsol[u][i]) for u in range(2) for i in range(3)]
+    out += [torch.where(swap, e1, e0), torch.where(swap, e0, e1)]
+    return torch.stack(out, -1)
 
 
-_POSE_KERNEL = CompiledOrEager(_solve_block, "the pose kernel", dynamic=False)  # static block shape
+def _solve_block(px: torch.Tensor, cp: torch.Tensor, marker_size_mm: float) -> torch.Tensor:
+    """Poses of n entries of 5-coefficient cameras, sorted by error (the compiled pose kernel).
+
+    Args:
+        px: (8, n) float64 pixel corners, rows x₀, y₀, …, x₃, y₃ (SPEC §2 order).
+        cp: (9, n) float64 each entry's camera: fx, fy, cx, cy, k1, k2, p1, p2, k3.
+
+    Returns:
+        (n, 26) as :func:`_sorted_solutions`.
+
+    Only contiguous (n,) rows in, only elementwise arithmetic: under ``torch.compile`` (with a large
+    ``max_fusion_size``) this is one loop with every intermediate in registers — 3× faster than gathering
+    the camera parameters inside, and than per-corner (n, 4, 2) inputs, which make inductor keep ~70
+    intermediate (n,) buffers in memory.
+    """
+    fx, fy, cx, cy, k1, k2, p1, p2, k3 = cp.unbind(0)
+    und = [undistort_components((px[2 * k] - cx) / fx, (px[2 * k + 1] - cy) / fy, k1, k2, p1, p2, k3)
+           for k in range(4)]
+    return _sorted_solutions([u[0] for u in und], [u[1] for u in und], fx, fy, marker_size_mm)
+
+
+def _solve_block_general(c: torch.Tensor, cam: torch.Tensor, K: torch.Tensor, dist: torch.Tensor,
+                         marker_size_mm: float, num_iters: int) -> torch.Tensor:
+    """Poses of n entries (n, 4, 2) px seen by cameras ``cam`` (n,) of any OpenCV distortion model (fixed-point
+    undistortion), sorted by error: (n, 26) as :func:`_sorted_solutions`."""
+    xy = undistort_to_normalized(c, K[cam], dist[cam], num_iters=num_iters)
+    return _sorted_solutions(xy[..., 0].unbind(1), xy[..., 1].unbind(1), K[cam, 0, 0], K[cam, 1, 1],
+                             marker_size_mm)
+
+
+# static block shape; one fused loop needs more nodes than inductor's default max_fusion_size (64) allows
+_POSE_KERNEL = CompiledOrEager(_solve_block, "the pose kernel", dynamic=False, options={"max_fusion_size": 4096})
+_POSE_KERNEL_GENERAL = CompiledOrEager(_solve_block_general, "the pose kernel", dynamic=False)
+
+
+@dataclass
+class PackedPoses:
+    """Both planar-pose solutions of the *visible* entries only, in linear order.
+
+    A session's dense (F, C, M, 2, …) float64 tables are more than half NaN
+    (entries not seen) and cost more to allocate and scatter into than the
+    poses cost to solve; the engine keeps this form and gathers from it.
+
+    Attributes:
+        index: int64 (n,) ascending linear indices ``(f·C + c)·M + m`` of the
+            visible entries.
+        R: (n, 2, 3, 3) marker→camera rotations, u = 0 best reprojection.
+        t: (n, 2, 3) marker centres in camera coordinates (mm).
+        reproj_err: (n, 2) RMS reprojection error (px), as :class:`PoseSolutions`.
+        visible: bool (F, C, M), ``visible.reshape(-1).nonzero() == index``.
+
+    From :func:`solve_visible_poses`, R, t and reproj_err are views of one
+    (n, 26) float64 buffer (one row per entry).
+    """
+
+    index: torch.Tensor
+    R: torch.Tensor
+    t: torch.Tensor
+    reproj_err: torch.Tensor
+    visible: torch.Tensor
+
+    def slots(self) -> torch.Tensor:
+        """int64 (F, C, M): each entry's row in the packed tensors, −1 where not visible."""
+        pos = self.visible.reshape(-1).cumsum(0) - 1
+        return torch.where(self.visible.reshape(-1), pos, -1).reshape(self.visible.shape)
+
+    def dense(self) -> PoseSolutions:
+        """The dense :class:`PoseSolutions` (F, C, M, 2, …), NaN where not visible."""
+        F, C, M = self.visible.shape
+        out = []
+        for x in (self.R, self.t, self.reproj_err):
+            d = torch.full((F * C * M,) + tuple(x.shape[1:]), float("nan"), dtype=x.dtype, device=x.device)
+            d.index_copy_(0, self.index, x)
+            out.append(d.reshape((F, C, M) + tuple(x.shape[1:])))
+        return PoseSolutions(out[0], out[1], out[2], self.visible)
+
+
+def solve_visible_poses(
+    corners_px: torch.Tensor,
+    K: torch.Tensor,
+    dist: torch.Tensor,
+    marker_size_mm: float,
+    num_iters: int = UNDISTORT_ITERS,
+    block: int | None = None,
+    compile: bool = False,
+    visible: torch.Tensor | None = None,
+    progress: bool = False,
+) -> PackedPoses:
+    """Both planar-pose solutions of every visible (frame, camera, marker) entry, packed.
+
+    Args and conventions as :func:`solve_marker_poses`; ``progress`` shows a
+    tqdm bar over the blocks.
+
+    Returns:
+        :class:`PackedPoses` (float64), u = 0 the lower reprojection error.
+    """
+    s = check_shape(corners_px, "F C M 4 2", "corners_px")
+    check_shape(K, "C 3 3", "K", s)
+    check_shape(dist, "C D", "dist", s)
+    C, M = s["C"], s["M"]
+    dev = corners_px.device
+    dt = torch.float64
+    K = K.to(device=dev, dtype=dt)
+    dist = dist.to(device=dev, dtype=dt)
+    visible = corners_visible(corners_px) if visible is None else visible
+    flat = visible.reshape(-1).nonzero()[:, 0]  # linear indices of the visible entries
+    n = flat.numel()
+    data = torch.empty((n, 26), dtype=dt, device=dev)  # one row per entry: R_0, R_1, t_0, t_1, err_0, err_1
+    block = block or (8192 if dev.type == "cpu" else 1 << 21)
+    general = dist.shape[1] > 5 and bool((dist[:, 5:] != 0).any())  # rational / thin-prism / tilted models
+    if not general:
+        d5 = torch.nn.functional.pad(dist, (0, max(0, 5 - dist.shape[1])))[:, :5]
+        cams_p = torch.cat([K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 2, None], K[:, 1, 2, None], d5], 1).T  # (9, C)
+    starts = range(0, n, block)
+    if progress:
+        from tqdm.auto import tqdm
+        starts = tqdm(starts, desc="poses", unit="block")
+    corners = corners_px.reshape(-1, 8)
+    # eager CPU blocks: hundreds of small ops per block, too small to gain from threads; with several torch threads
+    # on a busy machine each op's OpenMP barrier can stall for milliseconds (measured: 7x slower on 2 loaded cores)
+    with _one_thread(dev.type == "cpu" and not compile):
+        for b0 in starts:  # cache-sized blocks of entries: the elementwise chain stays in cache
+            idx = flat[b0 : b0 + block]
+            m = idx.shape[0]
+            if compile and m < block:  # one static shape for the compiled kernel: pad with copies of an entry
+                idx = torch.cat([idx, idx[:1].expand(block - m)])
+            cam = (idx // M) % C
+            if general:
+                out = (_POSE_KERNEL_GENERAL if compile else _solve_block_general)(
+                    corners.index_select(0, idx).to(dt).view(-1, 4, 2), cam, K, dist, marker_size_mm, num_iters)
+            else:  # the block's corners and camera parameters as contiguous float64 rows
+                px = corners.index_select(0, idx).T.to(dt, memory_format=torch.contiguous_format)
+                out = (_POSE_KERNEL if compile else _solve_block)(px, cams_p[:, cam], marker_size_mm)
+            data[b0 : b0 + m] = out[:m]
+    return PackedPoses(flat, data[:, :18].view(n, 2, 3, 3), data[:, 18:24].view(n, 2, 3), data[:, 24:], visible)
 
 
 def solve_marker_poses(
@@ -312,7 +438,6 @@ def solve_marker_poses(
     num_iters: int = UNDISTORT_ITERS,
     block: int | None = None,
     compile: bool = False,
-    out: PoseSolutions | None = None,
     visible: torch.Tensor | None = None,
 ) -> PoseSolutions:
     """Both planar-pose solutions of every (frame, camera, marker) entry.
@@ -335,8 +460,6 @@ def solve_marker_poses(
             (fused kernels; about 5× faster on the CPU after a one-off
             compilation of ~30–60 s, cached on disk by torch). Falls back to
             eager with a warning if compilation is not possible.
-        out: optional NaN-initialised float64 tensors of the output shapes
-            to write into (no second copy of a session's block).
         visible: optional bool (F, C, M) = :func:`corners_visible` of the
             corners, when the caller has it already.
 
@@ -344,35 +467,9 @@ def solve_marker_poses(
         PoseSolutions with R (F, C, M, 2, 3, 3), t (F, C, M, 2, 3),
         reproj_err (F, C, M, 2), visible (F, C, M); float64; sorted so that
         u = 0 has the lower reprojection error; NaN where not visible.
+        (:func:`solve_visible_poses` gives the same without the NaN entries.)
     """
-    s = check_shape(corners_px, "F C M 4 2", "corners_px")
-    check_shape(K, "C 3 3", "K", s)
-    check_shape(dist, "C D", "dist", s)
-    F, C, M = s["F"], s["C"], s["M"]
-    dev = corners_px.device
-    dt = torch.float64
-    K = K.to(device=dev, dtype=dt)
-    dist = dist.to(device=dev, dtype=dt)
-    visible = corners_visible(corners_px) if visible is None else visible
-
-    if out is None:
-        R_out = torch.full((F, C, M, 2, 3, 3), float("nan"), dtype=dt, device=dev)
-        t_out = torch.full((F, C, M, 2, 3), float("nan"), dtype=dt, device=dev)
-        e_out = torch.full((F, C, M, 2), float("nan"), dtype=dt, device=dev)
-    else:  # write into the caller's (NaN-initialised) tensors, e.g. a chunk of a whole session's
-        R_out, t_out, e_out = out.R, out.t, out.reproj_err
-    flat = visible.reshape(-1).nonzero()[:, 0]  # linear indices of the visible entries
-    n = flat.numel()
-    cams = (flat // M) % C
-    cv = corners_px.reshape(-1, 4, 2).index_select(0, flat).to(dt)  # (n, 4, 2), one gather of the visible ones
-    block = block or (8192 if dev.type == "cpu" else 1 << 21)
-    solve = _POSE_KERNEL if compile else _solve_block
-    # eager CPU blocks: hundreds of small ops per block, too small to gain from threads; with several torch threads
-    # on a busy machine each op's OpenMP barrier can stall for milliseconds (measured: 7x slower on 2 loaded cores)
-    with _one_thread(dev.type == "cpu" and not compile):
-        _solve_blocks(solve, cv, cams, flat, block, compile, K, dist, marker_size_mm, num_iters,
-                      R_out.view(-1, 2, 3, 3), t_out.view(-1, 2, 3), e_out.view(-1, 2))
-    return PoseSolutions(R_out, t_out, e_out, visible)
+    return solve_visible_poses(corners_px, K, dist, marker_size_mm, num_iters, block, compile, visible).dense()
 
 
 @contextlib.contextmanager
@@ -387,19 +484,3 @@ def _one_thread(enabled: bool):
         yield
     finally:
         torch.set_num_threads(n)
-
-
-def _solve_blocks(solve, cv, cams, flat, block, compile, K, dist, marker_size_mm, num_iters, Rf, tf, ef) -> None:
-    """Solve the visible entries ``cv`` (n, 4, 2) block by block and scatter into the flat outputs."""
-    n = cv.shape[0]
-    for b0 in range(0, n, block):  # cache-sized blocks of entries: the elementwise chain stays in cache
-        c, cam = cv[b0 : b0 + block], cams[b0 : b0 + block]
-        m = c.shape[0]
-        if compile and m < block:  # one static shape for the compiled kernel: pad with copies of an entry
-            c = torch.cat([c, c[:1].expand(block - m, 4, 2)])
-            cam = torch.cat([cam, cam[:1].expand(block - m)])
-        R, t, err = solve(c, cam, K, dist, marker_size_mm, num_iters)
-        idx = flat[b0 : b0 + m]
-        Rf.index_copy_(0, idx, R[:m])  # scatter straight from the block (still in cache)
-        tf.index_copy_(0, idx, t[:m])
-        ef.index_copy_(0, idx, err[:m])

@@ -40,6 +40,7 @@ __all__ = [
     "STAGE_NONE", "STAGE_ACROSS", "STAGE_TIME", "STAGE_OVERRIDE",
     "normals_in_reference",
     "select_across_cameras",
+    "across_cameras_from_normals",
     "across_cameras_from_rotations",
     "select_along_time",
     "Override",
@@ -104,64 +105,85 @@ def select_across_cameras(
     return choice
 
 
-def _across_cameras_dense(R: torch.Tensor, R_cam: torch.Tensor, visible: torch.Tensor,
+def _across_cameras_dense(normals: torch.Tensor, R_cam: torch.Tensor, visible: torch.Tensor,
                           registered: torch.Tensor) -> torch.Tensor:
-    """Algorithm 1 from the rotations, densely over every (frame, marker): written to fuse under torch.compile.
+    """Algorithm 1 from camera-frame normals over every (frame, marker), written for ``torch.compile``.
 
-    Same result as ``select_across_cameras(normals_in_reference(R, R_cam), visible, registered)``; in eager
-    mode it would materialise an (F, M, C, 2, C, 2) Gram table — use that pair there instead.
+    Same result as ``select_across_cameras(<normals in the reference frame>, visible, registered)``. The
+    camera and solution axes are unrolled into 2·C separate (F, M) planes *at trace time* (the Python loops
+    run once, while compiling), so that the kernel is one elementwise loop over (frame, marker) with every
+    dot product and running maximum in registers — 3× faster than a max-reduction over a (F, 2C, 2C, M)
+    table. In eager mode it would be 2C·2(C−1) separate tensor ops: use the Gram-matrix pair there.
     """
     F, C, M = visible.shape
-    nz = R[..., :, 2]  # (F, C, M, 2, 3) normals in the camera frames
-    N = (R_cam[None, :, None, None, :, :] * nz[..., None, :]).sum(-1)  # (F, C, M, 2, 3) in the reference frame
-    # candidates k = (camera, u) and the marker axis last, so that the kernel vectorises over markers
-    N = N.permute(0, 1, 3, 4, 2).reshape(F, 2 * C, 3, M)  # (F, K, 3, M)
-    vk = (visible & registered[None, :, None]).repeat_interleave(2, dim=1)  # (F, K, M)
-    valid = vk & ~torch.isnan(N).any(2)  # a usable candidate normal (a visible entry can have a NaN pose)
-    N = torch.where(valid[:, :, None], N, 0.0)
-    # G[f, k, l, m] = normal k · normal l, pointwise and read once, so that it fuses into the max (no buffer)
-    Na, Nb = N[:, :, None], N[:, None]  # (F, K, 1, 3, M), (F, 1, K, 3, M)
-    G = Na[:, :, :, 0] * Nb[:, :, :, 0] + Na[:, :, :, 1] * Nb[:, :, :, 1] + Na[:, :, :, 2] * Nb[:, :, :, 2]
-    cam = torch.arange(2 * C, device=R.device) // 2
-    other = (cam[:, None] != cam[None, :])[None, :, :, None]  # (1, K, K, 1): another camera
-    G = torch.where(other & valid[:, None], G, -torch.inf)
-    best = G.amax(2).reshape(F, C, 2, M)  # smallest angle per (a, u)
-    v = visible & registered[None, :, None]
-    k1 = (v.sum(1) >= 2)[:, None, :]  # the paper's K1: seen by >= 2 registered cameras
-    return torch.where(v & k1, (best[:, :, 1] > best[:, :, 0]).to(torch.int8),
-                       torch.full_like(v, -1, dtype=torch.int8))
+    v = visible & registered[None, :, None]  # (F, C, M)
+    cand = []  # per candidate k = (camera, u): its reference-frame normal (3 planes (F, M)) and usability
+    for c in range(C):
+        for u in range(2):
+            n = normals[:, c, :, u, :]  # (F, M, 3)
+            x = [R_cam[c, i, 0] * n[..., 0] + R_cam[c, i, 1] * n[..., 1] + R_cam[c, i, 2] * n[..., 2]
+                 for i in range(3)]
+            cand.append((x, v[:, c] & ~torch.isnan(x[0] + x[1] + x[2])))  # a visible entry can have a NaN pose
+    k1 = v.sum(1) >= 2  # the paper's K1: seen by >= 2 registered cameras
+    out = []
+    for c in range(C):
+        best = []  # per u: largest cosine to any usable candidate of another camera (smallest angle)
+        for u in range(2):
+            xa = cand[2 * c + u][0]
+            dots = [torch.where(ok, xa[0] * xb[0] + xa[1] * xb[1] + xa[2] * xb[2], -torch.inf)
+                    for k, (xb, ok) in enumerate(cand) if k // 2 != c]
+            b = dots[0]
+            for d in dots[1:]:
+                b = torch.maximum(b, d)
+            best.append(b)
+        out.append(torch.where(v[:, c] & k1, (best[1] > best[0]).to(torch.int8),
+                               torch.full_like(k1, -1, dtype=torch.int8)))
+    return torch.stack(out, 1)
 
 
-def _across_cameras_eager(R: torch.Tensor, R_cam: torch.Tensor, visible: torch.Tensor,
+def _across_cameras_eager(normals: torch.Tensor, R_cam: torch.Tensor, visible: torch.Tensor,
                           registered: torch.Tensor) -> torch.Tensor:
-    return select_across_cameras(normals_in_reference(R, R_cam), visible, registered)
+    return select_across_cameras(torch.einsum("cij,fcmuj->fcmui", R_cam, normals), visible, registered)
 
 
-_ACROSS_KERNEL = CompiledOrEager(_across_cameras_dense, "Algorithm 1", fallback=_across_cameras_eager)
+# one fused loop needs more nodes than inductor's default max_fusion_size (64) allows
+_ACROSS_KERNEL = CompiledOrEager(_across_cameras_dense, "Algorithm 1", fallback=_across_cameras_eager,
+                               options={"max_fusion_size": 4096})
+
+
+def across_cameras_from_normals(
+    normals: torch.Tensor, R_cam: torch.Tensor, visible: torch.Tensor, registered: torch.Tensor,
+    compile: bool = False,
+) -> torch.Tensor:
+    """Algorithm 1 from both solutions' normals in their cameras' frames (the engine's entry point).
+
+    Args:
+        normals: (F, C, M, 2, 3) z-axes of both marker→camera solutions, camera frames (``R[..., :, 2]``).
+        R_cam: (C, 3, 3) camera→reference rotations.
+        visible: bool (F, C, M).
+        registered: bool (C,).
+        compile: one fused kernel over all (frame, marker) pairs through
+            ``torch.compile`` (no temporaries); otherwise the normals are
+            rotated to the reference frame and :func:`select_across_cameras`
+            runs on them.
+
+    Returns:
+        int8 (F, C, M) choice as :func:`select_across_cameras`.
+    """
+    s = check_shape(normals, "F C M 2 3", "normals")
+    check_shape(R_cam, "C 3 3", "R_cam", s)
+    check_shape(visible, "F C M", "visible", s)
+    args = (normals, R_cam.to(normals.dtype), visible, registered.to(visible.device))
+    return _ACROSS_KERNEL(*args) if compile else _across_cameras_eager(*args)
 
 
 def across_cameras_from_rotations(
     R: torch.Tensor, R_cam: torch.Tensor, visible: torch.Tensor, registered: torch.Tensor, compile: bool = False
 ) -> torch.Tensor:
-    """Algorithm 1 straight from both solutions' rotations (the engine's entry point).
-
-    Args:
-        R: (F, C, M, 2, 3, 3) both marker→camera solutions.
-        R_cam: (C, 3, 3) camera→reference rotations.
-        visible: bool (F, C, M).
-        registered: bool (C,).
-        compile: one fused kernel over all (frame, marker) pairs through
-            ``torch.compile`` (no temporaries); otherwise
-            :func:`normals_in_reference` + :func:`select_across_cameras`.
-
-    Returns:
-        int8 (F, C, M) choice as :func:`select_across_cameras`.
-    """
-    s = check_shape(R, "F C M 2 3 3", "R")
-    check_shape(R_cam, "C 3 3", "R_cam", s)
-    check_shape(visible, "F C M", "visible", s)
-    args = (R, R_cam.to(R.dtype), visible, registered.to(visible.device))
-    return _ACROSS_KERNEL(*args) if compile else _across_cameras_eager(*args)
+    """Algorithm 1 straight from both solutions' rotations R (F, C, M, 2, 3, 3): see
+    :func:`across_cameras_from_normals` (which takes their third columns)."""
+    check_shape(R, "F C M 2 3 3", "R")
+    return across_cameras_from_normals(R[..., :, 2], R_cam, visible, registered, compile)
 
 
 def select_along_time(

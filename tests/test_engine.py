@@ -1,5 +1,6 @@
 """The engine against the simulator's ground truth, and its handling of bad input."""
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -93,7 +94,7 @@ def test_oracle_choice_is_at_least_as_good_as_the_selection():
     oc = oracle_choice(res.session, sim.truth["R_marker_cam"])
     acc = selection_accuracy(res.session, oc)
     assert acc["separated_decided"] > 0 and 0.95 <= acc["accuracy"] <= 1.0
-    same = selection_accuracy(type(res.session)(**{**res.session.__dict__, "choice": oc}), oc)
+    same = selection_accuracy(dataclasses.replace(res.session, choice=oc), oc)
     assert same["accuracy"] == 1.0
 
 

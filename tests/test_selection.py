@@ -4,7 +4,8 @@ import torch
 
 from tensorhand.errors import InputError
 from tensorhand.selection import (
-    Override, apply_overrides, load_overrides, select_across_cameras, select_along_time, selection_report,
+    Override, _across_cameras_dense, across_cameras_from_normals, apply_overrides, load_overrides,
+    select_across_cameras, select_along_time, selection_report,
 )
 
 
@@ -29,6 +30,27 @@ def test_algorithm1_picks_the_consistent_pair():
     assert select_across_cameras(N, vis, reg).flatten().tolist() == [-1, -1, -1]
     vis[0, 2, 0] = False
     assert select_across_cameras(N, vis).flatten().tolist() == [0, 1, -1]
+
+
+def test_fused_algorithm1_matches_the_gram_matrix_form():
+    # the kernel compiled under --compile (run eagerly here: same function) against select_across_cameras on
+    # camera-frame normals, with unregistered cameras, NaN poses of visible entries and exact ties
+    g = torch.Generator().manual_seed(3)
+    F, C, M = 60, 5, 7
+    normals = _unit(torch.randn(F, C, M, 2, 3, dtype=torch.float64, generator=g))
+    vis = torch.rand(F, C, M, generator=g) < 0.6
+    normals[~vis] = float("nan")
+    normals[5, 1, 2] = float("nan")  # visible, but its pose failed
+    vis[5, 1, 2] = True
+    normals[7, :, 3, 1] = normals[7, :, 3, 0]  # both solutions identical: a tie, u = 0
+    R_cam = torch.linalg.qr(torch.randn(C, 3, 3, dtype=torch.float64, generator=g))[0]
+    reg = torch.tensor([True, True, False, True, True])
+    want = select_across_cameras(torch.einsum("cij,fcmuj->fcmui", R_cam, normals), vis, reg)
+    got = _across_cameras_dense(normals, R_cam, vis, reg)
+    assert got.dtype == torch.int8 and got.shape == (F, C, M)
+    assert torch.equal(got, want)
+    assert (want >= 0).sum() > 100 and (want[:, 2] == -1).all() and (want[7, :, 3][vis[7, :, 3] & reg] == 0).all()
+    assert torch.equal(across_cameras_from_normals(normals, R_cam, vis, reg), want)
 
 
 def test_algorithm2_propagates_to_a_fixed_point():
