@@ -141,6 +141,16 @@ def bench_ratio(F: int, args) -> dict:
 # --------------------------------------------------------------------------- 100k child processes
 
 
+def _warm_up(det: Detections, rig, layout, opt: EngineOptions) -> None:
+    """Run the engine on two prefixes of different lengths, the longer one with a full and a partial chunk.
+
+    torch.compile specialises on the first shapes it sees and recompiles once with dynamic shapes when they
+    change; two distinct warm-up shapes make that recompilation happen here, not in the timed runs.
+    """
+    for n in (50, 2 * opt.chunk_frames + 100):
+        run_engine(_subset(det, min(n, det.shape[0])), rig, layout, opt)
+
+
 def _child_generate(args) -> None:
     sess = _sim(args.big_frames, args.cameras, args.seed)
     save_detections(Path(args.child_dir) / "detections.npz", sess.detections)
@@ -162,7 +172,7 @@ def _child_engine(args) -> None:
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            run_engine(_subset(det, 50), rig, layout, opt)
+            _warm_up(det, rig, layout, opt)
         warm_s = time.perf_counter() - t0
     dev = args.device
     if dev.startswith("cuda"):
@@ -305,10 +315,11 @@ def main(argv: list[str] | None = None) -> int:
     }
     if args.device.startswith("cuda"):
         meta["gpu"] = torch.cuda.get_device_name()
-    # warm-up: first-call costs (imports, allocator, kernels) out of the timings
-    w = _sim(120, args.cameras, args.seed + 1)
+    # warm-up: first-call costs (imports, allocator, kernels, torch.compile's (re)compilations) out of the timings
+    wopt = EngineOptions(device=args.device, compile=args.compile)
+    w = _sim(2 * wopt.chunk_frames + 100, args.cameras, args.seed + 1)
     t0 = time.perf_counter()
-    run_engine(w.detections, w.rig, w.layout, EngineOptions(device=args.device, compile=args.compile))
+    _warm_up(w.detections, w.rig, w.layout, wopt)
     meta["warmup_s"] = time.perf_counter() - t0  # includes torch.compile's one-off compilation with --compile
     meta["compile"] = args.compile
 

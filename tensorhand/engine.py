@@ -4,8 +4,15 @@ Orchestration only: it validates the inputs against each other, moves them
 to the device, and strings the pure stages together —
 :mod:`tensorhand.pose` → :mod:`tensorhand.selection` →
 :mod:`tensorhand.angles` — processing frames in chunks where a stage's
-memory grows faster than linearly (Algorithm 1's angle table). No Python
-loop over frames, cameras or markers.
+temporaries would grow with the session (Algorithm 1, the angle stage). No
+Python loop over frames, cameras or markers.
+
+Poses are kept packed, one float64 row per *visible* entry
+(:class:`~tensorhand.pose.PackedPoses`; 42 % of a simulated session's
+entries): a dense NaN-padded (F, C, M, 2, …) table costs more to allocate
+and scatter into than the poses cost to solve. Algorithms 1 and 2 read a
+dense (F, C, M, 2, 3) table of the solutions' normals; the angle stage
+gathers the selected solutions from the packed rows.
 """
 
 from __future__ import annotations
@@ -49,7 +56,7 @@ class EngineOptions:
         delta: Algorithm 2 half window (frames).
         overrides: manual choices applied on top (the paper's manual step).
         device: torch device, e.g. ``"cpu"`` or ``"cuda"``.
-        chunk_frames: frames per chunk for pose solving and Algorithm 1.
+        chunk_frames: frames per chunk for Algorithm 1 and the angle stage.
         progress: show tqdm progress bars.
         undistort_iters: fixed-point iterations of the undistortion (models
             with more than 5 coefficients).
