@@ -125,3 +125,8 @@ def test_corners_visible_is_all_finite():
     assert corners_visible(c).tolist() == torch.isfinite(c).all(-1).all(-1).tolist() == [
         True, False, False, False, True, False, True]
     assert corners_visible(c.reshape(7, 1, 1, 4, 2)).shape == (7, 1, 1)
+    # more entries than one block of the implementation (2**18), with gaps on both sides of the block boundary
+    big = torch.randn(300_000, 4, 2)
+    big[torch.rand(300_000, 4, 2, generator=torch.Generator().manual_seed(0)) < 0.1] = float("nan")
+    big[262_143:262_145] = float("inf")
+    assert torch.equal(corners_visible(big), torch.isfinite(big).all(-1).all(-1))
