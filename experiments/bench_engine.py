@@ -29,6 +29,10 @@ Usage::
     .venv/bin/python experiments/bench_engine.py                       # everything (several minutes)
     .venv/bin/python experiments/bench_engine.py --frames 1000 --big-frames 0   # quick
     .venv/bin/python experiments/bench_engine.py --device cuda
+    .venv/bin/python experiments/bench_engine.py --no-compile         # the eager engine
+
+The engine runs with ``EngineOptions(compile=True)`` (its fast path) unless ``--no-compile``; the one-off
+compilation (cached on disk by torch) happens in a warm-up on two session lengths and is reported apart.
 
 Writes ``experiments/results/bench_engine.json`` (atomically) and prints a table.
 """
@@ -207,7 +211,7 @@ def _child_engine(args) -> None:
 def _run_child(mode: str, args, extra: list[str]) -> dict:
     cmd = [sys.executable, str(Path(__file__).resolve()), f"--_child={mode}", "--child-dir", args.child_dir,
            "--big-frames", str(args.big_frames), "--cameras", str(args.cameras), "--seed", str(args.seed),
-           "--device", args.device, "--threads", str(args.threads), *(["--compile"] if args.compile else []), *extra]
+           "--device", args.device, "--threads", str(args.threads), *(["--compile"] if args.compile else ["--no-compile"]), *extra]
     p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     if p.returncode != 0:
         raise RuntimeError(f"child {mode} failed ({p.returncode}):\n{p.stderr[-4000:]}")
@@ -285,8 +289,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ref-repeat", type=int, default=2,
                     help="reference runs per size, interleaved with the engine's (the fastest counts)")
     ap.add_argument("--skip-ref", action="store_true")
-    ap.add_argument("--compile", action="store_true",
-                    help="EngineOptions(compile=True): torch.compile'd pose kernel (compile time reported apart)")
+    ap.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
+                    help="EngineOptions(compile=True): the torch.compile'd kernels, the engine's fast path (default; "
+                         "the one-off compilation is reported apart); --no-compile times the eager engine")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results" / "bench_engine.json"))
     ap.add_argument("--_child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-dir", default=None, help=argparse.SUPPRESS)
