@@ -213,7 +213,7 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
         sl = slice(f0, min(F, f0 + opt.chunk_frames))
         choice[sl] = across_cameras_from_normals(normals[sl], rt.R, visible[sl], rt.has_extrinsics,
                                                  compile=opt.compile)
-    decided_by = torch.where(choice >= 0, STAGE_ACROSS, STAGE_NONE).to(torch.int8)
+    decided_by = torch.where(choice >= 0, STAGE_ACROSS, torch.full_like(choice, STAGE_NONE))  # int8 (no int64 table)
     choice, it = select_along_time(normals, visible, choice, delta=opt.delta)
     decided_by = torch.where((choice >= 0) & (decided_by == STAGE_NONE), STAGE_TIME, decided_by).to(torch.int8)
     if opt.overrides:

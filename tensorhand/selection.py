@@ -192,7 +192,7 @@ def select_along_time(
     choice: torch.Tensor,
     delta: int = 15,
     max_iters: int = 100_000,
-    batch: int = 262_144,
+    batch: int = 8192,
 ) -> tuple[torch.Tensor, int]:
     """Algorithm 2 (along time), iterated to a fixed point.
 
@@ -203,7 +203,8 @@ def select_along_time(
         choice: int8 (F, C, M) current choice (−1 undecided).
         delta: half window in frames (paper: 15 ≈ 0.5 s at 30 fps).
         max_iters: safety cap on the iterations.
-        batch: entries processed per gather (bounds memory).
+        batch: entries processed per gather: cache-sized temporaries (262,144 was 1.5–3x slower on 100,000
+            frames: every op then faulted in fresh memory).
 
     Returns:
         (new choice, number of iterations that changed something).
