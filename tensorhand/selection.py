@@ -351,7 +351,7 @@ def selection_report(
     und = visible & (decided_by == STAGE_NONE)
     counts["undecided"] = int(und.sum())
     dec = visible & (decided_by != STAGE_NONE)
-    cum = dec.to(torch.int64).cumsum(0)  # decided entries so far, per (c, m)
+    cum = dec.to(torch.int32).cumsum(0, dtype=torch.int32)  # decided entries so far, per (c, m) (int32: half the table)
     f, c, m = und.nonzero().unbind(-1)
     key = (c * M + m) * (F + 1) + cum[f, c, m]
     uk, inv = torch.unique(key, return_inverse=True)
