@@ -264,13 +264,12 @@ def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOption
         if method not in METHODS:
             raise InputError(f"unknown method {method!r}; methods are {list(METHODS)}")
     F = st.choice.shape[0]
-    slots = st.packed.slots()
     parts: dict[str, list[torch.Tensor]] = {m: [] for m in options.methods}
     nparts: dict[str, list[torch.Tensor]] = {m: [] for m in options.methods}
     step = max(1, options.chunk_frames)
     for f0 in range(0, F, step):  # chunks bound the memory of the per-camera tensors
         sl = slice(f0, min(F, f0 + step))
-        for method, (ang, n) in _chunk_angles(st, slots[sl], sl, idx, options).items():
+        for method, (ang, n) in _chunk_angles(st, st.packed.slots(sl.start, sl.stop), sl, idx, options).items():
             parts[method].append(ang)
             nparts[method].append(n)
     out, ncam, zeros = {}, {}, {}

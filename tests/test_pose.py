@@ -5,7 +5,9 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from tensorhand.errors import ShapeError
-from tensorhand.pose import corners_visible, ippe_square, solve_marker_poses, square_homography, square_object_points
+from tensorhand.pose import (
+    corners_visible, ippe_square, solve_marker_poses, solve_visible_poses, square_homography, square_object_points,
+)
 
 S = 9.0
 OBJ = square_object_points(S).numpy()
@@ -130,3 +132,29 @@ def test_corners_visible_is_all_finite():
     big[torch.rand(300_000, 4, 2, generator=torch.Generator().manual_seed(0)) < 0.1] = float("nan")
     big[262_143:262_145] = float("inf")
     assert torch.equal(corners_visible(big), torch.isfinite(big).all(-1).all(-1))
+
+
+def test_packed_poses_rows_and_dense_form():
+    # packed rows of the visible entries, their slots per frame range, and the dense NaN-padded form agree
+    R, t = _random_poses(40, 8)
+    K = np.array([[1800.0, 0, 2560], [0, 1800, 1440], [0, 0, 1]])
+    px = np.einsum("ab,nkb->nka", K[:2, :2], _project(R, t)) + K[:2, 2]
+    corners = torch.tensor(px, dtype=torch.float32).reshape(5, 2, 4, 4, 2)
+    vis = torch.rand(5, 2, 4, generator=torch.Generator().manual_seed(2)) < 0.5
+    vis[0] = False  # a first frame with nothing visible: rows start at 0 after it
+    corners[~vis] = float("nan")
+    Kt, Dt = torch.tensor(K).expand(2, 3, 3), torch.zeros(2, 5, dtype=torch.float64)
+    pk = solve_visible_poses(corners, Kt, Dt, S)
+    dense = solve_marker_poses(corners, Kt, Dt, S)
+    assert pk.R.shape == (int(vis.sum()), 2, 3, 3) and torch.equal(pk.index, vis.reshape(-1).nonzero()[:, 0])
+    rows = pk.slots()
+    assert torch.equal(rows >= 0, vis) and torch.equal(rows[vis], torch.arange(int(vis.sum())))
+    for f0, f1 in ((0, 5), (1, 3), (3, 5), (2, 2)):
+        assert torch.equal(pk.slots(f0, f1), rows[f0:f1])
+    assert torch.equal(pk.R[rows[vis]], dense.R[vis]) and torch.isnan(dense.R[~vis]).all()
+    d2 = pk.dense()
+    for a, b in ((d2.R, dense.R), (d2.t, dense.t), (d2.reproj_err, dense.reproj_err)):
+        assert torch.equal(a[vis], b[vis]) and torch.isnan(a[~vis]).all()
+    # the rows hold the true poses (noise-free corners, float32 pixels): one of the two solutions is the truth
+    Rt = torch.tensor(R).reshape(5, 2, 4, 3, 3)[vis]
+    assert ((pk.R[rows[vis]] - Rt[:, None]).abs().amax((-1, -2)).amin(-1) < 1e-4).all()
