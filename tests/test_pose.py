@@ -158,3 +158,22 @@ def test_packed_poses_rows_and_dense_form():
     # the rows hold the true poses (noise-free corners, float32 pixels): one of the two solutions is the truth
     Rt = torch.tensor(R).reshape(5, 2, 4, 3, 3)[vis]
     assert ((pk.R[rows[vis]] - Rt[:, None]).abs().amax((-1, -2)).amin(-1) < 1e-4).all()
+
+
+def test_rational_distortion_model_matches_opencv():
+    # an 8-coefficient (rational) model takes the fixed-point undistortion path, not the 5-coefficient kernel
+    R, t = _random_poses(30, 11, max_tilt_deg=60.0)
+    K = np.array([[1800.0, 0, 2560], [0, 1800, 1440], [0, 0, 1]])
+    D = np.array([-0.25, 0.08, 0.0004, -0.0002, 0.0, 0.05, 0.01, 0.002])
+    px, _ = cv2.projectPoints(np.einsum("nab,kb->nka", R, OBJ).reshape(-1, 3) + np.repeat(t, 4, 0),
+                              np.zeros(3), np.zeros(3), K, D)
+    px = px.reshape(30, 4, 2)
+    ps = solve_marker_poses(torch.tensor(px, dtype=torch.float32).reshape(30, 1, 1, 4, 2), torch.tensor(K)[None],
+                            torch.tensor(D)[None], S)
+    Rs = ps.R.reshape(30, 2, 3, 3).numpy()
+    for i in range(30):
+        _, rv, _, _ = cv2.solvePnPGeneric(OBJ, px[i], K, D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        for r in rv:  # each of OpenCV's solutions is one of ours
+            assert min(np.abs(Rs[i, u] - cv2.Rodrigues(r)[0]).max() for u in range(2)) < 2e-3
+    # and one of ours is the truth
+    assert (np.abs(Rs - R[:, None]).max((-1, -2)).min(-1) < 2e-3).all()
