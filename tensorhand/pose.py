@@ -310,9 +310,9 @@ def _solve_block(px: torch.Tensor, cp: torch.Tensor, marker_size_mm: float) -> t
         (n, 26) as :func:`_sorted_solutions`.
 
     Only contiguous (n,) rows in, only elementwise arithmetic: under ``torch.compile`` (with a large
-    ``max_fusion_size``) this is one loop with every intermediate in registers — 3× faster than gathering
-    the camera parameters inside, and than per-corner (n, 4, 2) inputs, which make inductor keep ~70
-    intermediate (n,) buffers in memory.
+    ``max_fusion_size``) this is one loop with every intermediate in registers — 3.4× faster per block than
+    (n, 4, 2) corners with the camera parameters gathered inside the kernel (indirect loads), which inductor's
+    default ``max_fusion_size`` of 64 also split into ~15 loops with ~70 intermediate (n,) buffers in memory.
     """
     fx, fy, cx, cy, k1, k2, p1, p2, k3 = cp.unbind(0)
     und = [undistort_components((px[2 * k] - cx) / fx, (px[2 * k + 1] - cy) / fy, k1, k2, p1, p2, k3)
