@@ -246,11 +246,17 @@ def selected(st: SessionTensors, frames: slice = slice(None)) -> tuple[torch.Ten
 
 def _gather_selected(pk: PackedPoses, slot: torch.Tensor, choice: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """R (..., 3, 3), t (..., 3) of solution max(u, 0) at packed rows ``slot`` (...) (row 0 where slot < 0)."""
+    R, t = _packed_rows(pk)
     g, u = slot.clamp(min=0), (choice == 1).long()
-    if pk.R.shape[0] == 0:  # nothing visible: gather from one NaN row
-        return (torch.full(slot.shape + (3, 3), float("nan"), dtype=pk.R.dtype, device=pk.R.device),
-                torch.full(slot.shape + (3,), float("nan"), dtype=pk.t.dtype, device=pk.t.device))
-    return pk.R[g, u], pk.t[g, u]
+    return R[g, u], t[g, u]
+
+
+def _packed_rows(pk: PackedPoses) -> tuple[torch.Tensor, torch.Tensor]:
+    """``pk.R, pk.t``, or one NaN row of each when nothing is visible (a gather needs a row; all are masked)."""
+    if pk.R.shape[0] > 0:
+        return pk.R, pk.t
+    return (torch.full((1, 2, 3, 3), float("nan"), dtype=pk.R.dtype, device=pk.R.device),
+            torch.full((1, 2, 3), float("nan"), dtype=pk.t.dtype, device=pk.t.device))
 
 
 def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOptions) -> tuple[dict, dict, dict]:
@@ -349,10 +355,7 @@ def _chunk_angles(st: SessionTensors, slot: torch.Tensor, sl: slice, idx: Layout
     sd = torch.as_tensor(idx.seg_dist, device=dev)
     jp, jd = torch.as_tensor(idx.joint_prox, device=dev), torch.as_tensor(idx.joint_dist, device=dev)
     methods = tuple((m, options.variant(m)) for m in options.methods)
-    Rpk, tpk = st.packed.R, st.packed.t
-    if Rpk.shape[0] == 0:  # nothing visible: one NaN row to gather from (every entry is masked)
-        Rpk = torch.full((1, 2, 3, 3), float("nan"), dtype=Rpk.dtype, device=dev)
-        tpk = torch.full((1, 2, 3), float("nan"), dtype=tpk.dtype, device=dev)
+    Rpk, tpk = _packed_rows(st.packed)
     return (_ANGLES_KERNEL if options.compile else _angles_block)(
         Rpk, tpk, slot.clamp(min=0), st.choice[sl], st.visible[sl], st.registered, st.size_factor,
         st.R_cam, st.T_cam, sp, sd, jp, jd, int(idx.hand_x), int(idx.hand_plane), float(idx.handedness_sign),

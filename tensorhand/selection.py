@@ -41,7 +41,6 @@ __all__ = [
     "normals_in_reference",
     "select_across_cameras",
     "across_cameras_from_normals",
-    "across_cameras_from_rotations",
     "select_along_time",
     "Override",
     "load_overrides",
@@ -52,19 +51,20 @@ __all__ = [
 STAGE_NONE, STAGE_ACROSS, STAGE_TIME, STAGE_OVERRIDE = 0, 1, 2, 3
 
 
-def normals_in_reference(R: torch.Tensor, R_cam: torch.Tensor) -> torch.Tensor:
+def normals_in_reference(normals: torch.Tensor, R_cam: torch.Tensor) -> torch.Tensor:
     """Candidate normals in the reference frame, ``OZ = R_j · oz`` (SPEC §4.5).
 
     Args:
-        R: (F, C, M, 2, 3, 3) both marker→camera solutions.
+        normals: (F, C, M, 2, 3) both solutions' z-axes in their cameras' frames (``R[..., :, 2]`` of the
+            marker→camera rotations).
         R_cam: (C, 3, 3) camera→reference rotations.
 
     Returns:
         (F, C, M, 2, 3) unit normals (z-axes) in the reference frame.
     """
-    s = check_shape(R, "F C M 2 3 3", "R")
+    s = check_shape(normals, "F C M 2 3", "normals")
     check_shape(R_cam, "C 3 3", "R_cam", s)
-    return torch.einsum("cij,fcmuj->fcmui", R_cam.to(R.dtype), R[..., :, 2])
+    return torch.einsum("cij,fcmuj->fcmui", R_cam.to(normals.dtype), normals)
 
 
 def select_across_cameras(
@@ -143,7 +143,7 @@ def _across_cameras_dense(normals: torch.Tensor, R_cam: torch.Tensor, visible: t
 
 def _across_cameras_eager(normals: torch.Tensor, R_cam: torch.Tensor, visible: torch.Tensor,
                           registered: torch.Tensor) -> torch.Tensor:
-    return select_across_cameras(torch.einsum("cij,fcmuj->fcmui", R_cam, normals), visible, registered)
+    return select_across_cameras(normals_in_reference(normals, R_cam), visible, registered)
 
 
 # one fused loop needs more nodes than inductor's default max_fusion_size (64) allows
@@ -175,15 +175,6 @@ def across_cameras_from_normals(
     check_shape(visible, "F C M", "visible", s)
     args = (normals, R_cam.to(normals.dtype), visible, registered.to(visible.device))
     return _ACROSS_KERNEL(*args) if compile else _across_cameras_eager(*args)
-
-
-def across_cameras_from_rotations(
-    R: torch.Tensor, R_cam: torch.Tensor, visible: torch.Tensor, registered: torch.Tensor, compile: bool = False
-) -> torch.Tensor:
-    """Algorithm 1 straight from both solutions' rotations R (F, C, M, 2, 3, 3): see
-    :func:`across_cameras_from_normals` (which takes their third columns)."""
-    check_shape(R, "F C M 2 3 3", "R")
-    return across_cameras_from_normals(R[..., :, 2], R_cam, visible, registered, compile)
 
 
 def select_along_time(
@@ -219,7 +210,7 @@ def select_along_time(
     C, M = s["C"], s["M"]
     # only entries undecided at the start can change: iterate on that (usually small) set, not the whole block
     todo = (visible & (choice < 0)).reshape(-1).nonzero()[:, 0]  # linear indices (f·C + c)·M + m
-    flat_n = normals.flatten(0, 2)  # (F·C·M, 2, 3), a view for the engine's strided normals
+    flat_n = normals.flatten(0, 2)  # (F·C·M, 2, 3)
     flat_ch = choice.view(-1)
     step = offsets * (C * M)  # window offsets in linear index
     iters = 0

@@ -8,10 +8,12 @@ import pytest
 import torch
 
 from tensorhand.demo import intrinsics_only, run_accuracy
-from tensorhand.engine import EngineOptions, run_engine
+from tensorhand.engine import _ANGLES_KERNEL, EngineOptions, run_engine
 from tensorhand.errors import InputError
 from tensorhand.evaluate import angle_errors, oracle_choice, selection_accuracy, truth_angles
 from tensorhand.io import Detections
+from tensorhand.pose import _POSE_KERNEL
+from tensorhand.selection import _ACROSS_KERNEL
 from tensorhand.synth import SimConfig, simulate_session
 
 
@@ -178,11 +180,13 @@ def test_cuda_engine_matches_cpu(small):
 def test_compiled_engine_matches_eager(small):
     """``compile=True`` (torch.compile of the pose, Algorithm 1 and angle kernels) = the eager engine."""
     det, rig, layout = small.detections, small.rig, small.layout
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         eager = run_engine(det, rig, layout, EngineOptions())
         fused = run_engine(det, rig, layout, EngineOptions(compile=True))
-    assert not any("torch.compile" in str(w) for w in fused.warnings)
+    # the kernels really ran compiled (a failed compilation warns once, then falls back to eager silently)
+    assert not any(str(w.message).startswith("torch.compile of") for w in caught)
+    assert not any(k._failed for k in (_POSE_KERNEL, _ACROSS_KERNEL, _ANGLES_KERNEL))
     assert torch.equal(eager.session.choice, fused.session.choice)
     assert torch.equal(eager.session.decided_by, fused.session.decided_by)
     for m, a in eager.angle_tensors.items():
