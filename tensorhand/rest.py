@@ -1,0 +1,127 @@
+"""The resting-pose reference of every angle series (SPEC §4.6 "relative to the resting pose"), made robust.
+
+The paper reports angles relative to the first frame in which a joint is
+measured. One frame is one sample of a noisy measurement: on rendered video a
+joint whose first frame was seen by a single camera, head-on, was 23° wrong
+there, and that error became a constant bias on its whole series. The resting
+reference here is instead the **median over a window of well-measured
+frames**: the first ``window`` frames of the series measured by at least
+``min_cameras`` cameras (where such frames come early enough, else by any
+camera), within ``max_span`` frames of the window's first frame, so that a
+series whose good frames only come late is still zeroed near its start. The
+median ignores up to half of the window being outliers (a wrong IPPE
+solution, a head-on view) and the subject is asked to hold still there
+(README, "record your own session").
+
+Pure tensor maths, batched over every series at once (no loop over joints or
+DOFs); NaN where a series is never measured.
+
+Convention: angles in degrees, frames along dim 0; ``n_cameras`` counts the
+cameras behind each value (broadcastable to the angles). The median of an
+even count is the lower of the two middle values (torch's ``nanmedian``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .errors import ShapeError
+
+__all__ = ["RestReference", "rest_reference", "REST_WINDOW", "REST_MIN_CAMERAS"]
+
+#: Default number of frames in the resting window (0.5 s at 30 fps).
+REST_WINDOW = 15
+#: Default number of cameras a frame needs to count as well measured.
+REST_MIN_CAMERAS = 2
+
+
+@dataclass
+class RestReference:
+    """Where each series' resting reference came from (all shaped like one frame of the angles, ``S``).
+
+    Attributes:
+        value_deg: (S,) the subtracted reference (deg), NaN where never measured.
+        first, last: int64 (S,) first and last frame of the window (−1 where never measured).
+        n_frames: int64 (S,) frames that entered the median.
+        min_cameras: int64 (S,) the camera count a frame needed (``min_cameras`` or 1 where the
+            series had no such frame early enough; 0 where never measured).
+        spread_deg: (S,) median absolute deviation of the window's values from the reference (deg):
+            small when the subject held still and the measurement agreed with itself.
+        used: bool (F, S) the frames that entered the median.
+    """
+
+    value_deg: torch.Tensor
+    first: torch.Tensor
+    last: torch.Tensor
+    n_frames: torch.Tensor
+    min_cameras: torch.Tensor
+    spread_deg: torch.Tensor
+    used: torch.Tensor
+
+
+def rest_reference(
+    angles: torch.Tensor,
+    n_cameras: torch.Tensor | None = None,
+    window: int = REST_WINDOW,
+    min_cameras: int = REST_MIN_CAMERAS,
+    max_span: int | None = None,
+    max_delay: int | None = None,
+) -> tuple[torch.Tensor, RestReference]:
+    """Angles relative to a robust resting reference, per series.
+
+    Args:
+        angles: (F, *S) absolute angles (deg), NaN where not measured.
+        n_cameras: cameras behind each value, broadcastable to ``angles`` (e.g. (F, J, 1) for
+            per-joint counts of (F, J, 3) angles); None = every finite value counts as well measured.
+        window: frames in the median (≥ 1).
+        min_cameras: cameras a frame needs to count as well measured.
+        max_span: the window ends at most this many frames after its first frame
+            (default ``3 * window``), so a series measured only now and then is still
+            zeroed near its start.
+        max_delay: well-measured frames are used only if the first of them comes at most this many
+            frames after the series' first measured frame (default ``2 * window``); otherwise the
+            window starts at the first measured frame and takes any camera count (the hand is
+            assumed at rest near the start, not later).
+
+    Returns:
+        (angles − reference, :class:`RestReference`).
+    """
+    if angles.ndim < 1:
+        raise ShapeError(f"angles: expected shape (F, ...), got {tuple(angles.shape)}")
+    if window < 1:
+        raise ValueError(f"window must be ≥ 1 frame, got {window}")
+    span = 3 * window if max_span is None else int(max_span)
+    delay = 2 * window if max_delay is None else int(max_delay)
+    F = angles.shape[0]
+    S = angles.shape[1:]
+    A = angles.reshape(F, -1)
+    fin = torch.isfinite(A)
+    if n_cameras is None:
+        good = fin
+    else:
+        N = torch.as_tensor(n_cameras, device=angles.device).expand(angles.shape).reshape(F, -1)
+        good = fin & (N >= min_cameras)
+    none = torch.full((A.shape[1],), -1, dtype=torch.long, device=A.device)
+    has_any, has_good = fin.any(0), good.any(0)
+    first_any = torch.where(has_any, fin.to(torch.int8).argmax(0), none)
+    first_good = torch.where(has_good, good.to(torch.int8).argmax(0), none)
+    use_good = has_good & (first_good - first_any <= delay)
+    mask = torch.where(use_good[None], good, fin)
+    first = torch.where(use_good, first_good, first_any)
+    frames = torch.arange(F, device=A.device)[:, None]
+    cand = mask & (frames >= first[None]) & (frames < first[None] + span)
+    used = cand & (torch.cumsum(cand.to(torch.int32), 0) <= window)
+    masked = torch.where(used, A, torch.full_like(A, float("nan")))
+    ref = masked.nanmedian(0).values if F > 0 else torch.full((A.shape[1],), float("nan"), dtype=A.dtype)
+    spread = (masked - ref[None]).abs().nanmedian(0).values if F > 0 else ref
+    last = torch.where(has_any, torch.where(used, frames, torch.full_like(frames, -1)).amax(0), none)
+    mc = torch.where(use_good, torch.full_like(none, int(min_cameras) if n_cameras is not None else 1),
+                     torch.where(has_any, torch.ones_like(none), torch.zeros_like(none)))
+    info = RestReference(
+        value_deg=ref.reshape(S), first=first.reshape(S), last=last.reshape(S),
+        n_frames=used.sum(0).reshape(S), min_cameras=mc.reshape(S), spread_deg=spread.reshape(S),
+        used=used.reshape((F,) + tuple(S)),
+    )
+    return angles - ref.reshape(S)[None], info
