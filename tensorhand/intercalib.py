@@ -7,6 +7,13 @@ through the camera graph for cameras that never share a view with the
 reference. :func:`calibrate_rig_from_board` strings them together for a
 board session and returns an updated :class:`~tensorhand.io.Rig`.
 
+Size factor: camera j sees every marker as a square of side ``σ_j ×`` its
+true side about its true centre (the detector's corners sit inside or outside
+the printed square); ``σ_j = s_j / s0`` is stored as ``marker_size_mm = s_j``
+of camera j in ``rig.json`` and the engine's PnP of a hand marker is the one
+at side ``s_j`` (the nominal-size pose with its translation × σ_j). The
+bundle adjustment (:mod:`tensorhand.ba.problem`) uses the same model.
+
 Convention: extrinsics map camera-j coordinates to the reference camera's,
 ``P_ref = R_j @ p_j - T_j`` (SPEC Eq. 2), millimetres; ``R_j`` is what
 ``rig.json`` calls ``R_to_ref``.
@@ -45,13 +52,14 @@ __all__ = [
 def marker_size_factors(
     t: torch.Tensor, visible: torch.Tensor, pairs: torch.Tensor, true_spacing_mm: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-camera marker-size factor ``s_j / s0 = d_true / mean d_cam(s0)`` (SPEC §4.3).
+    """Per-camera marker-size factor ``σ_j = d_true / mean d_cam(s)`` (SPEC §4.3).
 
     PnP translations scale linearly with the assumed marker size, so the
-    paper's trial-and-error search has this closed form.
+    paper's trial-and-error search has this closed form: with poses solved at
+    side ``s``, ``σ_j · s`` is the side camera j's corners describe.
 
     Args:
-        t: (F, C, M, 3) marker centres in camera coordinates at nominal size s0 (mm).
+        t: (F, C, M, 3) marker centres in camera coordinates solved at side s (mm).
         visible: bool (F, C, M).
         pairs: int (P, 2) marker slots of horizontally adjacent board markers.
         true_spacing_mm: caliper-measured spacing of adjacent markers.
@@ -373,7 +381,9 @@ def calibrate_rig_from_board(
 
     rt = rig.tensors(det.camera_names, device=device, source="rig")
     corners = torch.as_tensor(det.corners[:, :, keep], device=device)
-    sol = solve_marker_poses(corners, rt.K, rt.dist, rt.marker_size_mm)
+    # planar poses at the board markers' true side: the factor is then apparent / true side (module doc)
+    s_board = board.marker_mm * board.true_spacing_mm / (2.0 * board.square_mm)
+    sol = solve_marker_poses(corners, rt.K, rt.dist, s_board)
     u = select_board_solutions(sol.R, sol.visible)
     t = torch.take_along_dim(sol.t, u[..., None, None], dim=3)[..., 0, :]
     Rsel = torch.take_along_dim(sol.R, u[..., None, None, None], dim=3)[..., 0, :, :]

@@ -97,14 +97,11 @@ def planar_poses(xy: np.ndarray, X: np.ndarray, w: np.ndarray) -> tuple[np.ndarr
     return R, t
 
 
-def _normalised(corners: np.ndarray, K: np.ndarray, dist: np.ndarray, focal: np.ndarray) -> np.ndarray:
-    """(F, C, M, 4, 2) pixels → undistorted normalised coordinates for focal multipliers (C,)."""
+def _normalised(corners: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """(F, C, M, 4, 2) pixels → undistorted normalised coordinates (F, C, M, 4, 2)."""
     F, C, M = corners.shape[:3]
-    Ks = K.copy()
-    Ks[:, 0, 0] *= focal
-    Ks[:, 1, 1] *= focal
     px = torch.as_tensor(np.moveaxis(corners, 1, 0).reshape(C, -1, 2), dtype=torch.float64)
-    xy = undistort_to_normalized(px, torch.as_tensor(Ks), torch.as_tensor(dist)).numpy()
+    xy = undistort_to_normalized(px, torch.as_tensor(K), torch.as_tensor(dist)).numpy()
     return np.moveaxis(xy.reshape(C, F, M, 4, 2), 0, 1)
 
 
@@ -216,8 +213,7 @@ def board_problem(det: Detections, rig: Rig, board: BoardSpec, *, refine_sizes: 
     count = vis.sum(2)
 
     # starting board poses: homography in the camera that sees most markers
-    focal = sigma0 * s0 / s_true
-    xy = _normalised(np.where(vis[..., None, None], corners, np.nan), K, dist, focal)
+    xy = _normalised(np.where(vis[..., None, None], corners, np.nan), K, dist)
     best = np.argmax(count + 1e-3 * (np.arange(C) == ref), axis=1)     # (F,)
     fr = np.arange(F)
     ok_f = count[fr, best] >= min_markers
@@ -253,7 +249,7 @@ def board_problem(det: Detections, rig: Rig, board: BoardSpec, *, refine_sizes: 
         geometry=jnp.asarray(np.transpose(G, (2, 1, 0))), fx=jnp.asarray(K[:, 0, 0]), fy=jnp.asarray(K[:, 1, 1]),
         cx=jnp.asarray(K[:, 0, 2]), cy=jnp.asarray(K[:, 1, 2]), dist=jnp.asarray(pad_dist(dist).T),
         Rc0=jnp.asarray(Rc0), tc0=jnp.asarray(tc0), sigma0=jnp.asarray(sigma0),
-        focal_per_sigma=jnp.asarray(s0 / s_true), Ro0=jnp.asarray(Ro0[:, None]), to0=jnp.asarray(to0[:, None]),
+        size_per_sigma=jnp.asarray(1.0), Ro0=jnp.asarray(Ro0[:, None]), to0=jnp.asarray(to0[:, None]),
         Ro0_obs=jnp.asarray(np.transpose(Ro0[g_idx], (1, 2, 0))), to0_obs=jnp.asarray(to0[g_idx].T),
         ext_free=jnp.asarray(ext_free), size_free=jnp.asarray(size_free),
         loss_scale=jnp.asarray(float(cfg.loss_scale_px)),
@@ -279,8 +275,8 @@ def _reproj_table(errs: np.ndarray, cam_idx: np.ndarray, C: int) -> list[dict[st
 def registration_table(det: Detections, rig: Rig, board: BoardSpec) -> list[dict[str, float]] | None:
     """The paper's Table 2 for a rig: per camera, registered marker positions vs the reference's.
 
-    Per-marker planar poses (:func:`tensorhand.pose.solve_marker_poses` at the
-    rig's sizes), mapped by the rig's extrinsics; mean ± SD of the distance
+    Per-marker planar poses (:func:`tensorhand.pose.solve_marker_poses` at each
+    camera's apparent side, σ_j × the board markers' true side), mapped by the rig's extrinsics; mean ± SD of the distance
     (mm) and of the rotation angle (deg) to the reference camera's.
     """
     try:
@@ -292,7 +288,8 @@ def registration_table(det: Detections, rig: Rig, board: BoardSpec) -> list[dict
     slot = {int(m): i for i, m in enumerate(det.marker_ids)}
     keep = [slot[int(m)] for m in board.marker_ids if int(m) in slot]
     rt = rig.tensors(names)
-    sol = solve_marker_poses(torch.as_tensor(det.corners[:, :, keep]), rt.K, rt.dist, rt.marker_size_mm)
+    s_board = board.marker_mm * board.true_spacing_mm / (2.0 * board.square_mm)   # true printed side
+    sol = solve_marker_poses(torch.as_tensor(det.corners[:, :, keep]), rt.K, rt.dist, s_board)
     u = select_board_solutions(sol.R, sol.visible)
     t = torch.take_along_dim(sol.t, u[..., None, None], dim=3)[..., 0, :]
     Rs = torch.take_along_dim(sol.R, u[..., None, None, None], dim=3)[..., 0, :, :]
@@ -460,23 +457,21 @@ def refine_hand_session(det: Detections, rig: Rig, layout=None, *, marker_size_m
     for j, n in enumerate(names):
         if has_ext[j] and not vis[:, j].any():
             warn.append(f"camera {n!r} saw no marker: left unrefined")
-    focal = sigma0 * s0 / s_true
-    Ks = K.copy()
-    Ks[:, 0, 0] *= focal
-    Ks[:, 1, 1] *= focal
+    rho = sigma0 * s0 / s_true                     # apparent / true marker side per camera (problem.py)
     sol = solve_marker_poses(torch.as_tensor(np.where(vis[..., None, None], corners, np.nan)),
-                             torch.as_tensor(Ks), torch.as_tensor(dist), s_true)
+                             torch.as_tensor(K), torch.as_tensor(dist), s_true)
     Rm = sol.R.numpy()                                                  # (F, C, M, 2, 3, 3) marker → camera
-    tm = sol.t.numpy()
+    tm = sol.t.numpy() * rho[None, :, None, None, None]                 # PnP at the apparent side
     Rcand = np.einsum("cij,fcmujk->fmcuik", R_to, Rm).reshape(F, M, 2 * C, 3, 3)
     tcand = (np.einsum("cij,fcmuj->fmcui", R_to, tm) - T_to[None, None, :, None]).reshape(F, M, 2 * C, 3)
     # score every candidate in every camera (robustly clipped squared error)
     sq = _marker_square(s_true)
-    Xc = np.einsum("fmkij,pj->fmkpi", np.nan_to_num(Rcand), sq) + np.nan_to_num(tcand)[..., None, :]
+    Xc = (np.einsum("fmkij,cpj->fmkcpi", np.nan_to_num(Rcand), rho[:, None, None] * sq)
+          + np.nan_to_num(tcand)[..., None, None, :])                  # each camera's apparent square
     Rc0 = np.swapaxes(R_to, 1, 2)
     tc0 = np.einsum("cji,cj->ci", R_to, T_to)
-    Y = np.einsum("cij,fmkpj->fmkcpi", Rc0, Xc) + tc0[None, None, None, :, None, :]
-    uv = _project_np(Y, np.broadcast_to(Ks, Y.shape[:4] + (3, 3)), np.broadcast_to(pad_dist(dist), Y.shape[:4] + (14,)))
+    Y = np.einsum("cij,fmkcpj->fmkcpi", Rc0, Xc) + tc0[None, None, None, :, None, :]
+    uv = _project_np(Y, np.broadcast_to(K, Y.shape[:4] + (3, 3)), np.broadcast_to(pad_dist(dist), Y.shape[:4] + (14,)))
     obs_uv = np.moveaxis(corners, 1, 2)[:, :, None]                     # (F, M, 1, C, 4, 2)
     e2 = np.minimum(np.nansum((uv - obs_uv) ** 2, axis=-1), 2500.0).sum(-1)   # (F, M, 2C, C)
     score = np.where(np.moveaxis(vis, 1, 2)[:, :, None, :], e2, 0.0).sum(-1)
@@ -528,8 +523,9 @@ def refine_hand_session(det: Detections, rig: Rig, layout=None, *, marker_size_m
         raise InputError(f"{source}: no marker is seen by a camera with extrinsics; nothing to refine")
     n_obs = np.bincount(c_idx, minlength=C)
     ext_free = np.array([j for j in range(C) if refine_cameras and linked[j] and j != ref], dtype=np.int64)
-    size_free = np.array([j for j in range(C) if refine_sizes and refine_cameras and linked[j] and n_obs[j] >= 12],
-                         dtype=np.int64)
+    # the reference camera's factor stays: a common scale of all σ and of the scene leaves every image unchanged
+    size_free = np.array([j for j in range(C) if refine_sizes and refine_cameras and linked[j] and n_obs[j] >= 12
+                          and j != ref], dtype=np.int64)
     base = cfg or BAConfig()
     cfg = BAConfig(**{**base.__dict__, "loss": loss, "loss_scale_px": float(loss_scale_px),
                       "outer_max_steps": int(max_steps), "priors": tuple(terms),
@@ -543,7 +539,7 @@ def refine_hand_session(det: Detections, rig: Rig, layout=None, *, marker_size_m
         obs_w=jnp.ones(len(g_idx)), geometry=jnp.asarray(sq.T[:, :, None]), fx=jnp.asarray(K[:, 0, 0]),
         fy=jnp.asarray(K[:, 1, 1]), cx=jnp.asarray(K[:, 0, 2]), cy=jnp.asarray(K[:, 1, 2]),
         dist=jnp.asarray(pad_dist(dist).T), Rc0=jnp.asarray(Rc0), tc0=jnp.asarray(tc0), sigma0=jnp.asarray(sigma0),
-        focal_per_sigma=jnp.asarray(s0 / s_true), Ro0=jnp.asarray(Ro0), to0=jnp.asarray(to0),
+        size_per_sigma=jnp.asarray(s0 / s_true), Ro0=jnp.asarray(Ro0), to0=jnp.asarray(to0),
         Ro0_obs=jnp.asarray(np.transpose(Ro0.reshape(-1, 3, 3)[o_flat], (1, 2, 0))),
         to0_obs=jnp.asarray(to0.reshape(-1, 3)[o_flat].T), ext_free=jnp.asarray(ext_free),
         size_free=jnp.asarray(size_free), loss_scale=jnp.asarray(float(loss_scale_px)),

@@ -31,16 +31,22 @@ residuals are (8, N) (u of corners 0–3, then v).
 Convention: the rig stores camera→reference, ``P_ref = R_to_ref p_cam −
 T_to_ref`` (SPEC Eq. 2), so ``R_c = R_to_refᵀ`` and ``t_c = R_to_refᵀ T_to_ref``.
 
-Marker-size factor. In a pinhole model a uniform scale of a camera's 3-D
-frame does not change its image, so the per-camera size factor
-``σ_j = s_j / s0`` of SPEC §4.3 enters the reprojection through what it
-compensates: a focal-length error. Camera j's focal lengths are multiplied
-by ``a_j = σ_j · s0 / s_true`` (s_true = the board's or markers' true size):
-a camera whose planar-pose distances need the factor σ_j images the true
-metric scene as if its focal length were ``a_j f``. ``σ_j = s_true / s0``
-(``a_j = 1``) for a perfectly calibrated camera. The scale of the whole
-scene is fixed by the known object geometry (board spacing / marker size),
-the frame by the fixed reference camera.
+Marker-size factor (SPEC §4.3). The per-camera factor ``σ_j = s_j / s0``
+(``s_j`` = ``marker_size_mm`` of camera j in ``rig.json``, s0 the nominal
+size) models what it compensates: the corners a detector finds sit inside
+(or outside) the printed square, so camera j sees every marker as a square
+of side ``σ_j ·`` (true side) **about the marker's true centre**. In the
+reprojection each observed part's corners are therefore
+``centre + a_j · (corner − centre)`` with ``a_j = σ_j · size_per_sigma``;
+the centres (for the board, the marker spacing) keep their true geometry,
+and the focal lengths are the intrinsics'. This is the engine's model too:
+planar PnP with side ``σ_j s0`` gives the pose of the nominal-size solve
+with its translation × σ_j. ``size_per_sigma`` is 1 for the board (its
+markers' apparent side is ``σ_j`` × their true side) and ``s0 / s_true``
+for a hand session whose true printed size is ``s_true``. The scale of the
+scene is fixed by the marker spacing (board) or by the reference camera's
+size factor (hand session: a common scale of all σ and of the scene leaves
+every image unchanged), the frame by the fixed reference camera.
 
 Residuals: for every observation the 4 corners' pixel errors (8 numbers),
 scaled per corner by :func:`~tensorhand.ba.model.robust_scale` so the sum
@@ -61,7 +67,7 @@ import numpy as np
 
 from .model import distort_project_cf, mm, mm_cf, mv, mv_cf, robust_factor_sq, so3_exp, so3_exp_cf
 
-__all__ = ["BAArrays", "BAConfig", "PriorTerm", "cameras", "object_poses", "obs_residuals",
+__all__ = ["BAArrays", "BAConfig", "PriorTerm", "cameras", "object_poses", "obs_residuals", "part_corners",
            "prior_residuals", "full_residuals", "n_theta"]
 
 
@@ -101,7 +107,8 @@ class BAArrays:
             part in its object's frame (mm; centroid-centred).
         fx, fy, cx, cy: (C,) intrinsics (px). dist: (14, C) padded distortion.
         Rc0, tc0: (C, 3, 3), (C, 3) starting reference→camera transforms.
-        sigma0: (C,) starting size factors s_j / s0. focal_per_sigma: s0 / s_true.
+        sigma0: (C,) starting size factors s_j / s0. size_per_sigma: the observed
+            marker side per unit σ relative to ``geometry`` (see the module doc).
         Ro0, to0: (G, P, 3, 3), (G, P, 3) starting object→reference poses.
         Ro0_obs, to0_obs: (3, 3, N), (3, N) the same gathered per observation.
         ext_free: int (E,) cameras with free extrinsics; size_free: int (S,).
@@ -125,7 +132,7 @@ class BAArrays:
     Rc0: jnp.ndarray
     tc0: jnp.ndarray
     sigma0: jnp.ndarray
-    focal_per_sigma: jnp.ndarray
+    size_per_sigma: jnp.ndarray
     Ro0: jnp.ndarray
     to0: jnp.ndarray
     Ro0_obs: jnp.ndarray
@@ -213,11 +220,24 @@ def _project_obs(xi_obs: jnp.ndarray, cams: tuple, a: BAArrays, cfg: BAConfig) -
     to = a.to0_obs + xi_obs[3:]
     R = mm_cf(Rc, Ro)                                                   # object → camera
     t = mv_cf(Rc, to) + tc
-    Gp = a.geometry[:, :, a.obs_part]                                   # (3, 4, N)
+    Gp = part_corners(a.geometry[:, :, a.obs_part], sigma[c] * a.size_per_sigma)   # (3, 4, N)
     Y = [R[i, 0] * Gp[0] + R[i, 1] * Gp[1] + R[i, 2] * Gp[2] + t[i] for i in range(3)]  # 3 × (4, N)
-    f = sigma[c] * a.focal_per_sigma
     k = [a.dist[i, c] for i in range(a.dist.shape[0])]
-    return distort_project_cf(Y[0], Y[1], Y[2], a.fx[c] * f, a.fy[c] * f, a.cx[c], a.cy[c], k, tilt=cfg.tilt)
+    return distort_project_cf(Y[0], Y[1], Y[2], a.fx[c], a.fy[c], a.cx[c], a.cy[c], k, tilt=cfg.tilt)
+
+
+def part_corners(X: jnp.ndarray, scale: jnp.ndarray) -> jnp.ndarray:
+    """The corners a camera observes: each part scaled by ``scale`` about its own centre.
+
+    Args:
+        X: (3, 4, N) true corner coordinates of each observation's part (mm).
+        scale: (N,) apparent / true side (``σ_c · size_per_sigma``).
+
+    Returns:
+        (3, 4, N) ``centre + scale · (X − centre)``, centre = mean of the 4 corners.
+    """
+    Xc = jnp.mean(X, axis=1, keepdims=True)
+    return Xc + (X - Xc) * scale
 
 
 def obs_residuals(theta: jnp.ndarray, xi: jnp.ndarray, a: BAArrays, cfg: BAConfig,

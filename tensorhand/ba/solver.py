@@ -92,13 +92,15 @@ class ObsConst(NamedTuple):
     """Per-observation constants, gathered once per solve (component first, N last).
 
     Attributes:
-        X: (3, 4, N) corners in the object frame (mm). uv: (2, 4, N) observed pixels.
-        w: (N,) weights. fx, fy: (N,) focal lengths × ``focal_per_sigma`` (px; × σ_c at
-        use). cx, cy: (N,) principal point. k: 14 × (N,) distortion coefficients.
+        Xc: (3, 1, N) centre of the observed part (marker) in the object frame (mm).
+        D: (3, 4, N) corner offsets from that centre × ``size_per_sigma`` (mm; × σ_c at
+        use, see :func:`tensorhand.ba.problem.part_corners`). uv: (2, 4, N) observed pixels.
+        w: (N,) weights. fx, fy, cx, cy: (N,) intrinsics (px). k: 14 × (N,) distortion coefficients.
         cam: (N,) camera; obj: (N,) object (``group · P + object``); objcam: ``obj · C + cam``.
     """
 
-    X: jnp.ndarray
+    Xc: jnp.ndarray
+    D: jnp.ndarray
     uv: jnp.ndarray
     w: jnp.ndarray
     fx: jnp.ndarray
@@ -117,16 +119,17 @@ def obs_constants(a: BAArrays) -> ObsConst:
     C = a.fx.shape[0]
     c = a.obs_cam
     obj = a.obs_group * P + a.obs_obj
-    return ObsConst(X=a.geometry[:, :, a.obs_part], uv=a.obs_uv, w=a.obs_w,
-                    fx=a.fx[c] * a.focal_per_sigma, fy=a.fy[c] * a.focal_per_sigma, cx=a.cx[c], cy=a.cy[c],
+    X = a.geometry[:, :, a.obs_part]
+    Xc = jnp.mean(X, axis=1, keepdims=True)
+    return ObsConst(Xc=Xc, D=(X - Xc) * a.size_per_sigma, uv=a.obs_uv, w=a.obs_w,
+                    fx=a.fx[c], fy=a.fy[c], cx=a.cx[c], cy=a.cy[c],
                     k=tuple(a.dist[i, c] for i in range(a.dist.shape[0])), cam=c, obj=obj, objcam=obj * C + c)
 
 
 def _cam_obs(theta: jnp.ndarray, a: BAArrays, ob: ObsConst):
-    """Each observation's camera: R_c (3, 3, N), t_c (3, N), focal lengths fx, fy (N,) (px)."""
+    """Each observation's camera: R_c (3, 3, N), t_c (3, N) and size factor σ_c (N,)."""
     R_c, t_c, sigma = cameras(theta, a)
-    s = sigma[ob.cam]
-    return jnp.moveaxis(R_c, 0, -1)[..., ob.cam], t_c.T[:, ob.cam], ob.fx * s, ob.fy * s
+    return jnp.moveaxis(R_c, 0, -1)[..., ob.cam], t_c.T[:, ob.cam], sigma[ob.cam]
 
 
 def _obj_obs(xi: jnp.ndarray, a: BAArrays, ob: ObsConst):
@@ -137,11 +140,15 @@ def _obj_obs(xi: jnp.ndarray, a: BAArrays, ob: ObsConst):
 
 def _project_lin(obj, camo, ob: ObsConst, cfg: BAConfig):
     """Per-corner pieces of :func:`_linearize` (all (4, N)): rows ``a_u``, ``a_v`` of
-    d(pixel)/d(camera-frame point), errors, ``R_o X``, ``R_c P``, ``u − c_x``, ``v − c_y``."""
+    d(pixel)/d(camera-frame point), errors, ``R_o X``, ``R_c P``, and ``R_o (σ D)`` (the corners'
+    offsets from the marker centre, reference frame: d(corner)/d(log σ))."""
     Ro, to = obj
-    Rc, tc, fx, fy = camo
-    X = ob.X
+    Rc, tc, sig = camo
+    fx, fy = ob.fx, ob.fy
+    Ds = ob.D * sig
+    X = ob.Xc + Ds
     Q = [Ro[i, 0] * X[0] + Ro[i, 1] * X[1] + Ro[i, 2] * X[2] for i in range(3)]     # R_o X (reference frame)
+    Qd = [Ro[i, 0] * Ds[0] + Ro[i, 1] * Ds[1] + Ro[i, 2] * Ds[2] for i in range(3)]  # R_o σ D
     Pr = [Q[i] + to[i] for i in range(3)]
     Yr = [Rc[i, 0] * Pr[0] + Rc[i, 1] * Pr[1] + Rc[i, 2] * Pr[2] for i in range(3)]  # R_c P
     z = Yr[2] + tc[2]
@@ -162,7 +169,7 @@ def _project_lin(obj, camo, ob: ObsConst, cfg: BAConfig):
     au.append(-(au[0] * x + au[1] * y) * front)
     av = [fy * ydx * iz, fy * ydy * iz]
     av.append(-(av[0] * x + av[1] * y) * front)
-    return au, av, eu, ev, Q, Yr, u - ob.cx, v - ob.cy
+    return au, av, eu, ev, Q, Yr, Qd
 
 
 def _materialised(f, token, *args):
@@ -187,28 +194,28 @@ def _linearize(obj, camo, ob: ObsConst, cfg: BAConfig, loss_scale, with_cam: boo
     with k columns: 6 for the object's local pose perturbation
     (``R_o ← exp(φ) R_o``, ``t_o ← t_o + dt``, reference frame), then with
     ``with_cam`` 7 for the camera's (``R_c ← exp(φ_c) R_c``, ``t_c ← t_c + ε``,
-    ``σ_c ← σ_c e^{du}``). Only the distortion's 2 × 2 Jacobian comes from
+    ``σ_c ← σ_c e^{du}``, which scales the observed marker about its centre). Only the distortion's 2 × 2 Jacobian comes from
     forward-mode AD (so every OpenCV term, tilt included, is covered); the
     rest is the chain rule written out.
     """
     token = loss_scale > -1.0
-    au, av, eu, ev, Q, Yr, du, dv = _materialised(lambda o, c, b: _project_lin(o, c, b, cfg), token, obj, camo, ob)
+    au, av, eu, ev, Q, Yr, Qd = _materialised(lambda o, c, b: _project_lin(o, c, b, cfg), token, obj, camo, ob)
 
-    def columns(au, av, eu, ev, Q, Yr, du, dv, Rc, w):
+    def columns(au, av, eu, ev, Q, Yr, Qd, Rc, w):
         bu = [au[0] * Rc[0, j] + au[1] * Rc[1, j] + au[2] * Rc[2, j] for j in range(3)]   # a R_c
         bv = [av[0] * Rc[0, j] + av[1] * Rc[1, j] + av[2] * Rc[2, j] for j in range(3)]
         Ju = _cross(Q, bu) + bu
         Jv = _cross(Q, bv) + bv
         if with_cam:
-            Ju = Ju + _cross(Yr, au) + au + [du]
-            Jv = Jv + _cross(Yr, av) + av + [dv]
+            Ju = Ju + _cross(Yr, au) + au + [bu[0] * Qd[0] + bu[1] * Qd[1] + bu[2] * Qd[2]]
+            Jv = Jv + _cross(Yr, av) + av + [bv[0] * Qd[0] + bv[1] * Qd[1] + bv[2] * Qd[2]]
         n2 = eu * eu + ev * ev
         s, ds = jax.jvp(lambda q: robust_factor_sq(q, cfg.loss, loss_scale), (n2,), (jnp.ones_like(n2),))
         s, ds = s * w, ds * w
         J = jnp.concatenate([jnp.stack(Ju), jnp.stack(Jv)], axis=1)                     # (k, 8, N)
         return jnp.concatenate([eu, ev]), jnp.concatenate([s, s]), jnp.concatenate([ds, ds]), J
 
-    return _materialised(columns, token, au, av, eu, ev, Q, Yr, du, dv, camo[0], ob.w)
+    return _materialised(columns, token, au, av, eu, ev, Q, Yr, Qd, camo[0], ob.w)
 
 
 def _pose_chart(xi: jnp.ndarray) -> jnp.ndarray:
