@@ -14,29 +14,54 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "plus checkerboard videos, intrinsics YAML, session.yaml and ground truth. "
                     "Then: tensorhand process OUT/session.yaml --out OUT/result")
     p.add_argument("out", type=Path, help="output folder")
-    p.add_argument("--cameras", type=int, default=3, help="number of cameras (default 3)")
-    p.add_argument("--frames", type=int, default=75, help="hand video frames (default 75)")
-    p.add_argument("--board-frames", type=int, default=60, help="board video frames (default 60)")
-    p.add_argument("--size", default="960x540", help="image size WxH (default 960x540)")
+    p.add_argument("--preset", choices=("small", "realistic"), default="small",
+                   help="small (default: 3 cameras, 960x540, 75 frames) or realistic (5 cameras, 2560x1440, the "
+                        "paper's wide lens, 9 mm markers of ~26 px printed on paper on skin, blur 0.8 px, noise, "
+                        "fractional audio offsets, 300 hand / 200 board / 60 checkerboard frames, every camera "
+                        "calibrated from its checkerboard video); the options below override the preset")
+    p.add_argument("--cameras", type=int, default=None, help="number of cameras (small: 3)")
+    p.add_argument("--frames", type=int, default=None, help="hand video frames (small: 75)")
+    p.add_argument("--board-frames", type=int, default=None, help="board video frames (small: 60)")
+    p.add_argument("--size", default=None, help="image size WxH (small: 960x540)")
     p.add_argument("--focal-px", type=float, default=None, help="focal length in px (default scales with width)")
-    p.add_argument("--marker-mm", type=float, default=8.0, help="marker side (default 8)")
-    p.add_argument("--distance-mm", type=float, default=250.0, help="camera distance (default 250)")
-    p.add_argument("--calibrate-from-video", default="", help="comma-separated cameras whose session entry uses "
-                                                              "their checkerboard video instead of true intrinsics")
+    p.add_argument("--marker-mm", type=float, default=None, help="marker side (small: 8)")
+    p.add_argument("--distance-mm", type=float, default=None, help="camera distance (default 250)")
+    p.add_argument("--calibrate-from-video", default="", help="comma-separated cameras (or 'all') whose session entry "
+                                                              "uses their checkerboard video instead of true "
+                                                              "intrinsics (realistic: all)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..video.rendered import RenderConfig, render_session, small_sim_config
+    from ..video.rendered import PRESETS, render_session
     from .calibrate_intrinsics import parse_pair
 
-    W, H = parse_pair(args.size, "--size")
-    f = args.focal_px or 1000.0 * W / 960.0
-    cfg = small_sim_config(n_cameras=args.cameras, image_size=(W, H), focal_px=f, marker_size_mm=args.marker_mm,
-                           camera_distance_mm=args.distance_mm, seed=args.seed)
+    make_cfg, make_rc = PRESETS[args.preset]
+    sim: dict = {"seed": args.seed}
+    if args.cameras is not None:
+        sim["n_cameras"] = args.cameras
+    if args.size is not None:
+        W, H = parse_pair(args.size, "--size")
+        base_W, base_f = make_cfg().image_size[0], make_cfg().focal_px
+        sim["image_size"] = (W, H)
+        sim["focal_px"] = args.focal_px or base_f * W / base_W
+    elif args.focal_px is not None:
+        sim["focal_px"] = args.focal_px
+    if args.marker_mm is not None:
+        sim["marker_size_mm"] = args.marker_mm
+    if args.distance_mm is not None:
+        sim["camera_distance_mm"] = args.distance_mm
+    cfg = make_cfg(**sim)
+    ren: dict = {"seed": args.seed}
+    if args.frames is not None:
+        ren["n_frames"] = args.frames
+    if args.board_frames is not None:
+        ren["board_frames"] = args.board_frames
     cal = [c.strip() for c in args.calibrate_from_video.split(",") if c.strip()]
-    rc = RenderConfig(n_frames=args.frames, board_frames=args.board_frames, calibrate_from_video=cal, seed=args.seed)
+    if cal:
+        ren["calibrate_from_video"] = "all" if cal == ["all"] else cal
+    rc = make_rc(**ren)
     r = render_session(args.out, cfg, rc, progress=True)
     print(f"tensorhand render-session: wrote {args.out} (session.yaml, videos/, calib/, truth.npz); "
           f"true offsets {r['offsets']}")

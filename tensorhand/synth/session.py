@@ -127,6 +127,16 @@ def _camera_truth(cams: SimCameras) -> dict[str, np.ndarray]:
     }
 
 
+def _frame_times(cfg: SimConfig, time_s: np.ndarray | None, n_frames: int) -> np.ndarray:
+    """(F,) float64 scene times (s): ``time_s`` if given, else ``arange(n_frames) / fps``."""
+    if time_s is None:
+        return np.arange(n_frames) / cfg.fps
+    t = np.asarray(time_s, dtype=np.float64).reshape(-1)
+    if t.size < 1 or not np.isfinite(t).all():
+        raise InputError(f"simulate: time_s must be a non-empty (F,) array of finite times, got shape {t.shape}")
+    return t
+
+
 def _random_rotations(rng: np.random.Generator, n: int, rms_deg: float) -> np.ndarray:
     """(n, 3, 3) small random rotations with RMS angle ``rms_deg``."""
     rv = rng.normal(0.0, np.deg2rad(rms_deg) / np.sqrt(3.0), (n, 3))
@@ -137,6 +147,7 @@ def simulate_session(
     cfg: SimConfig | None = None,
     joint_angles_deg: Mapping[str, np.ndarray] | None = None,
     progress: bool = False,
+    time_s: np.ndarray | None = None,
 ) -> SimSession:
     """Simulate a hand session with ground truth.
 
@@ -147,6 +158,11 @@ def simulate_session(
             deviation, self-rotation) in degrees, reported convention; joints
             not named stay at 0. Global motion still follows ``cfg``.
         progress: show a progress bar over cameras.
+        time_s: optional (F,) scene times (s) of the frames, any order or spacing (e.g.
+            fractional frame times of a camera that starts recording between frames);
+            default ``arange(n_frames) / fps``. The trajectories are smooth functions of
+            time, so every frame is the scene at exactly that time; the hand is at rest
+            for t ≤ 0 and eases in over ``ease_s``. ``n_frames`` is ignored when given.
 
     Returns:
         :class:`SimSession`. ``truth`` holds (RCS, mm, degrees):
@@ -172,8 +188,8 @@ def simulate_session(
         raise InputError(f"layout {layout.name!r} is a {layout.handedness} hand but SimConfig.handedness is "
                          f"{cfg.handedness!r}")
     model = HandModel(layout)
-    F = cfg.n_frames
-    t_s = np.arange(F) / cfg.fps
+    t_s = _frame_times(cfg, time_s, cfg.n_frames)
+    F = t_s.shape[0]
     marker_ids = np.asarray(layout.marker_ids, dtype=np.int64)
     M = marker_ids.size
 
@@ -242,6 +258,7 @@ def simulate_board_session(
     max_tilt_deg: float = 40.0,
     max_spin_deg: float = 30.0,
     progress: bool = False,
+    time_s: np.ndarray | None = None,
 ) -> SimBoardSession:
     """Simulate a ChArUco board video seen by the rig of ``cfg``.
 
@@ -256,13 +273,16 @@ def simulate_board_session(
         cfg: configuration (``n_frames`` is the hand session's; see ``n_frames``).
         board: the board (default :class:`BoardSpec()`, 9 mm markers).
         n_frames: board video length (default ``cfg.n_frames``).
+        time_s: optional (F,) scene times (s) of the frames (as in :func:`simulate_session`;
+            overrides ``n_frames``).
     """
     cfg = cfg or SimConfig()
     board = board or BoardSpec()
     F = int(n_frames or cfg.n_frames)
     if F < 1:
         raise InputError(f"simulate_board_session: n_frames must be >= 1, got {F}")
-    t_s = np.arange(F) / cfg.fps
+    t_s = _frame_times(cfg, time_s, F)
+    F = t_s.shape[0]
     rng = np.random.default_rng([cfg.seed, 6])
     rng_drop = np.random.default_rng([cfg.seed, 7])
     rng_noise = np.random.default_rng([cfg.seed, 10])

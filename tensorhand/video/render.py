@@ -32,6 +32,7 @@ from ..errors import InputError
 
 __all__ = [
     "RenderCamera", "DistortionMap", "Texture", "marker_texture", "board_texture", "checkerboard_texture",
+    "skin_texture",
     "marker_quad", "board_quad", "render_view", "marker_corners_3d", "project_truth", "write_video",
     "clap_audio", "checkerboard_poses", "board_poses_for_camera",
 ]
@@ -127,6 +128,21 @@ def marker_texture(marker_id: int, dictionary: str = "DICT_4X4_50", quiet_cells:
         levels.append(m.astype(np.float32) / 255.0)
     k = (bits + 2 * quiet_cells) / bits
     return Texture(levels, (k, k))  # in units of the marker side
+
+
+def skin_texture(level: float, scale: float, rng: np.random.Generator, mottle: float = 0.04,
+                 size_px: int = 64) -> Texture:
+    """A patch of skin under a printed marker: grey ``level`` (darker than paper) with mild mottling.
+
+    The patch is square, ``scale`` marker sides across (``marker_quad`` with this texture gives its quad),
+    centred on the marker; drawn below the markers (``render_view(..., layer=...)``).
+    """
+    img = np.full((size_px, size_px), level, np.float32)
+    small = rng.standard_normal((8, 8)).astype(np.float32)
+    img += mottle * cv2.resize(small, (size_px, size_px), interpolation=cv2.INTER_CUBIC)
+    img = np.clip(img, 0.0, 1.0)
+    levels = [cv2.resize(img, (s, s), interpolation=cv2.INTER_AREA) for s in (8, 16, 32)] + [img]
+    return Texture(levels, (float(scale), float(scale)))
 
 
 def board_texture(board: BoardSpec, margin_squares: float = 0.5) -> Texture:
@@ -225,6 +241,7 @@ def render_view(
     shading: bool = True,
     supersample: int = 4,
     supersample_budget: float = 2.0e6,
+    layer: np.ndarray | None = None,
 ) -> np.ndarray:
     """Render one camera image of planar textured quads.
 
@@ -245,6 +262,8 @@ def render_view(
             box-filtered (anti-aliasing: edges sit where the geometry puts them).
         supersample_budget: large quads use fewer samples (at least 2 per axis) so that a
             quad costs at most about this many samples.
+        layer: optional (N,) int drawing layer of each quad: lower layers are drawn first
+            (e.g. skin patches at 0 below their markers at 1), far to near within a layer.
 
     Returns:
         uint8 (H, W) distorted image.
@@ -259,7 +278,8 @@ def render_view(
         facing = np.einsum("ni,ni->n", n, centre) > 0
         front = (quads[..., 2] > 1.0).all(1)
         ok = np.flatnonzero(facing & front)
-        ok = ok[np.argsort(-centre[ok, 2])]
+        lay = np.zeros(len(quads)) if layer is None else np.asarray(layer, np.float64).reshape(-1)
+        ok = ok[np.lexsort((-centre[ok, 2], lay[ok]))]
         Ki = dmap.K_ideal
         Wi, Hi = dmap.ideal_size
         for i in ok:

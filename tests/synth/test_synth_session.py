@@ -273,3 +273,25 @@ def test_write_session_round_trip(tmp_path):
     # without a board session no board files
     write_session(tmp_path / "nob", s)
     assert not (tmp_path / "nob" / "board.json").exists()
+
+
+def test_time_s_gives_the_scene_at_those_times():
+    """Fractional scene times: same trajectories as the frame grid, the hand at rest for t <= 0."""
+    cfg = SimConfig(n_frames=6, seed=2, n_cameras=2, pixel_noise_px=0.0, dropout_prob=0.0)
+    grid = simulate_session(cfg)
+    t = np.r_[np.arange(6) / cfg.fps, 2.5 / cfg.fps, -0.4, 0.0]
+    at = simulate_session(cfg, time_s=t)
+    assert at.truth["R_marker"].shape[0] == 9
+    np.testing.assert_allclose(at.truth["R_marker"][:6], grid.truth["R_marker"], atol=1e-12)
+    np.testing.assert_allclose(at.truth["joint_angles_kinematic"][:6], grid.truth["joint_angles_kinematic"],
+                               atol=1e-12)
+    # t = 2.5 frames lies between frames 2 and 3 (smooth motion: near their mean, not equal to either)
+    k = at.truth["joint_angles_kinematic"]
+    mid = 0.5 * (k[2] + k[3])
+    assert np.abs(k[6] - mid).max() < 0.05 * np.abs(k[3] - k[2]).max() + 1e-9
+    assert np.abs(k[3] - k[2]).max() > 0
+    # before the motion starts the hand is at rest: kinematic angles 0, same pose as t = 0
+    np.testing.assert_allclose(k[7], 0.0, atol=1e-12)
+    np.testing.assert_allclose(at.truth["R_marker"][7], at.truth["R_marker"][8], atol=1e-12)
+    b = simulate_board_session(cfg, time_s=t[:3])
+    np.testing.assert_allclose(b.truth["R"], simulate_board_session(cfg, n_frames=3).truth["R"], atol=1e-12)

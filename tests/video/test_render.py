@@ -2,6 +2,7 @@
 
 import cv2
 import numpy as np
+import pytest
 
 from tensorhand.video.detect import DetectorSettings, detect_markers, make_detector
 from tensorhand.video.render import (DistortionMap, RenderCamera, background_texture, board_quad, board_texture,
@@ -86,3 +87,40 @@ def test_downscaled_detection_refined_at_full_resolution():
     e_full = np.linalg.norm(full - truth, axis=-1)
     e_half = np.linalg.norm(half - truth, axis=-1)
     assert np.median(e_half) < 0.5 and np.median(e_half) < np.median(e_full) + 0.15
+
+
+def test_fractional_offsets_truth_and_audio(tmp_path):
+    """Sub-frame camera starts: truth_render.json holds fractional offsets that the audio confirms,
+    truth.npz is the scene at the reference camera's frame times, cam_* at each camera's own."""
+    import json
+
+    from tensorhand.video.rendered import RenderConfig, render_session, small_sim_config
+    from tensorhand.video.sync import audio_offsets
+
+    cfg = small_sim_config(n_cameras=2, image_size=(320, 180), focal_px=333.0, seed=4)
+    rc = RenderConfig(n_frames=66, board_frames=2, checker_cameras=[], fractional_offsets=True, motion_start_s=None,
+                      paper_margin_mm=1.5, skin_level=0.6, blur_sigma_px=0.0, noise_sigma=0.0, seed=4)
+    info = render_session(tmp_path, cfg, rc)
+    tr = json.loads((tmp_path / "truth_render.json").read_text())
+    a = np.asarray(tr["start_frames"]["hand"])
+    assert np.all(a % 1 != 0)  # fractional starts
+    off = info["offsets"]["hand"]
+    assert off["cam1"] == pytest.approx(a[1] - a[1]) and off["cam0"] == pytest.approx(a[1] - a[0])
+    r = audio_offsets({n: tmp_path / f"videos/{n}_hand.mp4" for n in ("cam0", "cam1")}, "cam1", cfg.fps)
+    assert r.offsets_exact["cam0"] == pytest.approx(off["cam0"], abs=0.02)
+    t = np.load(tmp_path / "truth.npz")
+    assert t["cam_R_marker_cam"].shape[:2] == (66, 2)
+    np.testing.assert_allclose(t["cam_R_marker_cam"][:, 1], t["R_marker_cam"][:, 1], atol=1e-6)  # cam1 = reference
+    np.testing.assert_allclose(t["scene_time_s"], (a[1] + np.arange(66)) / cfg.fps)
+    # the hand rests until 0.5 s after the latest possible start: session frame 0 is the resting pose
+    assert float(t["motion_start_s"]) > t["scene_time_s"][0]
+    np.testing.assert_allclose(t["joint_angles_kinematic"][0], 0.0, atol=1e-12)
+
+
+def test_realistic_preset():
+    from tensorhand.video.rendered import realistic_render_config, realistic_sim_config
+
+    cfg, rc = realistic_sim_config(seed=3), realistic_render_config(n_frames=10)
+    assert cfg.n_cameras == 5 and cfg.image_size == (2560, 1440) and cfg.marker_size_mm == 9.0
+    assert rc.fractional_offsets and rc.calibrate_from_video == "all" and rc.n_frames == 10
+    assert 24 <= cfg.focal_px * cfg.marker_size_mm / cfg.camera_distance_mm <= 34  # head-on marker side (px)
