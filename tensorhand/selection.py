@@ -8,13 +8,16 @@
   whose normal is closest in angle (smallest mean angle) to the decided
   normals of the same marker in the same camera within ±δ frames; iterated
   to a fixed point.
+* :func:`select_from_predicted` — beyond the paper (SPEC §8): an entry still
+  undecided takes the solution closer to a rotation predicted for it by
+  other evidence (the multi-view fused segment pose, :mod:`tensorhand.fused`).
 * :func:`apply_overrides` — the paper's manual step, from a CSV.
 * :func:`selection_report` — counts per stage and undecided ranges.
 
 Convention: ``choice`` is int8 (F, C, M): 0 or 1 = the selected solution u
 (u = 0 is the lower-reprojection-error solution), −1 = undecided or not
 visible. ``decided_by`` is int8 (F, C, M): 0 none, 1 Algorithm 1,
-2 Algorithm 2, 3 manual override.
+2 Algorithm 2, 3 manual override, 4 predicted (fused segment pose).
 
 Algorithm 2 update order: every iteration decides, at once, all undecided
 entries that have a decided neighbour in their window *at the start of the
@@ -37,18 +40,19 @@ from ._compile import CompiledOrEager
 from .errors import InputError
 
 __all__ = [
-    "STAGE_NONE", "STAGE_ACROSS", "STAGE_TIME", "STAGE_OVERRIDE",
+    "STAGE_NONE", "STAGE_ACROSS", "STAGE_TIME", "STAGE_OVERRIDE", "STAGE_PREDICTED",
     "normals_in_reference",
     "select_across_cameras",
     "across_cameras_from_normals",
     "select_along_time",
+    "select_from_predicted",
     "Override",
     "load_overrides",
     "apply_overrides",
     "selection_report",
 ]
 
-STAGE_NONE, STAGE_ACROSS, STAGE_TIME, STAGE_OVERRIDE = 0, 1, 2, 3
+STAGE_NONE, STAGE_ACROSS, STAGE_TIME, STAGE_OVERRIDE, STAGE_PREDICTED = 0, 1, 2, 3, 4
 
 
 def normals_in_reference(normals: torch.Tensor, R_cam: torch.Tensor) -> torch.Tensor:
@@ -245,6 +249,39 @@ def select_along_time(
     return choice, iters
 
 
+def select_from_predicted(
+    R: torch.Tensor, R_pred: torch.Tensor, max_angle_deg: float = 30.0, min_margin_deg: float = 2.0,
+) -> torch.Tensor:
+    """Pick, per entry, the planar-pose solution closer to a predicted rotation.
+
+    Algorithms 1 and 2 leave undecided the entries seen by one camera with no
+    decided neighbour within ±δ frames. Where another estimate of the
+    marker's rotation exists — the segment's fused pose from both markers in
+    every camera (:mod:`tensorhand.fused`) mapped into this camera — the
+    solution nearer to it is the right one unless both are far from it or
+    nearly equally near (then the entry stays undecided).
+
+    Args:
+        R: (N, 2, 3, 3) both solutions of N entries (marker → camera).
+        R_pred: (N, 3, 3) predicted marker → camera rotations; NaN where there is none.
+        max_angle_deg: the nearer solution must be within this angle of the prediction.
+        min_margin_deg: and nearer than the other by at least this much.
+
+    Returns:
+        int8 (N,): 0 or 1, −1 where the prediction is missing or does not decide.
+
+    Convention: angles are geodesic (``arccos((tr(R_uᵀ R_pred) − 1) / 2)``), degrees.
+    """
+    s = check_shape(R, "N 2 3 3", "R")
+    check_shape(R_pred, "N 3 3", "R_pred", s)
+    tr = torch.einsum("nuij,nij->nu", R, R_pred.to(R.dtype))
+    ang = torch.rad2deg(torch.arccos(((tr - 1) / 2).clamp(-1.0, 1.0)))  # (N, 2), NaN where R_pred is
+    u = (ang[:, 1] < ang[:, 0]).to(torch.int8)
+    best = torch.minimum(ang[:, 0], ang[:, 1])
+    ok = (best <= max_angle_deg) & ((ang[:, 0] - ang[:, 1]).abs() >= min_margin_deg)  # False where NaN
+    return torch.where(ok, u, torch.full_like(u, -1))
+
+
 @dataclass(frozen=True)
 class Override:
     """A manual choice for one marker in one camera over a frame range (inclusive)."""
@@ -338,7 +375,7 @@ def selection_report(
     nvis = int(visible.sum())
     counts = {name: int((visible & (decided_by == code)).sum())
               for name, code in (("across_cameras", STAGE_ACROSS), ("along_time", STAGE_TIME),
-                                 ("override", STAGE_OVERRIDE))}
+                                 ("override", STAGE_OVERRIDE), ("predicted", STAGE_PREDICTED))}
     und = visible & (decided_by == STAGE_NONE)
     counts["undecided"] = int(und.sum())
     dec = visible & (decided_by != STAGE_NONE)

@@ -111,3 +111,30 @@ def test_bad_override_file(tmp_path):
     p.write_text("camera,marker,first_frame,last_frame,u\ncamA,1,5,2,0\n")
     with pytest.raises(InputError, match=r"o\.csv:2"):
         load_overrides(p)
+
+
+def test_select_from_predicted_picks_the_nearer_solution_and_abstains_when_unsure():
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    from tensorhand.selection import select_from_predicted
+
+    g = torch.Generator().manual_seed(0)
+    N = 64
+    R_true = axis_angle_to_rotation_matrix(torch.randn(N, 3, generator=g, dtype=torch.float64))
+    flip = axis_angle_to_rotation_matrix(torch.tensor([[0.0, 0.6, 0.0]], dtype=torch.float64)).expand(N, 3, 3)
+    R_wrong = R_true @ flip  # the other solution, ~34 deg away
+    u_true = torch.randint(0, 2, (N,), generator=g)
+    R = torch.where(u_true[:, None, None, None] == 0, torch.stack([R_true, R_wrong], 1),
+                    torch.stack([R_wrong, R_true], 1))
+    noise = axis_angle_to_rotation_matrix(0.05 * torch.randn(N, 3, generator=g, dtype=torch.float64))
+    pred = R_true @ noise  # a prediction ~3 deg off the truth
+    ch = select_from_predicted(R, pred)
+    assert torch.equal(ch.long(), u_true)
+    pred[:5] = float("nan")  # no prediction
+    pred[5] = R_true[5] @ axis_angle_to_rotation_matrix(torch.tensor([[0.0, 0.3, 0.0]], dtype=torch.float64))[0]
+    pred[6] = R_true[6] @ axis_angle_to_rotation_matrix(torch.tensor([[2.0, 0.0, 0.0]], dtype=torch.float64))[0]
+    ch = select_from_predicted(R, pred)
+    assert (ch[:5] == -1).all()
+    assert ch[5] == -1  # halfway between the two solutions: no margin
+    assert ch[6] == -1  # both solutions far from the prediction
+    assert torch.equal(ch[7:].long(), u_true[7:])
