@@ -29,7 +29,7 @@ import torch
 
 from .errors import ShapeError
 
-__all__ = ["RestReference", "rest_reference", "REST_WINDOW", "REST_MIN_CAMERAS"]
+__all__ = ["RestReference", "rest_reference", "zero_series", "ZERO_MODES", "REST_WINDOW", "REST_MIN_CAMERAS"]
 
 #: Default number of frames in the resting window (0.5 s at 30 fps).
 REST_WINDOW = 15
@@ -125,3 +125,34 @@ def rest_reference(
         used=used.reshape((F,) + tuple(S)),
     )
     return angles - ref.reshape(S)[None], info
+
+
+#: Zero modes of :func:`zero_series` (besides a ``(f0, f1)`` frame window).
+ZERO_MODES = ("rest", "first", "absolute")
+
+
+def zero_series(
+    angles: torch.Tensor, n_cameras: torch.Tensor | None, mode: str | tuple[int, int] = "rest",
+    window: int = REST_WINDOW, min_cameras: int = REST_MIN_CAMERAS,
+) -> tuple[torch.Tensor, torch.Tensor, RestReference | None]:
+    """The engine's zero stage: angles relative to the resting pose as ``mode`` says.
+
+    Args:
+        angles: (F, J, 3) absolute angles (deg), NaN where not measured.
+        n_cameras: (F, J) cameras behind each joint's value (used by ``"rest"``).
+        mode: ``"rest"`` (default: :func:`rest_reference`), ``"first"`` (the paper: each series'
+            first measured frame, :func:`tensorhand.angles.zero_reference`), ``"absolute"``, or a
+            frame window ``(f0, f1)`` (mean over it).
+
+    Returns:
+        (relative angles (F, J, 3), int64 (J, 3) first frame of each series' reference (−1: none),
+        the :class:`RestReference` for ``"rest"``, else None).
+    """
+    from .angles import zero_reference
+
+    if mode == "rest":
+        n = None if n_cameras is None else n_cameras[..., None]
+        rel, info = rest_reference(angles, n, window=window, min_cameras=min_cameras)
+        return rel, info.first, info
+    rel, first = zero_reference(angles, mode)
+    return rel, first, None

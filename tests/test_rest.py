@@ -95,3 +95,21 @@ def test_device_and_dtype(device, dtype):
     rel, info = rest_reference(A.to(device=device, dtype=dtype), window=15)
     assert rel.device.type == torch.device(device).type and rel.dtype == dtype
     assert torch.allclose(info.value_deg.cpu().double(), rest, atol=0.5)
+
+
+def test_zero_series_modes_agree_with_their_definitions():
+    from tensorhand.rest import zero_series
+
+    A, _, _ = _series(F=80, S=6)
+    A = A.reshape(80, 2, 3)
+    A[:3, 0, 0] = float("nan")
+    n = torch.full((80, 2), 3)
+    rel, first, info = zero_series(A, n, "first")
+    assert info is None and first[0, 0] == 3 and torch.allclose(rel[3, 0, 0], torch.zeros((), dtype=A.dtype))
+    rel, first, info = zero_series(A, n, "absolute")
+    assert torch.allclose(rel, A, equal_nan=True) and (first == -1).all()
+    rel, first, info = zero_series(A, n, "rest")
+    assert info is not None and first[0, 0] == 3 and info.n_frames[0, 0] == 15
+    assert torch.allclose(rel + info.value_deg[None], A, equal_nan=True)
+    rel, first, info = zero_series(A, n, (10, 19))
+    assert torch.allclose(rel[10:20].nanmean(0), torch.zeros(2, 3, dtype=A.dtype), atol=1e-12)
