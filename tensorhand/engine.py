@@ -18,7 +18,7 @@ gathers the selected solutions from the packed rows.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -26,8 +26,10 @@ import pandas as pd
 import torch
 
 from . import angles as A
+from . import fused as FU
 from ._compile import CompiledOrEager
 from .errors import InputError
+from .geometry.camera import undistort_to_normalized
 from .io.detections import Detections
 from .io.rig import Rig
 from .layout import DOFS, HandLayout, LayoutIndices
@@ -39,8 +41,9 @@ from .selection import (
 
 __all__ = ["EngineOptions", "EngineResult", "SessionTensors", "prepare", "run_engine", "METHODS"]
 
-METHODS = ("pos", "orient_x", "orient_mat")
-DEFAULT_VARIANTS = {"pos": "paper", "orient_x": "paper", "orient_mat": "mean"}
+METHODS = ("pos", "orient_x", "orient_mat", "fused")
+DEFAULT_VARIANTS = {"pos": "paper", "orient_x": "paper", "orient_mat": "mean", "fused": "gn"}
+FUSED_VARIANTS = ("gn",)
 
 
 @dataclass
@@ -48,9 +51,10 @@ class EngineOptions:
     """How to run the engine.
 
     Attributes:
-        methods: which of ``pos``, ``orient_x``, ``orient_mat`` to compute.
-        variants: per method, ``paper``/``projected`` (vector methods) or
-            ``mean``/``rotavg``/``median`` (orient_mat).
+        methods: which of ``pos``, ``orient_x``, ``orient_mat``, ``fused`` to compute.
+        variants: per method, ``paper``/``projected`` (vector methods),
+            ``mean``/``rotavg``/``median`` (orient_mat) or ``gn`` (fused: robust
+            Gauss–Newton, :mod:`tensorhand.fused`).
         zero: ``"first"`` (first measured frame, default), ``"absolute"``, or
             a frame window ``(f0, f1)``.
         delta: Algorithm 2 half window (frames).
@@ -63,6 +67,13 @@ class EngineOptions:
         compile: fuse the pose arithmetic with ``torch.compile`` (faster on
             long sessions; one-off compilation, see
             :func:`tensorhand.pose.solve_marker_poses`).
+        fused_iters: Levenberg–Marquardt iterations of the fused method.
+        fused_huber_px: its Huber threshold (px, undistorted image).
+        fused_chunk_frames: frames per chunk of the fused fit (its temporaries
+            hold ~100 float64 per corner: 256 frames of 5 cameras × 40 markers
+            ≈ 80 MB).
+        offset_frames: at most this many evenly spaced frames estimate the
+            markers' offsets on their segments (fixed per session).
     """
 
     methods: Sequence[str] = METHODS
@@ -75,6 +86,10 @@ class EngineOptions:
     progress: bool = False
     undistort_iters: int = 20
     compile: bool = False
+    fused_iters: int = 3
+    fused_huber_px: float = 1.0
+    fused_chunk_frames: int = 256
+    offset_frames: int = 4096
 
     def variant(self, method: str) -> str:
         return self.variants.get(method, DEFAULT_VARIANTS[method])
@@ -93,6 +108,8 @@ class SessionTensors:
         decided_by: int8 (F, C, M) stage codes (:mod:`tensorhand.selection`).
         R_cam, T_cam: (C, 3, 3), (C, 3) extrinsics; registered: bool (C,).
         size_factor: (C,) s_j / s0.
+        K, dist: (C, 3, 3), (C, D) intrinsics; marker_size_mm: nominal side s0; undistort_iters: as
+            :class:`EngineOptions` (the fused method reprojects the raw corners).
 
     ``poses`` gives the dense (F, C, M, 2, …) NaN-padded form, built on first use (26 float64 per entry:
     0.4 GB per 10,000 frames of 5 cameras × 40 markers).
@@ -111,6 +128,10 @@ class SessionTensors:
     camera_names: list[str]
     fps: float
     alg2_iterations: int = 0
+    K: torch.Tensor | None = None
+    dist: torch.Tensor | None = None
+    marker_size_mm: float = float("nan")
+    undistort_iters: int = 20
     _dense: PoseSolutions | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
@@ -172,8 +193,8 @@ def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str,
         if not cam_seen[j]:
             msgs.append(f"camera {n!r} detected no marker in any frame: it contributes nothing")
         if n != rig.reference_camera and not rig.cameras[n].has_extrinsics:
-            msgs.append(f"camera {n!r} has no extrinsics in the rig: it is left out of Algorithm 1, pos and "
-                        "orient_x (orient_mat still uses it)")
+            msgs.append(f"camera {n!r} has no extrinsics in the rig: it is left out of Algorithm 1, pos, "
+                        "orient_x and fused (orient_mat still uses it)")
     slots = [slot.get(m, -1) for m in layout.marker_ids]
     return slots, msgs
 
@@ -227,6 +248,7 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
         corners=corners, packed=pk, normals=normals, choice=choice, decided_by=decided_by,
         R_cam=rt.R, T_cam=rt.T, registered=rt.has_extrinsics, size_factor=rt.size_factor,
         marker_ids=list(layout.marker_ids), camera_names=list(det.camera_names), fps=det.fps, alg2_iterations=it,
+        K=rt.K, dist=rt.dist, marker_size_mm=rt.marker_size_mm, undistort_iters=opt.undistort_iters,
     )
     return st, msgs
 
@@ -273,16 +295,117 @@ def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOption
     parts: dict[str, list[torch.Tensor]] = {m: [] for m in options.methods}
     nparts: dict[str, list[torch.Tensor]] = {m: [] for m in options.methods}
     step = max(1, options.chunk_frames)
+    kernel_opt = replace(options, methods=tuple(m for m in options.methods if m != "fused"))
     for f0 in range(0, F, step):  # chunks bound the memory of the per-camera tensors
         sl = slice(f0, min(F, f0 + step))
-        for method, (ang, n) in _chunk_angles(st, st.packed.slots(sl.start, sl.stop), sl, idx, options).items():
+        if not kernel_opt.methods:
+            break
+        for method, (ang, n) in _chunk_angles(st, st.packed.slots(sl.start, sl.stop), sl, idx, kernel_opt).items():
             parts[method].append(ang)
             nparts[method].append(n)
+    if "fused" in options.methods:
+        ang, n = fused_angles(st, idx, options)
+        parts["fused"].append(ang)
+        nparts["fused"].append(n)
     out, ncam, zeros = {}, {}, {}
     for method in options.methods:
         out[method], zeros[method] = A.zero_reference(torch.cat(parts[method]), options.zero)
         ncam[method] = torch.cat(nparts[method])
     return out, ncam, zeros
+
+
+def _selected_block(st: SessionTensors, f0: int, f1: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """As :func:`selected` for frames f0…f1−1, with the packed rows of those frames only (bounded memory)."""
+    choice = st.choice[f0:f1]
+    slot = st.packed.slots(f0, f1)
+    R, t = _gather_selected(st.packed, slot, choice)
+    decided = choice >= 0
+    R = torch.where(decided[..., None, None], R, float("nan"))
+    t = torch.where((slot >= 0)[..., None], t, float("nan"))
+    return R, t * st.size_factor[None, :, None, None], decided
+
+
+def segment_offsets(st: SessionTensors, idx: LayoutIndices, max_frames: int = 4096,
+                    chunk_frames: int = 2048) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each segment's distal marker in its proximal marker's frame, from the session.
+
+    See :func:`tensorhand.fused.marker_offsets`.
+
+    Samples: at most ``max_frames`` evenly spaced frames, every camera (registered or not: the offset needs no
+    rig) that sees both markers of the segment with both solutions decided.
+
+    Returns:
+        R_off (S, 3, 3), t_off (S, 3) mm, n_used int (S,).
+    """
+    dev = st.choice.device
+    F = st.choice.shape[0]
+    stride = max(1, -(-F // max(1, max_frames)))
+    sp = torch.as_tensor(idx.seg_prox, device=dev)
+    sd = torch.as_tensor(idx.seg_dist, device=dev)
+    keep: list[tuple[torch.Tensor, ...]] = []
+    step = max(stride, chunk_frames - chunk_frames % stride)  # a multiple of the stride
+    for f0 in range(0, F, step):  # chunks of frames (bounded memory), each subsampled
+        R, t, dec = _selected_block(st, f0, min(F, f0 + step))
+        R, t, dec = R[::stride], t[::stride], dec[::stride]
+        ok = (dec[:, :, sp] & dec[:, :, sd]).flatten(0, 1)
+        keep.append((R[:, :, sp].flatten(0, 1), t[:, :, sp].flatten(0, 1), R[:, :, sd].flatten(0, 1),
+                     t[:, :, sd].flatten(0, 1), ok))
+    Rp, tp, Rd, td, ok = (torch.cat(x) for x in zip(*keep))
+    return FU.marker_offsets(Rp, tp, Rd, td, ok)
+
+
+def fused_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Tensor, torch.Tensor],
+                f0: int, f1: int, iters: int = 3, huber_px: float = 1.0, compile: bool = False) -> FU.FusedPoses:
+    """Fused segment poses (:func:`tensorhand.fused.fuse_segment_poses`) of frames f0…f1−1.
+
+    Inputs: the raw corners of each segment's two markers in every registered camera (undistorted here, with
+    the session's intrinsics), the selected IPPE solutions as the starting point, the rig, and the markers'
+    offsets on their segments (:func:`segment_offsets`). Cameras without extrinsics do not contribute.
+    """
+    if st.K is None or st.dist is None:
+        raise InputError("the session tensors carry no intrinsics (K, dist): build them with prepare()")
+    dev = st.choice.device
+    sp = torch.as_tensor(idx.seg_prox, device=dev)
+    sd = torch.as_tensor(idx.seg_dist, device=dev)
+    both = torch.stack([sp, sd], 1)  # (S, 2)
+    R, t, dec = _selected_block(st, f0, f1)
+    vis = st.visible[f0:f1]
+    reg = st.registered[None, :, None]
+    ok = (dec & vis & reg)[:, :, both]  # (f, C, S, 2)
+    R_off, t_off = offsets
+    R0, t0 = FU.initial_segment_poses(R[:, :, both], t[:, :, both], ok, R_off, t_off, st.R_cam, st.T_cam)
+    f, C = vis.shape[:2]
+    S = both.shape[0]
+    # the observations: (frame, camera, segment, marker) seen by a registered camera
+    fi, ci, si, ki = (vis & reg)[:, :, both].nonzero(as_tuple=True)
+    c = st.corners[f0:f1][fi, ci, both[si, ki]].to(torch.float64)  # (G, 4, 2) raw pixels
+    xy = undistort_to_normalized(c, st.K[ci], st.dist[ci], st.undistort_iters)
+    X = FU.segment_points(R_off, t_off, st.marker_size_mm, st.size_factor)
+    focal = torch.stack([st.K[:, 0, 0], st.K[:, 1, 1]], -1)
+    fp = FU.fuse_segment_poses(xy, fi * S + si, ci, ki, X, st.R_cam, st.T_cam, focal, R0.reshape(f * S, 3, 3),
+                               t0.reshape(f * S, 3), iters=iters, huber_px=huber_px, compile=compile)
+    return fp.reshape(f, S)
+
+
+def fused_angles(st: SessionTensors, idx: LayoutIndices, options: EngineOptions) -> tuple[torch.Tensor, torch.Tensor]:
+    """Absolute angles (F, J, 3) degrees and n_cameras (F, J) of the fused method, in chunks of frames."""
+    dev = st.choice.device
+    F = st.choice.shape[0]
+    R_off, t_off, _ = segment_offsets(st, idx, options.offset_frames, options.chunk_frames)
+    jp, jd = torch.as_tensor(idx.joint_prox, device=dev), torch.as_tensor(idx.joint_dist, device=dev)
+    angs, ns = [], []
+    step = max(1, options.fused_chunk_frames)
+    for f0 in range(0, F, step):  # chunks bound the memory of the per-corner temporaries
+        fp = fused_poses(st, idx, (R_off, t_off), f0, min(F, f0 + step), options.fused_iters, options.fused_huber_px,
+                         options.compile)
+        a, n = FU.fused_joint_angles(fp.R, fp.n_cameras, jp, jd, float(idx.handedness_sign))
+        angs.append(a)
+        ns.append(n)
+    if not angs:
+        J = len(idx.joint_prox)
+        return (torch.empty((0, J, 3), dtype=torch.float64, device=dev),
+                torch.empty((0, J), dtype=torch.long, device=dev))
+    return torch.cat(angs), torch.cat(ns)
 
 
 def _angles_block(Rpk: torch.Tensor, tpk: torch.Tensor, slot: torch.Tensor, choice: torch.Tensor,
@@ -368,15 +491,16 @@ def angles_table(
 ) -> pd.DataFrame:
     """Long table: one row per (frame, joint, dof, method) the layout reports.
 
-    Vector methods report each joint's layout DOFs; orient_mat reports them
-    plus ``self_rot``.
+    Vector methods report each joint's layout DOFs; orient_mat and fused report
+    them plus ``self_rot``.
     """
     parts = []
     joint_names = [j.name for j in layout.joints]
     for method, ang in angle_tensors.items():
         F = ang.shape[0]
         pairs = [(ji, DOFS.index(d)) for ji, j in enumerate(layout.joints)
-                 for d in (j.dofs + (("self_rot",) if method == "orient_mat" and "self_rot" not in j.dofs else ()))]
+                 for d in (j.dofs + (("self_rot",) if method in ("orient_mat", "fused") and "self_rot" not in j.dofs
+                                else ()))]
         jj = np.array([p[0] for p in pairs])
         dd = np.array([p[1] for p in pairs])
         a = ang.detach().to("cpu", torch.float64).numpy()[:, jj, dd]  # (F, P)
@@ -416,16 +540,17 @@ def run_engine(
         if m not in METHODS:
             raise InputError(f"unknown method {m!r}; methods are {list(METHODS)}")
     for m, v in opt.variants.items():
-        allowed = A.ORIENT_MAT_VARIANTS if m == "orient_mat" else A.VECTOR_VARIANTS
+        allowed = {"orient_mat": A.ORIENT_MAT_VARIANTS, "fused": FUSED_VARIANTS}.get(m, A.VECTOR_VARIANTS)
         if m not in METHODS or v not in allowed:
             raise InputError(f"unknown variant {m}={v}; variants: pos/orient_x {A.VECTOR_VARIANTS}, "
-                             f"orient_mat {A.ORIENT_MAT_VARIANTS}")
+                             f"orient_mat {A.ORIENT_MAT_VARIANTS}, fused {FUSED_VARIANTS}")
     st, msgs = prepare(det, rig, layout, opt, source)
     ang, ncam, zeros = compute_angles(st, layout, opt)
     report = selection_report(st.visible, st.decided_by, st.camera_names, st.marker_ids,
                               alg2_iterations=st.alg2_iterations, delta=opt.delta)
     report["zero_frames"] = {
-        m: {j.name: {d: int(zeros[m][ji, di]) for di, d in enumerate(DOFS) if d in j.dofs or m == "orient_mat"}
+        m: {j.name: {d: int(zeros[m][ji, di]) for di, d in enumerate(DOFS)
+                        if d in j.dofs or m in ("orient_mat", "fused")}
             for ji, j in enumerate(layout.joints)}
         for m in zeros
     }

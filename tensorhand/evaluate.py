@@ -21,7 +21,7 @@ __all__ = ["truth_angles", "angle_errors", "oracle_choice", "selection_accuracy"
 
 def truth_angles(truth: dict[str, np.ndarray], method: str, variant: str) -> np.ndarray:
     """Absolute truth angles (F, J, 3) deg for a method/variant (NaN where the method has no such DOF)."""
-    if method == "orient_mat":
+    if method in ("orient_mat", "fused"):  # fused measures the same proximal-marker rotations
         return np.asarray(truth["angles_orient_mat"], dtype=np.float64)
     if method == "kinematic":
         return np.asarray(truth["joint_angles_kinematic"], dtype=np.float64)
@@ -95,12 +95,12 @@ def rmse_table(
 ) -> list[dict[str, Any]]:
     """RMSE (deg) over frames and joints per (method, variant, dof), for the DOFs the layout reports.
 
-    ``errors[(method, variant)]`` is (F, J, 3); orient_mat also reports ``self_rot``.
+    ``errors[(method, variant)]`` is (F, J, 3); orient_mat and fused also report ``self_rot``.
     """
     rows = []
     for (method, variant), e in errors.items():
         for di, dof in enumerate(DOFS):
-            use = np.array([dof in j.dofs or (method in ("orient_mat", "oracle") and dof == "self_rot")
+            use = np.array([dof in j.dofs or (method in ("orient_mat", "fused", "oracle") and dof == "self_rot")
                             for j in layout.joints])
             if not use.any():
                 continue

@@ -9,6 +9,7 @@ import torch
 
 from tensorhand.demo import intrinsics_only, run_accuracy
 from tensorhand.engine import _ANGLES_KERNEL, EngineOptions, run_engine
+from tensorhand.fused import _EVAL_KERNEL
 from tensorhand.errors import InputError
 from tensorhand.evaluate import angle_errors, oracle_choice, selection_accuracy, truth_angles
 from tensorhand.io import Detections
@@ -81,11 +82,12 @@ def test_engine_result_matches_truth_table_layout():
     assert list(df.columns) == ["frame", "time_s", "joint", "dof", "method", "variant", "angle_deg", "n_cameras"]
     n_vec = sum(len(j.dofs) for j in sim.layout.joints)
     n_om = n_vec + sum("self_rot" not in j.dofs for j in sim.layout.joints)
-    assert len(df) == 40 * (2 * n_vec + n_om)
-    assert set(df["method"].unique()) == {"pos", "orient_x", "orient_mat"}
-    # absolute orient-mat angles agree with the truth of the marker rotations
-    e = angle_errors(res.angle_tensors["orient_mat"].numpy(), truth_angles(sim.truth, "orient_mat", "mean"), None)
-    assert np.sqrt(np.nanmean(e[..., 0] ** 2)) < 2.5
+    assert len(df) == 40 * (2 * n_vec + 2 * n_om)  # fused reports all three DOFs, like orient_mat
+    assert set(df["method"].unique()) == {"pos", "orient_x", "orient_mat", "fused"}
+    # absolute orient-mat and fused angles agree with the truth of the marker rotations
+    for m in ("orient_mat", "fused"):
+        e = angle_errors(res.angle_tensors[m].numpy(), truth_angles(sim.truth, m, "mean"), None)
+        assert np.sqrt(np.nanmean(e[..., 0] ** 2)) < 2.5, m
 
 
 def test_oracle_choice_is_at_least_as_good_as_the_selection():
@@ -186,7 +188,7 @@ def test_compiled_engine_matches_eager(small):
         fused = run_engine(det, rig, layout, EngineOptions(compile=True))
     # the kernels really ran compiled (a failed compilation warns once, then falls back to eager silently)
     assert not any(str(w.message).startswith("torch.compile of") for w in caught)
-    assert not any(k._failed for k in (_POSE_KERNEL, _ACROSS_KERNEL, _ANGLES_KERNEL))
+    assert not any(k._failed for k in (_POSE_KERNEL, _ACROSS_KERNEL, _ANGLES_KERNEL, _EVAL_KERNEL))
     assert torch.equal(eager.session.choice, fused.session.choice)
     assert torch.equal(eager.session.decided_by, fused.session.decided_by)
     for m, a in eager.angle_tensors.items():

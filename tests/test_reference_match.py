@@ -140,6 +140,7 @@ def session(**kw):
 
 
 def run_both(det, rig, layout, **kw):
+    kw.setdefault("methods", ("pos", "orient_x", "orient_mat"))  # the methods the reference implements (not fused)
     opts = EngineOptions(**kw)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -9,14 +9,16 @@ frame         session frame index
 time_s        frame / fps
 joint         ``thumb_TMCJ``, ``index_PIPJ``, …, ``wrist``
 dof           ``flex_ext``, ``rad_uln``, ``self_rot``
-method        ``pos``, ``orient_x``, ``orient_mat``
+method        ``pos``, ``orient_x``, ``orient_mat``, ``fused``
 variant       ``paper``/``projected`` (vector methods),
-              ``mean``/``rotavg``/``median`` (orient_mat)
+              ``mean``/``rotavg``/``median`` (orient_mat), ``gn`` (fused)
 angle_deg     degrees, flexion and radial deviation positive; relative to
               the resting pose unless run with ``--zero absolute``; NaN
               where not measurable
 n_cameras     cameras behind the value (orient_mat: cameras seeing both
-              markers; vector methods: fewest cameras of any marker used)
+              markers; vector methods: fewest cameras of any marker used;
+              fused: the fewer of the two segments' contributing
+              registered cameras)
 ============  ======================================================
 
 ``selection.json`` is the selection report (counts per stage, undecided

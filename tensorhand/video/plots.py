@@ -2,8 +2,8 @@
 
 - :func:`plot_joint_angles`: the paper's Fig. 14 layout: a grid of rays
   (rows: thumb, index, middle, ring, little, wrist) × joints (columns, proximal
-  → distal), each panel the joint's angle over frames with the three methods
-  overlaid (one figure per DOF).
+  → distal), each panel the joint's angle over frames with every method of the
+  table overlaid (one figure per DOF).
 - :func:`plot_marker_counts`: the paper's Fig. 13: number of detected markers
   per camera over frames.
 """
@@ -22,7 +22,7 @@ __all__ = ["plot_joint_angles", "plot_marker_counts"]
 
 _RAYS = ("thumb", "index", "middle", "ring", "little", "wrist")
 _STYLE = {"pos": dict(color="tab:blue", lw=1.0), "orient_x": dict(color="tab:orange", lw=1.0),
-          "orient_mat": dict(color="tab:green", lw=1.4)}
+          "orient_mat": dict(color="tab:green", lw=1.2), "fused": dict(color="tab:red", lw=1.4)}
 
 
 def _save(fig, path: str | os.PathLike, dpi: int) -> Path:
@@ -33,7 +33,7 @@ def _save(fig, path: str | os.PathLike, dpi: int) -> Path:
 
 def plot_joint_angles(angles, path: str | os.PathLike, dof: str = "flex_ext", truth=None,
                       title: str | None = None, dpi: int = 110) -> Path:
-    """Grid of joint angles over frames, rays × joints, three methods overlaid.
+    """Grid of joint angles over frames, rays × joints, the methods of the table overlaid.
 
     Args:
         angles: the engine's long table (frame, joint, dof, method, angle_deg, …).

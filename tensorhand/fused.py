@@ -1,0 +1,393 @@
+"""Multi-view fused segment poses: one rigid pose per (frame, segment) from all corners (issue 9, item 3).
+
+orient-mat (SPEC §4.6) uses one marker's IPPE rotation per camera and averages the cameras' angles with equal
+weight. A small marker seen head-on has a poorly determined rotation (its two IPPE solutions nearly coincide and
+both are noisy), while the rig (SPEC §4.4) says exactly how the cameras relate. Here every segment — a proximal
+and a distal marker glued on one bone — gets one rigid pose in the reference frame (RCS) per frame, fitted to
+the 8 corners of both markers in every registered camera that sees them:
+
+* :func:`marker_offsets` — the distal marker's pose in the segment frame, estimated from the session itself
+  (fixed per session: the markers are glued);
+* :func:`segment_points` — the segment's 8 corners in the segment frame, per camera (the camera's size model);
+* :func:`fuse_segment_poses` — batched robust Gauss–Newton (Levenberg–Marquardt with small damping, Huber
+  IRLS) over all (frame, segment) problems at once;
+* :func:`initial_segment_poses` — the starting point: the selected IPPE solution of the best camera, mapped
+  into the RCS with the rig;
+* :func:`fused_joint_angles` — joint angles from the fused segment rotations, by orient-mat's YZX
+  decomposition and handedness handling (:func:`tensorhand.angles.combine_orient_mat`).
+
+Convention: the segment frame is the proximal marker's frame (SPEC §2), so the fused joint rotation
+``J = R_seg_prxᵀ R_seg_dis`` is the quantity orient-mat measures per camera. Poses map segment → RCS:
+``P_ref = R P_seg + t`` (mm). The rig maps camera j → RCS as ``P_ref = R_j p_j − T_j`` (SPEC §4.4, Eq. 2).
+Translations from IPPE (solved at the nominal size s₀) are scaled by the camera's size factor s_j/s₀, as the
+engine does (SPEC §4.3): camera j sees a marker of side s₀·s_j/s₀ at the scaled translation, so its corner
+model uses that side; the marker-to-marker offset is in those (physical) mm. Residuals are reprojection errors
+in pixels of the undistorted image (normalised error × focal length).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+from ._checks import check_shape
+from ._compile import CompiledOrEager
+from .angles import combine_orient_mat, project_to_so3
+
+__all__ = [
+    "FusedPoses",
+    "marker_offsets",
+    "segment_points",
+    "initial_segment_poses",
+    "fuse_segment_poses",
+    "fused_joint_angles",
+    "view_tilt",
+]
+
+
+@dataclass
+class FusedPoses:
+    """Fused segment poses of a block of frames.
+
+    Fields are (P, …) over problems (``frame · S + segment``) from :func:`fuse_segment_poses`; ``reshape(F, S)``
+    gives the (F, S, …) form.
+
+    Attributes:
+        R: (P, 3, 3) segment → RCS rotations (float64), NaN where not fitted.
+        t: (P, 3) segment origins (the proximal marker centre) in the RCS, mm.
+        n_cameras: int (P,) registered cameras whose corners entered the fit.
+        rms_px: (P,) final RMS reprojection error over the used corner coordinates (px, undistorted image).
+        rot_std_deg: (P,) the fit's rotation uncertainty: square root of the largest eigenvalue of the
+            rotation block of the Gauss–Newton covariance ``H⁻¹ σ²`` (σ² = Σ e² / (2n − 6), at least
+            (0.1 px)²), degrees. Large for a segment seen head-on by one camera; small where several views
+            constrain it.
+        ok: bool (P,) fitted (≥ 4 corners) and converged (last accepted step below 1e-4 rad and 0.01 mm).
+    """
+
+    R: torch.Tensor
+    t: torch.Tensor
+    n_cameras: torch.Tensor
+    rms_px: torch.Tensor
+    rot_std_deg: torch.Tensor
+    ok: torch.Tensor
+
+    def reshape(self, *lead: int) -> "FusedPoses":
+        """The same poses with leading shape ``lead`` (e.g. ``(F, S)``)."""
+        n = len(self.ok.shape)
+        return FusedPoses(*(x.reshape(tuple(lead) + tuple(x.shape[n:])) for x in
+                            (self.R, self.t, self.n_cameras, self.rms_px, self.rot_std_deg, self.ok)))
+
+
+def view_tilt(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Angle between each marker's normal and the line of sight (0 = seen head-on), radians.
+
+    Args:
+        R: (..., 3, 3) marker → camera rotations; t: (..., 3) marker centres in the camera frame.
+
+    Returns:
+        (...) radians in [0, π] (NaN in, NaN out).
+    """
+    z = R[..., :, 2]
+    c = -(z * t).sum(-1) / torch.linalg.norm(t, dim=-1)
+    return torch.arccos(c.clamp(-1.0, 1.0))
+
+
+def _chordal_mean(R: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Weighted chordal L2 mean over dim 0: (N, S, 3, 3), w (N, S) ≥ 0 → (S, 3, 3) (NaN where Σw = 0)."""
+    Rz = torch.where(w[..., None, None] > 0, R, torch.zeros_like(R))
+    ws = w.sum(0)
+    A = (Rz * w[..., None, None]).sum(0) / ws[:, None, None]
+    return project_to_so3(A)
+
+
+def marker_offsets(
+    R_prx: torch.Tensor, t_prx: torch.Tensor, R_dis: torch.Tensor, t_dis: torch.Tensor, ok: torch.Tensor,
+    min_inlier_deg: float = 2.0, inlier_factor: float = 2.5,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The distal marker's pose in the segment (= proximal marker) frame, robustly over samples.
+
+    Each sample is one camera seeing both markers of a segment in one frame, with both solutions decided:
+    ``R_off = R_pᵀ R_d``, ``t_off = R_pᵀ (t_d − t_p)``. This is fixed per session (the markers are glued), so a
+    few thousand frames suffice (the caller may subsample). Rotation: weighted chordal mean projected to SO(3),
+    weight ``min(sin² tilt_p, sin² tilt_d)`` (a head-on marker's IPPE rotation is several times noisier than a
+    tilted one's), then again over the inliers (within ``max(min_inlier_deg, inlier_factor × median
+    deviation)`` of the first mean: drops wrongly selected solutions). Translation: per-axis median of the
+    inliers.
+
+    Args:
+        R_prx, R_dis: (N, S, 3, 3) selected marker → camera rotations of each segment's proximal / distal marker.
+        t_prx, t_dis: (N, S, 3) their centres in the camera frame, mm (size-scaled).
+        ok: bool (N, S) samples where both are visible and decided (others are ignored; may hold NaN).
+
+    Returns:
+        R_off (S, 3, 3), t_off (S, 3) mm (NaN for a segment without samples), n_used int (S,) inliers.
+    """
+    s = check_shape(R_prx, "N S 3 3", "R_prx")
+    check_shape(R_dis, "N S 3 3", "R_dis", s)
+    check_shape(t_prx, "N S 3", "t_prx", s)
+    check_shape(t_dis, "N S 3", "t_dis", s)
+    check_shape(ok, "N S", "ok", s)
+    Rp, Rd = R_prx.to(torch.float64), R_dis.to(torch.float64)
+    Rrel = Rp.transpose(-1, -2) @ Rd  # (N, S, 3, 3)
+    trel = (Rp.transpose(-1, -2) @ (t_dis - t_prx).to(torch.float64)[..., None])[..., 0]
+    good = ok & torch.isfinite(Rrel).all(-1).all(-1) & torch.isfinite(trel).all(-1)
+    sp, sd = torch.sin(view_tilt(Rp, t_prx.to(torch.float64))), torch.sin(view_tilt(Rd, t_dis.to(torch.float64)))
+    w = torch.where(good, torch.minimum(sp * sp, sd * sd).clamp(min=1e-3), torch.zeros_like(sp))
+    R0 = _chordal_mean(Rrel, w)  # (S, 3, 3)
+    tr = (Rrel * R0[None]).sum((-1, -2))
+    dev = torch.arccos(((tr - 1) / 2).clamp(-1.0, 1.0))  # (N, S) angle to the first mean
+    med = torch.where(good, dev, float("nan")).nanmedian(0).values  # (S,)
+    thr = torch.clamp(inlier_factor * med, min=torch.deg2rad(torch.tensor(min_inlier_deg, dtype=med.dtype)))
+    inl = good & (dev <= thr[None])
+    R_off = _chordal_mean(Rrel, torch.where(inl, w, torch.zeros_like(w)))
+    t_off = torch.where(inl[..., None], trel, float("nan")).nanmedian(0).values  # (S, 3)
+    return R_off, t_off, inl.sum(0)
+
+
+def segment_points(R_off: torch.Tensor, t_off: torch.Tensor, marker_size_mm: float,
+                   size_factor: torch.Tensor) -> torch.Tensor:
+    """The segment's 8 marker corners in the segment frame, per camera.
+
+    Args:
+        R_off, t_off: (S, 3, 3), (S, 3) distal marker in the segment frame (:func:`marker_offsets`).
+        marker_size_mm: nominal side s₀.
+        size_factor: (C,) each camera's s_j / s₀ (its corner model uses side s₀·s_j/s₀).
+
+    Returns:
+        (C, S, 8, 3) mm: the proximal marker's corners 0–3 then the distal marker's, SPEC §2 order.
+    """
+    S = check_shape(R_off, "S 3 3", "R_off")["S"]
+    h = 0.5 * marker_size_mm
+    dt, dev = R_off.dtype, R_off.device
+    obj = torch.tensor([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]], dtype=dt, device=dev)
+    obj = obj[None] * size_factor.to(dt)[:, None, None]  # (C, 4, 3)
+    prx = obj[:, None].expand(-1, S, -1, -1)
+    dis = torch.einsum("sab,ckb->cska", R_off, obj) + t_off[None, :, None, :]
+    return torch.cat([prx, dis], 2)
+
+
+def initial_segment_poses(
+    R_sel: torch.Tensor, t_sel: torch.Tensor, ok: torch.Tensor, R_off: torch.Tensor, t_off: torch.Tensor,
+    R_cam: torch.Tensor, T_cam: torch.Tensor, max_tilt_deg: float = 60.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Starting poses: the selected IPPE solution of the best camera, mapped into the RCS.
+
+    Per (frame, segment, camera) a candidate comes from the proximal marker, or from the distal marker
+    composed with the inverse offset where the proximal one is not decided. The best camera has the highest
+    score: the candidate marker's tilt (clipped at ``max_tilt_deg``: beyond it corners foreshorten), +90° where
+    the camera sees both markers (the fit's own two-marker constraint then starts close).
+
+    Args:
+        R_sel: (F, C, S, 2, 3, 3) selected marker → camera rotations of (proximal, distal) markers;
+        t_sel: (F, C, S, 2, 3) their size-scaled centres (mm);
+        ok: bool (F, C, S, 2) visible, decided and the camera registered;
+        R_off, t_off: (S, 3, 3), (S, 3) distal marker in the segment frame;
+        R_cam, T_cam: (C, 3, 3), (C, 3) camera → RCS (``P_ref = R_j p_j − T_j``).
+
+    Returns:
+        R0 (F, S, 3, 3), t0 (F, S, 3) segment → RCS; NaN where no camera has a candidate.
+    """
+    s = check_shape(R_sel, "F C S 2 3 3", "R_sel")
+    check_shape(t_sel, "F C S 2 3", "t_sel", s)
+    check_shape(ok, "F C S 2", "ok", s)
+    Rp, Rd = R_sel[:, :, :, 0], R_sel[:, :, :, 1]
+    Rs_d = Rd @ R_off.transpose(-1, -2)  # segment → camera from the distal marker
+    ts_d = t_sel[:, :, :, 1] - (Rs_d @ t_off[..., None])[..., 0]
+    use_p = ok[..., 0]
+    Rs = torch.where(use_p[..., None, None], Rp, Rs_d)
+    ts = torch.where(use_p[..., None], t_sel[:, :, :, 0], ts_d)
+    tilt = torch.where(use_p, view_tilt(Rp, t_sel[:, :, :, 0]), view_tilt(Rd, t_sel[:, :, :, 1]))
+    score = torch.rad2deg(tilt).clamp(max=max_tilt_deg) + 90.0 * (ok[..., 0] & ok[..., 1])
+    have = ok.any(-1)
+    score = torch.where(have & torch.isfinite(score), score, torch.full_like(score, -1.0))
+    best = score.argmax(1)  # (F, S) camera index
+    Rb = torch.take_along_dim(Rs, best[:, None, :, None, None], 1)[:, 0]  # (F, S, 3, 3)
+    tb = torch.take_along_dim(ts, best[:, None, :, None], 1)[:, 0]
+    Rc, Tc = R_cam[best], T_cam[best]  # (F, S, 3, 3), (F, S, 3)
+    R0 = Rc @ Rb
+    t0 = (Rc @ tb[..., None])[..., 0] - Tc
+    found = have.any(1)
+    return (torch.where(found[..., None, None], R0, float("nan")), torch.where(found[..., None], t0, float("nan")))
+
+
+def _evaluate(R: torch.Tensor, t: torch.Tensor, Xg: torch.Tensor, obs: torch.Tensor, m: torch.Tensor,
+              cam: torch.Tensor, problem: torch.Tensor, n_problems: int, huber_px: float) -> tuple[torch.Tensor, ...]:
+    """Robust cost, residual norms and IRLS normal equations, summed per problem.
+
+    Elementwise over the (G, 4) corners of G marker observations, in components (cheap in eager mode, one fused
+    loop under ``torch.compile``); each observation's 6×6 normal equations by one batched matmul, summed into its
+    problem's by ``index_add``.
+
+    Args:
+        R: (P, 9) row-major rotations; t: (P, 3); Xg: (3, G, 4) each observation's segment-frame corners;
+        obs: (2, G, 4) observed undistorted normalised corners; m: (G, 4) float mask;
+        cam: (14, G, 1) per observation: its camera's R_jᵀ (9, row-major), T_j (3), fx, fy;
+        problem: long (G,) the observation's problem; n_problems: P; huber_px: Huber threshold (px).
+
+    Returns:
+        cost (P,), e (G, 4) px, m (G, 4) (also 0 behind the camera), H (P, 6, 6), g (P, 6).
+    """
+    Rg, tg = R[problem], t[problem]
+    r_ = [Rg[:, i, None] for i in range(9)]
+    X, Y, Z = Xg[0], Xg[1], Xg[2]
+    p = [r_[3 * i] * X + r_[3 * i + 1] * Y + r_[3 * i + 2] * Z for i in range(3)]  # rotated points (G, 4)
+    q = [p[i] + tg[:, i, None] + cam[9 + i] for i in range(3)]
+    c = cam[:9]
+    y = [c[3 * i] * q[0] + c[3 * i + 1] * q[1] + c[3 * i + 2] * q[2] for i in range(3)]  # camera frame
+    front = y[2] > 1e-6
+    m = m * front
+    inv = 1.0 / torch.where(front, y[2], torch.ones_like(y[2]))
+    u, v = y[0] * inv, y[1] * inv
+    fx, fy = cam[12], cam[13]
+    r0 = torch.where(m > 0, (u - obs[0]) * fx, torch.zeros_like(u))
+    r1 = torch.where(m > 0, (v - obs[1]) * fy, torch.zeros_like(v))
+    e = torch.sqrt(r0 * r0 + r1 * r1)
+    big = e > huber_px
+    cost_g = (m * torch.where(big, huber_px * (e - 0.5 * huber_px), 0.5 * e * e)).sum(-1)
+    w = m * torch.where(big, huber_px / e.clamp(min=1e-12), torch.ones_like(e))  # IRLS weights
+    # d(u, v)/dY = [[1/z, 0, −u/z], [0, 1/z, −v/z]] (× f); dY = R_jᵀ (ω × p + τ): with a the rows of
+    # (d(u, v)/dY) R_jᵀ, each residual's Jacobian in (ω, τ) is [p × a, a]
+    a1 = [fx * inv * (c[j] - u * c[6 + j]) for j in range(3)]
+    a2 = [fy * inv * (c[3 + j] - v * c[6 + j]) for j in range(3)]
+
+    def cross(b):
+        return [p[1] * b[2] - p[2] * b[1], p[2] * b[0] - p[0] * b[2], p[0] * b[1] - p[1] * b[0]]
+
+    J = torch.stack([torch.stack(cross(a1) + a1, -1), torch.stack(cross(a2) + a2, -1)], 2).flatten(1, 2)  # (G, 8, 6)
+    rr = torch.stack([r0, r1], 2).flatten(1, 2)  # (G, 8)
+    Jw = (J * w.repeat_interleave(2, 1)[..., None]).transpose(1, 2)  # (G, 6, 8)
+    dt, dev = R.dtype, R.device
+    H = torch.zeros((n_problems, 6, 6), dtype=dt, device=dev).index_add_(0, problem, Jw @ J)
+    g = torch.zeros((n_problems, 6), dtype=dt, device=dev).index_add_(0, problem, (Jw @ rr[..., None])[..., 0])
+    cost = torch.zeros(n_problems, dtype=dt, device=dev).index_add_(0, problem, cost_g)
+    return cost, e, m, H, g
+
+
+_EVAL_KERNEL = CompiledOrEager(_evaluate, "the fused-pose kernel")
+
+
+def fuse_segment_poses(
+    xy: torch.Tensor, problem: torch.Tensor, camera: torch.Tensor, marker: torch.Tensor, X: torch.Tensor,
+    R_cam: torch.Tensor, T_cam: torch.Tensor, focal: torch.Tensor, R0: torch.Tensor, t0: torch.Tensor,
+    iters: int = 3, huber_px: float = 1.0, damping: float = 1e-3, compile: bool = False,
+) -> FusedPoses:
+    """Robust multi-view rigid pose of every (frame, segment) problem at once.
+
+    Minimises ``Σ ρ(‖π(R_jᵀ (R X + t + T_j)) − x‖ · f_j)`` over (R, t) by Levenberg–Marquardt with IRLS Huber
+    weights (``huber_px``) per corner, ``iters`` iterations for all problems together (a step is kept only where
+    it lowers the robust cost; elsewhere the damping grows — converged problems just stop changing). The
+    increment is ``R ← exp([ω]×) R``, ``t ← t + τ`` (rotation about the segment origin). Pixel residuals weight
+    each view by what it actually determines: a head-on marker constrains its rotation weakly, so the other
+    cameras' corners dominate it — the per-camera equal weighting of orient-mat disappears; where one camera
+    sees the segment, both of its markers (8 corners, ~10–20 mm apart) constrain the pose together.
+
+    The observations are packed: one row per (problem, camera, marker) seen, so that the cost grows with what
+    is visible, not with the dense (frame, segment, camera) table.
+
+    Args:
+        xy: (G, 4, 2) undistorted normalised corners of G marker observations (SPEC §2 corner order); a row
+            with a non-finite corner drops that corner.
+        problem: long (G,) the observation's problem, ``frame · S + segment`` (P problems in all).
+        camera: long (G,) its camera; marker: long (G,) 0 = the segment's proximal marker, 1 = distal.
+        X: (C, S, 8, 3) segment-frame corners per camera (:func:`segment_points`; NaN rows are dropped).
+        R_cam, T_cam: (C, 3, 3), (C, 3) camera → RCS (``P_ref = R_j p_j − T_j``).
+        focal: (C, 2) fx, fy (px): residuals in pixels.
+        R0, t0: (P, 3, 3), (P, 3) starting poses (:func:`initial_segment_poses`), NaN = no start.
+        iters: LM iterations (from the IPPE start, 2–3 reach the noise floor: the result stops changing);
+        huber_px: Huber threshold (px); damping: initial LM damping (relative to diag H);
+        compile: evaluate residuals and normal equations through ``torch.compile`` (one fused loop).
+
+    Returns:
+        :class:`FusedPoses` with (P, …) fields; NaN where fewer than 4 corners are used or no start exists.
+    """
+    G = check_shape(xy, "G 4 2", "xy")["G"]
+    check_shape(problem, "G", "problem", {"G": G})
+    s = check_shape(X, "C S 8 3", "X")
+    P = check_shape(R0, "P 3 3", "R0")["P"]
+    check_shape(t0, "P 3", "t0", {"P": P})
+    dt = torch.float64
+    dev = xy.device
+    C, S = s["C"], s["S"]
+    seg = problem % S
+    start = torch.isfinite(R0).all(-1).all(-1) & torch.isfinite(t0).all(-1)
+    Xg = X.to(dt).reshape(C, S, 2, 4, 3)[camera, seg, marker]  # (G, 4, 3)
+    xy = xy.to(dt)
+    m = torch.isfinite(xy).all(-1) & torch.isfinite(Xg).all(-1) & start[problem, None]
+    obs = torch.where(m[..., None], xy, torch.zeros((), dtype=dt, device=dev)).permute(2, 0, 1)  # (2, G, 4)
+    Xg = torch.where(m[..., None], Xg, torch.zeros((), dtype=dt, device=dev)).permute(2, 0, 1)  # (3, G, 4)
+    m = m.to(dt)
+    npts = torch.zeros(P, dtype=dt, device=dev).index_add_(0, problem, m.sum(-1))
+    valid = npts >= 4
+    Rc = R_cam.to(dt).transpose(-1, -2).reshape(C, 9)
+    cam = torch.cat([Rc, T_cam.to(dt), focal.to(dt)], 1)[camera].T[..., None].contiguous()  # (14, G, 1)
+    eye3 = torch.eye(3, dtype=dt, device=dev)
+    R = torch.where(valid[:, None, None], R0.to(dt), eye3)
+    t = torch.where(valid[:, None], t0.to(dt), torch.zeros((), dtype=dt, device=dev))
+    ev = _EVAL_KERNEL if compile else _evaluate
+    cost, e, mm, H, g = ev(R.reshape(-1, 9), t, Xg, obs, m, cam, problem, P, huber_px)
+    lam = torch.full_like(cost, damping)
+    eye6 = torch.eye(6, dtype=dt, device=dev)
+    step = torch.full_like(cost, float("inf"))
+    for _ in range(iters):  # a fixed count for all problems at once (vectorised), not a loop over frames
+        dH = torch.diagonal(H, dim1=-2, dim2=-1)
+        A = H + torch.diag_embed(lam[:, None] * dH) + 1e-9 * eye6
+        d = -torch.linalg.solve(A, g[..., None])[..., 0]  # (P, 6)
+        Rn = axis_angle_to_rotation_matrix(d[:, :3]) @ R
+        tn = t + d[:, 3:]
+        cn, en, mn, Hn, gn = ev(Rn.reshape(-1, 9), tn, Xg, obs, m, cam, problem, P, huber_px)
+        acc = (cn <= cost) & valid
+        step = torch.where(acc, torch.maximum(d[:, :3].norm(dim=-1) * 1e2, d[:, 3:].norm(dim=-1)), step)
+        R = torch.where(acc[:, None, None], Rn, R)
+        t = torch.where(acc[:, None], tn, t)
+        cost = torch.where(acc, cn, cost)
+        accg = acc[problem, None]
+        e, mm = torch.where(accg, en, e), torch.where(accg, mn, mm)
+        H = torch.where(acc[:, None, None], Hn, H)
+        g = torch.where(acc[:, None], gn, g)
+        lam = torch.where(acc, lam * 0.3, lam * 10.0)
+    used = mm.sum(-1)  # corners per observation
+    n_used = torch.zeros(P, dtype=dt, device=dev).index_add_(0, problem, used)
+    sq = torch.zeros(P, dtype=dt, device=dev).index_add_(0, problem, (mm * e * e).sum(-1))
+    # σ² from the residuals with 2n − 6 degrees of freedom (at least (0.1 px)²): the rotation's covariance
+    sig2 = (sq / (2.0 * n_used - 6.0).clamp(min=1.0)).clamp(min=0.01)
+    rms = torch.sqrt(sq / (2.0 * n_used.clamp(min=1)))
+    cov = torch.linalg.inv(H + 1e-9 * eye6)[:, :3, :3] * sig2[:, None, None]
+    rot_std = torch.rad2deg(torch.sqrt(torch.linalg.eigvalsh(cov)[:, -1].clamp(min=0)))
+    pc = torch.zeros(P * C, dtype=dt, device=dev).index_add_(0, problem * C + camera, used)
+    ncam = (pc.reshape(P, C) > 0).sum(-1)
+    nan = torch.tensor(float("nan"), dtype=dt, device=dev)
+    valid = valid & (n_used >= 4)
+    ok = valid & (step < 1e-2) & torch.isfinite(rms)
+    return FusedPoses(
+        R=torch.where(valid[:, None, None], R, nan), t=torch.where(valid[:, None], t, nan),
+        n_cameras=torch.where(valid, ncam, torch.zeros_like(ncam)), rms_px=torch.where(valid, rms, nan),
+        rot_std_deg=torch.where(valid, rot_std, nan), ok=ok,
+    )
+
+
+def fused_joint_angles(
+    R_seg: torch.Tensor, n_seg: torch.Tensor, joint_prox: torch.Tensor, joint_dist: torch.Tensor,
+    handedness_sign: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Joint angles from fused segment rotations: ``J = R_seg_prxᵀ R_seg_dis``, orient-mat's YZX decomposition.
+
+    Args:
+        R_seg: (F, S, 3, 3) segment → RCS rotations, NaN where not fitted.
+        n_seg: int (F, S) cameras behind each segment's fit (0 = not fitted).
+        joint_prox, joint_dist: long (J,) each joint's proximal / distal segment.
+        handedness_sign: +1 right hand, −1 left (flips rad_uln and self_rot, as orient-mat).
+
+    Returns:
+        angles (F, J, 3) degrees ``(flex_ext, rad_uln, self_rot)``, NaN where either segment is not fitted;
+        n_cameras int (F, J): the fewer of the two segments' camera counts.
+    """
+    s = check_shape(R_seg, "F S 3 3", "R_seg")
+    check_shape(n_seg, "F S", "n_seg", s)
+    Rp, Rd = R_seg[:, joint_prox], R_seg[:, joint_dist]
+    J = Rp.transpose(-1, -2) @ Rd  # (F, J, 3, 3)
+    okj = (n_seg[:, joint_prox] > 0) & (n_seg[:, joint_dist] > 0) & torch.isfinite(J).all(-1).all(-1)
+    ang, _ = combine_orient_mat(J[:, None], okj[:, None], handedness_sign, "mean")
+    n = torch.minimum(n_seg[:, joint_prox], n_seg[:, joint_dist])
+    return ang, torch.where(okj, n, torch.zeros_like(n))
