@@ -104,7 +104,8 @@ def error_stats(est: np.ndarray, truth_rel: np.ndarray, present: np.ndarray) -> 
 
     Returns:
         ``{dof: {n, rmse_deg, p95_abs_deg, mean_deg, worst_bias_deg, worst_bias_joint,
-        coverage}}`` for each DOF with at least one reported series; ``worst_bias_deg`` is
+        coverage, rmse_per_joint_deg}}`` for each DOF with at least one reported series
+        (``rmse_per_joint_deg``: (J,) list, None for series not reported); ``worst_bias_deg`` is
         the largest |mean error| of one (joint) series (signed), ``coverage`` the fraction
         of frames × reported series with a finite value.
     """
@@ -126,13 +127,16 @@ def error_stats(est: np.ndarray, truth_rel: np.ndarray, present: np.ndarray) -> 
             bias = np.where(cnt > 0, np.where(fin, e, 0).sum(0) / np.maximum(cnt, 1), np.nan)
         if x.size == 0:
             out[dof] = {"n": 0, "rmse_deg": None, "p95_abs_deg": None, "mean_deg": None, "worst_bias_deg": None,
-                        "worst_bias_joint": None, "coverage": cov}
+                        "worst_bias_joint": None, "coverage": cov, "rmse_per_joint_deg": [None] * len(use)}
             continue
         w = int(np.nanargmax(np.abs(bias)))
+        sq = np.where(fin, e, 0.0) ** 2
+        per = np.full(len(use), np.nan)
+        per[use] = np.where(cnt > 0, np.sqrt(sq.sum(0) / np.maximum(cnt, 1)), np.nan)
         out[dof] = {"n": int(x.size), "rmse_deg": float(np.sqrt(np.mean(x ** 2))),
                     "p95_abs_deg": float(np.percentile(np.abs(x), 95)), "mean_deg": float(x.mean()),
                     "worst_bias_deg": float(bias[w]), "worst_bias_joint": int(np.flatnonzero(use)[w]),
-                    "coverage": cov}
+                    "coverage": cov, "rmse_per_joint_deg": [None if not np.isfinite(v) else float(v) for v in per]}
     return out
 
 
@@ -280,7 +284,8 @@ def evaluate_process_output(out_dir: str | Path, render_dir: str | Path, head_on
 
     Returns:
         JSON-ready dict: ``angles`` (list of rows: method, variant, truth (``marker`` |
-        ``bone``), dof and the :func:`error_stats` fields), ``rig`` (per camera), ``corners``,
+        ``bone`` | ``bone_floor``: the marker-pose truth itself against the bones), dof and the
+        :func:`error_stats` fields), ``rig`` (per camera), ``corners``,
         ``sync`` (offset errors, used and exact), ``undecided_fraction``.
     """
     from ..io import load_detections
@@ -300,18 +305,22 @@ def evaluate_process_output(out_dir: str | Path, render_dir: str | Path, head_on
     rows = []
     for (m, v), est in arrays.items():
         key = marker_truth_key(m, v, truth.keys())
-        for tname, t in (("marker", relative_truth(_pad3(truth[key]))), ("bone", bone)):
-            for dof, st in error_stats(est, t, present[(m, v)]).items():
+        mt = relative_truth(_pad3(truth[key]))
+        # bone_floor: the method's own definition on the TRUE marker poses against the bone truth
+        # (what a perfect measurement of that definition would score against the bones)
+        for tname, e, t in (("marker", est, mt), ("bone", est, bone), ("bone_floor", mt, bone)):
+            for dof, st in error_stats(e, t, present[(m, v)]).items():
                 wj = st.pop("worst_bias_joint")
                 rows.append({"method": m, "variant": v, "truth": tname, "truth_key": key if tname == "marker"
-                             else "joint_angles_kinematic", "dof": dof, **st,
+                             else "joint_angles_kinematic", "dof": dof, **st, "joints": joints,
                              "worst_bias_series": None if wj is None else joints[wj]})
     res["angles"] = rows
 
     if (out / "rig.json").exists():
         R, T, size = _load_rig_arrays(out / "rig.json", names)
         e = rig_errors(R, T, size, truth["R_to_ref"], truth["T_to_ref"], float(info["sim_config"]["marker_size_mm"]))
-        res["rig"] = {n: {k: float(e[k][j]) for k in e} for j, n in enumerate(names)}
+        ref = int(np.asarray(truth["reference"]))
+        res["rig"] = {n: {**{k: float(e[k][j]) for k in e}, "reference": j == ref} for j, n in enumerate(names)}
 
     if (out / "detections.npz").exists() and "cam_R_marker_cam" in truth:
         det = load_detections(out / "detections.npz")

@@ -46,6 +46,7 @@ def test_error_stats_hand_made():
     assert fe["worst_bias_deg"] == pytest.approx(3.0) and fe["worst_bias_joint"] == 1
     assert fe["coverage"] == pytest.approx(6 / 8)
     assert fe["p95_abs_deg"] == pytest.approx(np.percentile([1, 1, 1, 1, 3, 3], 95))
+    assert fe["rmse_per_joint_deg"] == pytest.approx([1.0, 3.0])
 
 
 def test_marker_truth_key():
