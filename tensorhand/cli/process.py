@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(2 is several times faster on 5K video; default 1 = off)")
     p.add_argument("--subpix-window", type=float, default=0.3,
                    help="sub-pixel window as a fraction of a marker cell (OpenCV's default 0.3)")
+    p.add_argument("--corner-refinement", choices=("edges", "subpix", "contour", "apriltag", "none"),
+                   default="edges", help="marker corners: 'edges' (default: fitted edge lines, unbiased on small "
+                   "blurred markers), 'subpix' (OpenCV's sub-pixel corners, the paper's), or OpenCV's others")
     add_engine_options(p, layout=False, chunks=False)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--stop-after-chunks", type=int, default=None, help=argparse.SUPPRESS)  # test hook
@@ -43,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
                          allow_low_sync_confidence=args.allow_low_sync_confidence, engine=eopt,
                          plots=not args.no_plots, progress=not args.quiet, max_new_chunks=args.stop_after_chunks,
                          detector=DetectorSettings(downscale=args.detect_downscale,
-                                                   relative_window=args.subpix_window))
+                                                   relative_window=args.subpix_window,
+                                                   corner_refinement=args.corner_refinement))
     rep = process_session(args.session, args.out, opt)
     print(f"tensorhand process: {rep['n_frames']} frames, cameras {rep['cameras']}, offsets {json.dumps(rep['offsets'])}")
     for p in rep["problems"]:

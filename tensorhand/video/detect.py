@@ -70,7 +70,12 @@ class DetectorSettings:
 
     Attributes:
         dictionary: OpenCV dictionary name.
-        corner_refinement: ``"subpix"`` (default), ``"contour"``, ``"none"``.
+        corner_refinement: ``"edges"`` (default: OpenCV's unrefined corners, then
+            :func:`~tensorhand.video.corners.refine_corners_edges` on the full-resolution image:
+            the most accurate and nearly unbiased on small blurred markers,
+            experiments/results/corner_bias.md), ``"subpix"`` (OpenCV's
+            ``CORNER_REFINE_SUBPIX``, the paper's corners), ``"contour"``, ``"apriltag"``
+            (OpenCV's), ``"none"``.
         subpix_window: half-size of the sub-pixel window (px).
         min_marker_perimeter_rate: OpenCV's ``minMarkerPerimeterRate`` (relative to the
             image's larger side); lower finds smaller markers in big frames.
@@ -83,7 +88,7 @@ class DetectorSettings:
     """
 
     dictionary: str = "DICT_4X4_50"
-    corner_refinement: str = "subpix"
+    corner_refinement: str = "edges"
     subpix_window: int = 5
     min_marker_perimeter_rate: float = 0.02
     downscale: float = 1.0
@@ -96,12 +101,22 @@ class DetectorSettings:
 
 
 def make_detector(settings: DetectorSettings = DetectorSettings()) -> "cv2.aruco.ArucoDetector":
-    """An ``cv2.aruco.ArucoDetector`` with the requested corner refinement."""
+    """An ``cv2.aruco.ArucoDetector`` with the requested corner refinement.
+
+    ``"edges"`` configures no OpenCV refinement (its unrefined corners start the edge fit
+    closer to the truth than ``cornerSubPix``, which wanders by several px on head-on
+    markers); the edge-line fit runs in :func:`detect_markers` (pass
+    ``corner_refinement="edges"`` there).
+    """
     p = cv2.aruco.DetectorParameters()
-    p.cornerRefinementMethod = {
-        "subpix": cv2.aruco.CORNER_REFINE_SUBPIX, "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
+    methods = {
+        "subpix": cv2.aruco.CORNER_REFINE_SUBPIX, "edges": cv2.aruco.CORNER_REFINE_NONE,
+        "contour": cv2.aruco.CORNER_REFINE_CONTOUR, "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
         "none": cv2.aruco.CORNER_REFINE_NONE,
-    }[settings.corner_refinement]
+    }
+    if settings.corner_refinement not in methods:
+        raise ValueError(f"corner_refinement {settings.corner_refinement!r}: expected one of {sorted(methods)}")
+    p.cornerRefinementMethod = methods[settings.corner_refinement]
     p.cornerRefinementWinSize = int(settings.subpix_window)
     p.minMarkerPerimeterRate = float(settings.min_marker_perimeter_rate)
     p.relativeCornerRefinmentWinSize = float(settings.relative_window)
@@ -110,6 +125,7 @@ def make_detector(settings: DetectorSettings = DetectorSettings()) -> "cv2.aruco
 
 def detect_markers(
     gray: np.ndarray, detector: "cv2.aruco.ArucoDetector", marker_ids: Sequence[int], downscale: float = 1.0,
+    corner_refinement: str = "subpix",
 ) -> np.ndarray:
     """Detect markers in one image and scatter them into the fixed marker axis.
 
@@ -120,6 +136,10 @@ def detect_markers(
         downscale: > 1 detects on a copy shrunk by this factor (``INTER_AREA``) and
             refines the corners with ``cv2.cornerSubPix`` on the full image (window a
             third of a marker cell): several times faster on 5K frames.
+        corner_refinement: ``"edges"`` refines OpenCV's corners with
+            :func:`~tensorhand.video.corners.refine_corners_edges` on the full-resolution
+            image (after ``downscale`` too); markers whose edge fit is degenerate keep
+            OpenCV's corners. Other values: the detector's own refinement only.
 
     Returns:
         float32 (M, 4, 2) corners, NaN where a marker was not found. A marker ID
@@ -138,12 +158,16 @@ def detect_markers(
     if d > 1:
         sx, sy = gray.shape[1] / img.shape[1], gray.shape[0] / img.shape[0]
         c = (c + 0.5) * np.array([sx, sy], np.float32) - 0.5
-        side = np.linalg.norm(c - np.roll(c, 1, axis=1), axis=-1).mean(1)  # (K,) px
-        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
-        for w in np.unique(np.clip(np.round(side / 18), 2, 12).astype(int)):  # window ≈ cell / 3
-            sel = np.flatnonzero(np.clip(np.round(side / 18), 2, 12).astype(int) == w)
-            pts = np.ascontiguousarray(c[sel].reshape(-1, 1, 2))
-            c[sel] = cv2.cornerSubPix(gray, pts, (int(w), int(w)), (-1, -1), crit).reshape(-1, 4, 2)
+    if corner_refinement == "edges":
+        from .corners import refine_corners_edges
+
+        cells = int(detector.getDictionary().markerSize) + 2
+        r, ok = refine_corners_edges(gray, c, cells_across=cells, return_ok=True)
+        c = r.astype(np.float32)
+        if not ok.all():  # degenerate edge fits: OpenCV's sub-pixel corners instead
+            c[~ok] = _subpix_full_res(gray, c[~ok])
+    elif d > 1:
+        c = _subpix_full_res(gray, c)
     uniq, counts = np.unique(ids, return_counts=True)
     keep = np.isin(ids, uniq[counts == 1])
     slot = {int(m): i for i, m in enumerate(ids_arr)}
@@ -152,6 +176,21 @@ def detect_markers(
         if s is not None:
             out[s] = c[k]
     return out
+
+
+def _subpix_full_res(gray: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``cv2.cornerSubPix`` of (K, 4, 2) corners on the full image, window ≈ a third of a marker cell."""
+    c = np.array(c, np.float32)
+    if c.shape[0] == 0:
+        return c
+    side = np.linalg.norm(c - np.roll(c, 1, axis=1), axis=-1).mean(1)  # (K,) px
+    win = np.clip(np.round(side / 18), 2, 12).astype(int)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+    for w in np.unique(win):  # one call per window size (a handful), not per marker
+        sel = np.flatnonzero(win == w)
+        pts = np.ascontiguousarray(c[sel].reshape(-1, 1, 2))
+        c[sel] = cv2.cornerSubPix(gray, pts, (int(w), int(w)), (-1, -1), crit).reshape(-1, 4, 2)
+    return c
 
 
 def _fingerprint(path: Path, marker_ids: Sequence[int], settings: DetectorSettings, chunk_frames: int) -> dict:
@@ -248,7 +287,7 @@ def _detect_range(
             if progress is not None:
                 progress(1)
             continue
-        buf.append((idx, detect_markers(img, detector, marker_ids, settings.downscale)))
+        buf.append((idx, detect_markers(img, detector, marker_ids, settings.downscale, settings.corner_refinement)))
         n_seen = idx + 1
         if progress is not None:
             progress(1)
