@@ -22,6 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cameras", type=int, default=None, help="number of cameras (small: 3)")
     p.add_argument("--frames", type=int, default=None, help="hand video frames (small: 75)")
     p.add_argument("--board-frames", type=int, default=None, help="board video frames (small: 60)")
+    p.add_argument("--checker-frames", type=int, default=None, help="checkerboard video frames (small: 30)")
     p.add_argument("--size", default=None, help="image size WxH (small: 960x540)")
     p.add_argument("--focal-px", type=float, default=None, help="focal length in px (default scales with width)")
     p.add_argument("--marker-mm", type=float, default=None, help="marker side (small: 8)")
@@ -58,6 +59,8 @@ def run(args: argparse.Namespace) -> int:
         ren["n_frames"] = args.frames
     if args.board_frames is not None:
         ren["board_frames"] = args.board_frames
+    if args.checker_frames is not None:
+        ren["checker_frames"] = args.checker_frames
     cal = [c.strip() for c in args.calibrate_from_video.split(",") if c.strip()]
     if cal:
         ren["calibrate_from_video"] = "all" if cal == ["all"] else cal

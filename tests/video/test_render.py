@@ -124,3 +124,23 @@ def test_realistic_preset():
     assert cfg.n_cameras == 5 and cfg.image_size == (2560, 1440) and cfg.marker_size_mm == 9.0
     assert rc.fractional_offsets and rc.calibrate_from_video == "all" and rc.n_frames == 10
     assert 24 <= cfg.focal_px * cfg.marker_size_mm / cfg.camera_distance_mm <= 34  # head-on marker side (px)
+
+
+def test_render_session_cli_realistic_preset(tmp_path):
+    """``--preset realistic`` (shrunk to 2 cameras, 320×180, 3 frames): every camera calibrates from its
+    checkerboard video, offsets are fractional, the options override the preset."""
+    import json
+
+    from tensorhand.cli import main
+    from tensorhand.video.session import load_session
+
+    out = tmp_path / "s"
+    assert main(["render-session", str(out), "--preset", "realistic", "--cameras", "2", "--frames", "3",
+                 "--board-frames", "2", "--checker-frames", "3", "--size", "320x180", "--seed", "1"]) == 0
+    s = load_session(out / "session.yaml")
+    assert s.camera_names == ["cam0", "cam1"]
+    assert all(c.checkerboard_video is not None and c.checkerboard_video.exists() for c in s.cameras.values())
+    tr = json.loads((out / "truth_render.json").read_text())
+    assert tr["fractional_offsets"] and tr["sim_config"]["image_size"] == [320, 180]
+    assert tr["sim_config"]["focal_px"] == pytest.approx(900.0 * 320 / 2560)
+    assert any(v % 1 != 0 for v in tr["start_frames"]["hand"])
