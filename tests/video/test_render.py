@@ -38,7 +38,8 @@ def test_rendered_markers_detected_where_projected():
     tex = [marker_texture(i) for i in range(6)]
     img = render_view(CAM, dm, bg, tex, marker_quad(R, t, 20.0, tex[0]), rng)
     truth = project_truth(marker_corners_3d(R, t, 20.0), CAM)
-    c = detect_markers(img, make_detector(DetectorSettings()), range(6))
+    ds = DetectorSettings()  # the default refinement, applied as the pipeline applies it
+    c = detect_markers(img, make_detector(ds), range(6), corner_refinement=ds.corner_refinement)
     ok = np.isfinite(c).all((1, 2))
     assert ok.sum() == 6
     err = np.linalg.norm(c - truth, axis=-1)
@@ -63,7 +64,8 @@ def test_rendered_board_detected():
     bt = board_texture(b)
     Rb, tb = _rot([0.4, 0.3, 0.1]), np.array([-50.0, -60.0, 300.0])
     img = render_view(CAM, dm, bg, [bt], board_quad(Rb[None], tb[None], bt, b), rng)
-    c = detect_markers(img, make_detector(), b.marker_ids)
+    ds = DetectorSettings()
+    c = detect_markers(img, make_detector(ds), b.marker_ids, corner_refinement=ds.corner_refinement)
     truth = project_truth(np.einsum("ij,mkj->mki", Rb, b.marker_corners()) + tb, CAM)
     ok = np.isfinite(c).all((1, 2))
     assert ok.sum() == len(b.marker_ids)
@@ -81,8 +83,9 @@ def test_downscaled_detection_refined_at_full_resolution():
     tex = [marker_texture(i) for i in range(6)]
     img = render_view(CAM, dm, bg, tex, marker_quad(R, t, 20.0, tex[0]), rng)
     truth = project_truth(marker_corners_3d(R, t, 20.0), CAM)
-    full = detect_markers(img, make_detector(), range(6))
-    half = detect_markers(img, make_detector(), range(6), downscale=2.0)
+    ds = DetectorSettings()
+    full = detect_markers(img, make_detector(ds), range(6), corner_refinement=ds.corner_refinement)
+    half = detect_markers(img, make_detector(ds), range(6), downscale=2.0, corner_refinement=ds.corner_refinement)
     assert np.isfinite(half).all()
     e_full = np.linalg.norm(full - truth, axis=-1)
     e_half = np.linalg.norm(half - truth, axis=-1)
