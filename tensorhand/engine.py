@@ -33,7 +33,7 @@ from .geometry.camera import undistort_to_normalized
 from .io.detections import Detections
 from .io.rig import Rig
 from .layout import DOFS, HandLayout, LayoutIndices
-from .pose import PackedPoses, PoseSolutions, corners_visible, solve_visible_poses
+from .pose import PackedPoses, PoseSolutions, _one_thread, corners_visible, solve_visible_poses
 from .selection import (
     STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_TIME, Override, across_cameras_from_normals, apply_overrides,
     select_along_time, selection_report,
@@ -86,7 +86,7 @@ class EngineOptions:
     progress: bool = False
     undistort_iters: int = 20
     compile: bool = False
-    fused_iters: int = 3
+    fused_iters: int = 2
     fused_huber_px: float = 1.0
     fused_chunk_frames: int = 256
     offset_frames: int = 4096
@@ -355,7 +355,7 @@ def segment_offsets(st: SessionTensors, idx: LayoutIndices, max_frames: int = 40
 
 
 def fused_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Tensor, torch.Tensor],
-                f0: int, f1: int, iters: int = 3, huber_px: float = 1.0, compile: bool = False) -> FU.FusedPoses:
+                f0: int, f1: int, iters: int = 2, huber_px: float = 1.0, compile: bool = False) -> FU.FusedPoses:
     """Fused segment poses (:func:`tensorhand.fused.fuse_segment_poses`) of frames f0…f1−1.
 
     Inputs: the raw corners of each segment's two markers in every registered camera (undistorted here, with
@@ -379,7 +379,7 @@ def fused_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Ten
     # the observations: (frame, camera, segment, marker) seen by a registered camera
     fi, ci, si, ki = (vis & reg)[:, :, both].nonzero(as_tuple=True)
     c = st.corners[f0:f1][fi, ci, both[si, ki]].to(torch.float64)  # (G, 4, 2) raw pixels
-    xy = undistort_to_normalized(c, st.K[ci], st.dist[ci], st.undistort_iters)
+    xy = (_UNDISTORT_KERNEL if compile else undistort_to_normalized)(c, st.K[ci], st.dist[ci], st.undistort_iters)
     X = FU.segment_points(R_off, t_off, st.marker_size_mm, st.size_factor)
     focal = torch.stack([st.K[:, 0, 0], st.K[:, 1, 1]], -1)
     fp = FU.fuse_segment_poses(xy, fi * S + si, ci, ki, X, st.R_cam, st.T_cam, focal, R0.reshape(f * S, 3, 3),
@@ -387,20 +387,25 @@ def fused_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Ten
     return fp.reshape(f, S)
 
 
+_UNDISTORT_KERNEL = CompiledOrEager(undistort_to_normalized, "the fused method's undistortion")
+
+
 def fused_angles(st: SessionTensors, idx: LayoutIndices, options: EngineOptions) -> tuple[torch.Tensor, torch.Tensor]:
     """Absolute angles (F, J, 3) degrees and n_cameras (F, J) of the fused method, in chunks of frames."""
     dev = st.choice.device
     F = st.choice.shape[0]
-    R_off, t_off, _ = segment_offsets(st, idx, options.offset_frames, options.chunk_frames)
     jp, jd = torch.as_tensor(idx.joint_prox, device=dev), torch.as_tensor(idx.joint_dist, device=dev)
     angs, ns = [], []
     step = max(1, options.fused_chunk_frames)
-    for f0 in range(0, F, step):  # chunks bound the memory of the per-corner temporaries
-        fp = fused_poses(st, idx, (R_off, t_off), f0, min(F, f0 + step), options.fused_iters, options.fused_huber_px,
-                         options.compile)
-        a, n = FU.fused_joint_angles(fp.R, fp.n_cameras, jp, jd, float(idx.handedness_sign))
-        angs.append(a)
-        ns.append(n)
+    # many small ops per chunk: on the CPU one torch thread (several stall on a busy machine, see pose._one_thread)
+    with _one_thread(dev.type == "cpu"):
+        R_off, t_off, _ = segment_offsets(st, idx, options.offset_frames, options.chunk_frames)
+        for f0 in range(0, F, step):  # chunks bound the memory of the per-corner temporaries
+            fp = fused_poses(st, idx, (R_off, t_off), f0, min(F, f0 + step), options.fused_iters,
+                             options.fused_huber_px, options.compile)
+            a, n = FU.fused_joint_angles(fp.R, fp.n_cameras, jp, jd, float(idx.handedness_sign))
+            angs.append(a)
+            ns.append(n)
     if not angs:
         J = len(idx.joint_prox)
         return (torch.empty((0, J, 3), dtype=torch.float64, device=dev),

@@ -63,7 +63,9 @@ class FusedPoses:
             rotation block of the Gauss–Newton covariance ``H⁻¹ σ²`` (σ² = Σ e² / (2n − 6), at least
             (0.1 px)²), degrees. Large for a segment seen head-on by one camera; small where several views
             constrain it.
-        ok: bool (P,) fitted (≥ 4 corners) and converged (last accepted step below 1e-4 rad and 0.01 mm).
+        ok: bool (P,) fitted (≥ 4 corners) and converged: the Gauss–Newton step from the solution is below a
+            tenth of the fit's own uncertainty in rotation and in translation (more iterations would not change
+            it measurably).
     """
 
     R: torch.Tensor
@@ -265,13 +267,44 @@ def _evaluate(R: torch.Tensor, t: torch.Tensor, Xg: torch.Tensor, obs: torch.Ten
     return cost, e, m, H, g
 
 
-_EVAL_KERNEL = CompiledOrEager(_evaluate, "the fused-pose kernel")
+def _lm(R: torch.Tensor, t: torch.Tensor, Xg: torch.Tensor, obs: torch.Tensor, m: torch.Tensor, cam: torch.Tensor,
+        problem: torch.Tensor, valid: torch.Tensor, n_problems: int, huber_px: float, iters: int,
+        damping: float) -> tuple[torch.Tensor, ...]:
+    """The Levenberg–Marquardt iterations of :func:`fuse_segment_poses` (a pure function: compiles as a whole).
+
+    Returns R (P, 3, 3), t (P, 3), e (G, 4), m (G, 4) at the solution, and its normal equations H (P, 6, 6),
+    g (P, 6).
+    """
+    dt, dev = R.dtype, R.device
+    cost, e, mm, H, g = _evaluate(R.reshape(-1, 9), t, Xg, obs, m, cam, problem, n_problems, huber_px)
+    lam = torch.full_like(cost, damping)
+    eye6 = torch.eye(6, dtype=dt, device=dev)
+    for _ in range(iters):  # a fixed count for all problems at once (vectorised), not a loop over frames
+        dH = torch.diagonal(H, dim1=-2, dim2=-1)
+        A = H + torch.diag_embed(lam[:, None] * dH) + 1e-9 * eye6
+        d = -torch.linalg.solve(A, g[..., None])[..., 0]  # (P, 6)
+        Rn = axis_angle_to_rotation_matrix(d[:, :3]) @ R
+        tn = t + d[:, 3:]
+        cn, en, mn, Hn, gn = _evaluate(Rn.reshape(-1, 9), tn, Xg, obs, m, cam, problem, n_problems, huber_px)
+        acc = (cn <= cost) & valid
+        R = torch.where(acc[:, None, None], Rn, R)
+        t = torch.where(acc[:, None], tn, t)
+        cost = torch.where(acc, cn, cost)
+        accg = acc[problem, None]
+        e, mm = torch.where(accg, en, e), torch.where(accg, mn, mm)
+        H = torch.where(acc[:, None, None], Hn, H)
+        g = torch.where(acc[:, None], gn, g)
+        lam = torch.where(acc, lam * 0.3, lam * 10.0)
+    return R, t, e, mm, H, g
+
+
+_LM_KERNEL = CompiledOrEager(_lm, "the fused-pose kernel")
 
 
 def fuse_segment_poses(
     xy: torch.Tensor, problem: torch.Tensor, camera: torch.Tensor, marker: torch.Tensor, X: torch.Tensor,
     R_cam: torch.Tensor, T_cam: torch.Tensor, focal: torch.Tensor, R0: torch.Tensor, t0: torch.Tensor,
-    iters: int = 3, huber_px: float = 1.0, damping: float = 1e-3, compile: bool = False,
+    iters: int = 2, huber_px: float = 1.0, damping: float = 1e-3, compile: bool = False,
 ) -> FusedPoses:
     """Robust multi-view rigid pose of every (frame, segment) problem at once.
 
@@ -295,9 +328,10 @@ def fuse_segment_poses(
         R_cam, T_cam: (C, 3, 3), (C, 3) camera → RCS (``P_ref = R_j p_j − T_j``).
         focal: (C, 2) fx, fy (px): residuals in pixels.
         R0, t0: (P, 3, 3), (P, 3) starting poses (:func:`initial_segment_poses`), NaN = no start.
-        iters: LM iterations (from the IPPE start, 2–3 reach the noise floor: the result stops changing);
+        iters: LM iterations (from the IPPE start, 2 reach the noise floor: further ones change the median
+            rotation error by < 0.001°);
         huber_px: Huber threshold (px); damping: initial LM damping (relative to diag H);
-        compile: evaluate residuals and normal equations through ``torch.compile`` (one fused loop).
+        compile: run the iterations through ``torch.compile`` (the per-corner arithmetic fuses).
 
     Returns:
         :class:`FusedPoses` with (P, …) fields; NaN where fewer than 4 corners are used or no start exists.
@@ -325,41 +359,26 @@ def fuse_segment_poses(
     eye3 = torch.eye(3, dtype=dt, device=dev)
     R = torch.where(valid[:, None, None], R0.to(dt), eye3)
     t = torch.where(valid[:, None], t0.to(dt), torch.zeros((), dtype=dt, device=dev))
-    ev = _EVAL_KERNEL if compile else _evaluate
-    cost, e, mm, H, g = ev(R.reshape(-1, 9), t, Xg, obs, m, cam, problem, P, huber_px)
-    lam = torch.full_like(cost, damping)
-    eye6 = torch.eye(6, dtype=dt, device=dev)
-    step = torch.full_like(cost, float("inf"))
-    for _ in range(iters):  # a fixed count for all problems at once (vectorised), not a loop over frames
-        dH = torch.diagonal(H, dim1=-2, dim2=-1)
-        A = H + torch.diag_embed(lam[:, None] * dH) + 1e-9 * eye6
-        d = -torch.linalg.solve(A, g[..., None])[..., 0]  # (P, 6)
-        Rn = axis_angle_to_rotation_matrix(d[:, :3]) @ R
-        tn = t + d[:, 3:]
-        cn, en, mn, Hn, gn = ev(Rn.reshape(-1, 9), tn, Xg, obs, m, cam, problem, P, huber_px)
-        acc = (cn <= cost) & valid
-        step = torch.where(acc, torch.maximum(d[:, :3].norm(dim=-1) * 1e2, d[:, 3:].norm(dim=-1)), step)
-        R = torch.where(acc[:, None, None], Rn, R)
-        t = torch.where(acc[:, None], tn, t)
-        cost = torch.where(acc, cn, cost)
-        accg = acc[problem, None]
-        e, mm = torch.where(accg, en, e), torch.where(accg, mn, mm)
-        H = torch.where(acc[:, None, None], Hn, H)
-        g = torch.where(acc[:, None], gn, g)
-        lam = torch.where(acc, lam * 0.3, lam * 10.0)
+    R, t, e, mm, H, g = (_LM_KERNEL if compile else _lm)(
+        R, t, Xg, obs, m, cam, problem, valid, P, huber_px, iters, damping)
     used = mm.sum(-1)  # corners per observation
     n_used = torch.zeros(P, dtype=dt, device=dev).index_add_(0, problem, used)
     sq = torch.zeros(P, dtype=dt, device=dev).index_add_(0, problem, (mm * e * e).sum(-1))
     # σ² from the residuals with 2n − 6 degrees of freedom (at least (0.1 px)²): the rotation's covariance
     sig2 = (sq / (2.0 * n_used - 6.0).clamp(min=1.0)).clamp(min=0.01)
     rms = torch.sqrt(sq / (2.0 * n_used.clamp(min=1)))
-    cov = torch.linalg.inv(H + 1e-9 * eye6)[:, :3, :3] * sig2[:, None, None]
-    rot_std = torch.rad2deg(torch.sqrt(torch.linalg.eigvalsh(cov)[:, -1].clamp(min=0)))
+    Hinv = torch.linalg.inv(H + 1e-9 * torch.eye(6, dtype=dt, device=dev))
+    nxt = -(Hinv @ g[..., None])[..., 0]  # the Gauss–Newton step from the solution: what is left to converge
+    cov = Hinv * sig2[:, None, None]
+    std_w = torch.sqrt(torch.linalg.eigvalsh(cov[:, :3, :3])[:, -1].clamp(min=0))  # rad
+    std_t = torch.sqrt(torch.linalg.eigvalsh(cov[:, 3:, 3:])[:, -1].clamp(min=0))  # mm
+    rot_std = torch.rad2deg(std_w)
     pc = torch.zeros(P * C, dtype=dt, device=dev).index_add_(0, problem * C + camera, used)
     ncam = (pc.reshape(P, C) > 0).sum(-1)
     nan = torch.tensor(float("nan"), dtype=dt, device=dev)
     valid = valid & (n_used >= 4)
-    ok = valid & (step < 1e-2) & torch.isfinite(rms)
+    ok = valid & (nxt[:, :3].norm(dim=-1) <= 0.1 * std_w) & (nxt[:, 3:].norm(dim=-1) <= 0.1 * std_t)
+    ok = ok & torch.isfinite(rms)
     return FusedPoses(
         R=torch.where(valid[:, None, None], R, nan), t=torch.where(valid[:, None], t, nan),
         n_cameras=torch.where(valid, ncam, torch.zeros_like(ncam)), rms_px=torch.where(valid, rms, nan),

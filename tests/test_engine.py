@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from tensorhand.demo import intrinsics_only, run_accuracy
-from tensorhand.engine import _ANGLES_KERNEL, EngineOptions, run_engine
-from tensorhand.fused import _EVAL_KERNEL
+from tensorhand.engine import _ANGLES_KERNEL, _UNDISTORT_KERNEL, EngineOptions, run_engine
+from tensorhand.fused import _LM_KERNEL
 from tensorhand.errors import InputError
 from tensorhand.evaluate import angle_errors, oracle_choice, selection_accuracy, truth_angles
 from tensorhand.io import Detections
@@ -188,7 +188,7 @@ def test_compiled_engine_matches_eager(small):
         fused = run_engine(det, rig, layout, EngineOptions(compile=True))
     # the kernels really ran compiled (a failed compilation warns once, then falls back to eager silently)
     assert not any(str(w.message).startswith("torch.compile of") for w in caught)
-    assert not any(k._failed for k in (_POSE_KERNEL, _ACROSS_KERNEL, _ANGLES_KERNEL, _EVAL_KERNEL))
+    assert not any(k._failed for k in (_POSE_KERNEL, _ACROSS_KERNEL, _ANGLES_KERNEL, _LM_KERNEL, _UNDISTORT_KERNEL))
     assert torch.equal(eager.session.choice, fused.session.choice)
     assert torch.equal(eager.session.decided_by, fused.session.decided_by)
     for m, a in eager.angle_tensors.items():

@@ -24,7 +24,7 @@ def session():
     sim = simulate_session(SimConfig(n_frames=60, seed=3))  # 5 cameras, clean Gaussian corner noise 0.3 px
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = run_engine(sim.detections, sim.rig, sim.layout, EngineOptions())
+        res = run_engine(sim.detections, sim.rig, sim.layout, EngineOptions(zero="absolute"))  # no zero: exact truth
     idx = sim.layout.indices(res.session.marker_ids)
     return sim, res, idx
 
@@ -75,9 +75,9 @@ def test_fused_beats_the_oracle_selection_orient_mat(session):
     sim, res, idx = session
     truth = truth_angles(sim.truth, "orient_mat", "mean")  # fused measures the same proximal-marker rotations
     oracle = oracle_choice(res.session, sim.truth["R_marker_cam"])
-    oang, _, ozeros = oracle_angles(res, oracle, EngineOptions(methods=("orient_mat",)))
-    e_fused = angle_errors(res.angle_tensors["fused"].numpy(), truth, res.zero_frames["fused"].numpy())
-    e_oracle = angle_errors(oang["orient_mat"].numpy(), truth, ozeros["orient_mat"].numpy())
+    oang = oracle_angles(res, oracle, EngineOptions(methods=("orient_mat",), zero="absolute"))[0]
+    e_fused = angle_errors(res.angle_tensors["fused"].numpy(), truth, None)  # absolute angles vs absolute truth
+    e_oracle = angle_errors(oang["orient_mat"].numpy(), truth, None)
     rf = np.sqrt(np.nanmean(e_fused ** 2, axis=(0, 1)))
     ro = np.sqrt(np.nanmean(e_oracle ** 2, axis=(0, 1)))
     assert (rf < ro).all(), (rf, ro)
