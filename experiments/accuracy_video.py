@@ -80,14 +80,24 @@ def run_process(rdir: Path, name: str, flags: list[str], reuse: bool, jobs: int 
            "--quiet", "--no-plots", *flags]
     if jobs:
         cmd += ["--jobs", str(jobs)]
+    info = out / "run_code.json"
     if reuse and (out / "angles.parquet").exists() and (out / "process_report.json").exists():
-        return {"command": shlex.join(cmd), "reused": True, "returncode": 0}
+        done = time.gmtime((out / "process_report.json").stat().st_mtime)
+        code = json.loads(info.read_text()) if info.exists() else {
+            "git_head": "unrecorded (reused output)", "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", done)}
+        return {"command": shlex.join(cmd), "reused": True, "returncode": 0, "code": code}
     if out.exists():
         shutil.rmtree(out)
+    # the code this run used (the tree may change while other work goes on)
+    code = {"git_head": _git("rev-parse", "--short", "HEAD"),
+            "git_status": [x for x in _git("status", "--short").splitlines() if x.strip()],
+            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     t = time.perf_counter()
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t
-    return {"command": shlex.join(cmd), "reused": False, "returncode": p.returncode, "wall_s": wall,
+    if out.exists():
+        info.write_text(json.dumps(code, indent=1))
+    return {"command": shlex.join(cmd), "reused": False, "returncode": p.returncode, "wall_s": wall, "code": code,
             "stdout_tail": p.stdout[-2000:], "stderr_tail": p.stderr[-3000:]}
 
 
@@ -223,6 +233,13 @@ def markdown(res: dict) -> str:
         u = s["selection"][c]
         L.append(f"| {c} | {_f(y.get('used_max_abs_frames'), 3)} | {_f(y.get('exact_max_abs_frames'), 4)} | "
                  f"{_f(u['undecided_pct_mean'], 3)} / {_f(u['undecided_pct_max'], 3)} |")
+    L += ["", "## Runs", "", "| seed | config | code (git HEAD at the process run) | process wall s |",
+          "| --- | --- | --- | --- |"]
+    for r in res["runs"]:
+        c = r["process"].get("code", {})
+        dirty = f" + {len(c['git_status'])} uncommitted paths" if c.get("git_status") else ""
+        L.append(f"| {r['seed']} | {r['config']} | {c.get('git_head', '?')}{dirty} "
+                 f"{c.get('started_utc', c.get('finished_utc', ''))} | {_f(r['process'].get('wall_s'), 0)} |")
     fails = [r for r in res["runs"] if r["process"]["returncode"] != 0]
     if fails:
         L += ["", "## Failed runs", ""] + [f"- seed {r['seed']} `{r['config']}`: rc {r['process']['returncode']}: "
