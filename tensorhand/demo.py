@@ -22,7 +22,7 @@ from .io.rig import CameraModel, Rig
 __all__ = ["run_accuracy", "intrinsics_only", "format_report"]
 
 VARIANTS = [("pos", v) for v in VECTOR_VARIANTS] + [("orient_x", v) for v in VECTOR_VARIANTS] + [
-    ("orient_mat", v) for v in ORIENT_MAT_VARIANTS]
+    ("orient_mat", v) for v in ORIENT_MAT_VARIANTS] + [("fused", "gn")]
 
 
 def intrinsics_only(rig: Rig) -> Rig:
@@ -93,11 +93,13 @@ def run_accuracy(cfg, extrinsics: str = "board", device: str = "cpu", board_fram
     errors, oracle_errors = {}, {}
     for method, variant in VARIANTS:
         o = replace(opt, methods=(method,), variants={method: variant})
-        ang, _, zeros = compute_angles(res.session, sim.layout, o)
-        oang, _, ozeros = oracle_angles(res, oracle, o)
+        ang, _, zeros, rest = compute_angles(res.session, sim.layout, o, with_rest=True)
+        oang, _, ozeros, orest = oracle_angles(res, oracle, o, with_rest=True)
         tru = truth_angles(sim.truth, method, variant)
-        errors[(method, variant)] = angle_errors(ang[method].cpu().numpy(), tru, zeros[method].cpu().numpy())
-        oracle_errors[(method, variant)] = angle_errors(oang[method].cpu().numpy(), tru, ozeros[method].cpu().numpy())
+        errors[(method, variant)] = angle_errors(ang[method].cpu().numpy(), tru, zeros[method].cpu().numpy(),
+                                                 _used(rest, method))
+        oracle_errors[(method, variant)] = angle_errors(oang[method].cpu().numpy(), tru, ozeros[method].cpu().numpy(),
+                                                        _used(orest, method))
     rows = rmse_table(errors, sim.layout)
     orows = rmse_table(oracle_errors, sim.layout)
     for r, o in zip(rows, orows):
@@ -115,6 +117,11 @@ def run_accuracy(cfg, extrinsics: str = "board", device: str = "cpu", board_fram
                              "residuals": {k: v["residuals"] for k, v in (ic_report or {"cameras": {}})["cameras"].items()}},
         "timings": timings,
     }
+
+
+def _used(rest: dict, method: str):
+    """The resting window's frames of ``method`` as a numpy mask (None when the zero was not ``rest``)."""
+    return rest[method].used.cpu().numpy() if method in rest else None
 
 
 def format_report(rep: dict[str, Any]) -> str:

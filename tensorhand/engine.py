@@ -33,6 +33,7 @@ from .geometry.camera import undistort_to_normalized
 from .io.detections import Detections
 from .io.rig import Rig
 from .layout import DOFS, HandLayout, LayoutIndices
+from .rest import REST_MIN_CAMERAS, REST_WINDOW, RestReference, zero_series
 from .pose import PackedPoses, PoseSolutions, _one_thread, corners_visible, solve_visible_poses
 from .selection import (
     STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_TIME, Override, across_cameras_from_normals, apply_overrides,
@@ -55,8 +56,10 @@ class EngineOptions:
         variants: per method, ``paper``/``projected`` (vector methods),
             ``mean``/``rotavg``/``median`` (orient_mat) or ``gn`` (fused: robust
             Gauss–Newton, :mod:`tensorhand.fused`).
-        zero: ``"first"`` (first measured frame, default), ``"absolute"``, or
-            a frame window ``(f0, f1)``.
+        zero: ``"rest"`` (default: median over each series' first well-measured
+            frames, :func:`tensorhand.rest.rest_reference`), ``"first"`` (the
+            paper: its first measured frame), ``"absolute"``, or a frame window
+            ``(f0, f1)``.
         delta: Algorithm 2 half window (frames).
         overrides: manual choices applied on top (the paper's manual step).
         device: torch device, e.g. ``"cpu"`` or ``"cuda"``.
@@ -78,7 +81,7 @@ class EngineOptions:
 
     methods: Sequence[str] = METHODS
     variants: dict[str, str] = field(default_factory=dict)
-    zero: str | tuple[int, int] = "first"
+    zero: str | tuple[int, int] = "rest"
     delta: int = 15
     overrides: Sequence[Override] = ()
     device: str | torch.device = "cpu"
@@ -156,7 +159,10 @@ class EngineResult:
             time_s, joint, dof, method, variant, angle_deg, n_cameras.
         selection_report: JSON-ready dict (counts per stage, undecided ranges).
         angle_tensors: per method (F, J, 3) degrees (relative as requested).
-        zero_frames: per method int (J, 3) reference frame of each series.
+        zero_frames: per method int (J, 3) reference frame of each series (the first frame of its
+            resting window for ``zero="rest"``).
+        rest: per method the :class:`tensorhand.rest.RestReference` (which frames entered each
+            series' resting median), for ``zero="rest"``.
         session: the tensors (poses, choices) for further work.
         warnings: the warnings raised while validating the input.
     """
@@ -169,6 +175,7 @@ class EngineResult:
     session: SessionTensors
     layout: HandLayout
     warnings: list[str]
+    rest: dict[str, RestReference] = field(default_factory=dict)
 
 
 def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str,
@@ -281,11 +288,17 @@ def _packed_rows(pk: PackedPoses) -> tuple[torch.Tensor, torch.Tensor]:
             torch.full((1, 2, 3), float("nan"), dtype=pk.t.dtype, device=pk.t.device))
 
 
-def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOptions) -> tuple[dict, dict, dict]:
+def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOptions,
+                   with_rest: bool = False) -> tuple[dict, ...]:
     """Angles of every requested method, (F, J, 3) degrees, relative as requested.
 
     Frames are independent until the zero reference, so the per-camera work
     runs in chunks of ``options.chunk_frames`` (bounded memory).
+
+    Returns:
+        (angles, n_cameras (F, J), zero frames (J, 3) — the first frame of each series' reference)
+        per method, and with ``with_rest`` a fourth dict: per method the
+        :class:`tensorhand.rest.RestReference` (``zero="rest"`` only).
     """
     idx: LayoutIndices = layout.indices(st.marker_ids)
     for method in options.methods:
@@ -307,11 +320,13 @@ def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOption
         ang, n = fused_angles(st, idx, options)
         parts["fused"].append(ang)
         nparts["fused"].append(n)
-    out, ncam, zeros = {}, {}, {}
+    out, ncam, zeros, rest = {}, {}, {}, {}
     for method in options.methods:
-        out[method], zeros[method] = A.zero_reference(torch.cat(parts[method]), options.zero)
         ncam[method] = torch.cat(nparts[method])
-    return out, ncam, zeros
+        out[method], zeros[method], info = zero_series(torch.cat(parts[method]), ncam[method], options.zero)
+        if info is not None:
+            rest[method] = info
+    return (out, ncam, zeros, rest) if with_rest else (out, ncam, zeros)
 
 
 def _selected_block(st: SessionTensors, f0: int, f1: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -550,7 +565,7 @@ def run_engine(
             raise InputError(f"unknown variant {m}={v}; variants: pos/orient_x {A.VECTOR_VARIANTS}, "
                              f"orient_mat {A.ORIENT_MAT_VARIANTS}, fused {FUSED_VARIANTS}")
     st, msgs = prepare(det, rig, layout, opt, source)
-    ang, ncam, zeros = compute_angles(st, layout, opt)
+    ang, ncam, zeros, rest = compute_angles(st, layout, opt, with_rest=True)
     report = selection_report(st.visible, st.decided_by, st.camera_names, st.marker_ids,
                               alg2_iterations=st.alg2_iterations, delta=opt.delta)
     report["zero_frames"] = {
@@ -559,6 +574,27 @@ def run_engine(
             for ji, j in enumerate(layout.joints)}
         for m in zeros
     }
+    report["zero"] = {"mode": opt.zero if isinstance(opt.zero, str) else list(opt.zero),
+                      **({"window": REST_WINDOW, "min_cameras": REST_MIN_CAMERAS} if opt.zero == "rest" else {})}
+    if rest:
+        report["rest"] = _rest_report(rest, layout)
     report["warnings"] = msgs
     df = angles_table(ang, ncam, layout, opt, det.fps)
-    return EngineResult(df, report, ang, ncam, zeros, st, layout, msgs)
+    return EngineResult(df, report, ang, ncam, zeros, st, layout, msgs, rest)
+
+
+def _rest_report(rest: dict[str, RestReference], layout: HandLayout) -> dict[str, Any]:
+    """Per method, joint and DOF: the resting window (first/last frame, frames used, cameras needed, spread)."""
+    out: dict[str, Any] = {}
+    for m, r in rest.items():
+        out[m] = {}
+        for ji, j in enumerate(layout.joints):
+            out[m][j.name] = {}
+            for di, d in enumerate(DOFS):
+                if not (d in j.dofs or m in ("orient_mat", "fused")):
+                    continue
+                sp = float(r.spread_deg[ji, di])
+                out[m][j.name][d] = {"first_frame": int(r.first[ji, di]), "last_frame": int(r.last[ji, di]),
+                                     "n_frames": int(r.n_frames[ji, di]), "min_cameras": int(r.min_cameras[ji, di]),
+                                     "spread_deg": None if sp != sp else round(sp, 4)}
+    return out

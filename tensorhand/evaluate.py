@@ -30,17 +30,26 @@ def truth_angles(truth: dict[str, np.ndarray], method: str, variant: str) -> np.
 
 
 def angle_errors(
-    engine_deg: np.ndarray, truth_abs_deg: np.ndarray, zero_frames: np.ndarray | None
+    engine_deg: np.ndarray, truth_abs_deg: np.ndarray, zero_frames: np.ndarray | None,
+    rest_used: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Engine minus truth (F, J, 3), the truth re-zeroed at the engine's zero frames.
+    """Engine minus truth (F, J, 3), the truth re-zeroed the way the engine zeroed.
 
     Args:
         engine_deg: (F, J, 3) engine angles (relative to ``zero_frames``, or
             absolute when ``zero_frames`` is None).
         truth_abs_deg: (F, J, 3) absolute truth.
         zero_frames: int (J, 3) the engine's reference frame per series (−1: never measured).
+        rest_used: bool (F, J, 3) for the engine's ``zero="rest"``: the frames whose median is each
+            series' reference (:class:`tensorhand.rest.RestReference` ``used``); the truth is re-zeroed
+            by its median over the same frames (overrides ``zero_frames``).
     """
     t = truth_abs_deg
+    if rest_used is not None:
+        u = np.asarray(rest_used, bool)
+        masked = torch.from_numpy(np.where(u, t, np.nan))
+        ref = masked.nanmedian(0).values.numpy()  # torch's median (lower middle value), as the engine's
+        return engine_deg - (t - np.where(u.any(0), ref, np.nan)[None])
     if zero_frames is not None:
         z = np.asarray(zero_frames)
         ref = np.take_along_axis(t, np.clip(z, 0, None)[None], 0)[0]
@@ -84,10 +93,10 @@ def selection_accuracy(st: SessionTensors, oracle: torch.Tensor, min_separation_
     }
 
 
-def oracle_angles(result: EngineResult, oracle: torch.Tensor, options: EngineOptions):
+def oracle_angles(result: EngineResult, oracle: torch.Tensor, options: EngineOptions, with_rest: bool = False):
     """Angles with the oracle's choice for every entry (the best any selection could do)."""
     st = replace(result.session, choice=oracle)
-    return compute_angles(st, result.layout, options)
+    return compute_angles(st, result.layout, options, with_rest=with_rest)
 
 
 def rmse_table(

@@ -460,16 +460,34 @@ def _vector_angles(seg_vec: np.ndarray, seg_ncam: np.ndarray, layout: HandLayout
     return out, ncam
 
 
-def _zero(angles: np.ndarray, mode: Any) -> np.ndarray:
+def _rest_value(series: np.ndarray, ncam: np.ndarray, window: int = 15, min_cameras: int = 2) -> float:
+    """The ``"rest"`` reference of one series, by the rule of :mod:`tensorhand.rest` written as a plain loop:
+    the lower median of its first ``window`` frames seen by ≥ ``min_cameras`` cameras (if the first such frame
+    comes within 2·window frames of the first measured one, else of its first measured frames), within
+    3·window frames of the first of them."""
+    measured = [f for f in range(len(series)) if np.isfinite(series[f])]
+    if not measured:
+        return np.nan
+    good = [f for f in measured if ncam[f] >= min_cameras]
+    frames = good if good and good[0] - measured[0] <= 2 * window else measured
+    start = frames[0]
+    vals = sorted([series[f] for f in frames if f < start + 3 * window][:window])
+    return float(vals[(len(vals) - 1) // 2])
+
+
+def _zero(angles: np.ndarray, mode: Any, ncam: np.ndarray | None = None) -> np.ndarray:
     """Relative to the resting pose: per (joint, DOF) series, minus its first finite value (``"first"``),
-    minus the NaN-mean over frames f0..f1 (``(f0, f1)``), or unchanged (``"absolute"``)."""
+    minus the NaN-mean over frames f0..f1 (``(f0, f1)``), minus the window median of :func:`_rest_value`
+    (``"rest"``; ``ncam`` (F, J) cameras per joint), or unchanged (``"absolute"``)."""
     if mode == "absolute":
         return angles.copy()
     out = angles.copy()
     F, J, D = angles.shape
     for j in range(J):
         for d in range(D):
-            if isinstance(mode, (tuple, list)):
+            if mode == "rest":
+                ref = _rest_value(angles[:, j, d], ncam[:, j])
+            elif isinstance(mode, (tuple, list)):
                 window = [angles[f, j, d] for f in range(int(mode[0]), int(mode[1]) + 1) if np.isfinite(angles[f, j, d])]
                 ref = float(np.mean(window)) if window else np.nan
             else:
@@ -501,7 +519,7 @@ def reference_angles(
         variants: per method ``paper``/``projected`` or ``mean``/``median``/``rotavg``.
         delta: Algorithm 2 half window (frames).
         overrides: manual choices (camera, marker ID, first_frame, last_frame, u).
-        zero: ``"first"``, ``"absolute"`` or a frame window ``(f0, f1)``.
+        zero: ``"rest"``, ``"first"``, ``"absolute"`` or a frame window ``(f0, f1)``.
         undistort_iters, undistort, reproj_space: see :func:`reference_poses`.
 
     Returns:
@@ -601,7 +619,7 @@ def reference_angles(
                     ang[f, j] = np.degrees(a) * flip
         else:
             raise ValueError(f"unknown method {method!r}; methods are {list(REFERENCE_METHODS)}")
-        out_angles[method] = _zero(ang, zero)
+        out_angles[method] = _zero(ang, zero, n)
         out_ncam[method] = n
     return {
         "choice": choice, "stage": sel["stage"], "margin": sel["margin"], "sweeps": int(sel["sweeps"]),

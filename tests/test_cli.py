@@ -33,7 +33,7 @@ def test_intercalibrate_then_angles(session_dir, tmp_path, capsys):
     assert {"thumb_TMCJ", "index_PIPJ", "wrist"} <= set(df.joint)
     assert len(pd.read_csv(o / "angles.csv")) == len(df)
     rep = json.loads((o / "selection.json").read_text())
-    assert rep["n_visible"] > 0 and set(rep["decided"]) == {"across_cameras", "along_time", "override", "undecided"}
+    assert rep["n_visible"] > 0 and set(rep["decided"]) == {"across_cameras", "along_time", "override", "predicted", "undecided"}
 
 
 def test_overrides_cli(session_dir, tmp_path):

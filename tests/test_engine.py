@@ -63,7 +63,8 @@ def test_sign_conventions_on_a_known_motion(hand):
                                      global_motion_mm=0.0, global_motion_deg=0.0), joint_angles_deg=traj)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = run_engine(sim.detections, sim.rig, sim.layout)
+        # the motion starts at frame 0 (no resting period to take a median over): zero on the first frame
+        res = run_engine(sim.detections, sim.rig, sim.layout, EngineOptions(zero="first"))
     j = [x.name for x in sim.layout.joints].index("index_MCPJ")
     om = res.angle_tensors["orient_mat"][:, j].numpy()
     assert np.nanmean(om[25:30, 0]) > 30  # flexion positive

@@ -245,9 +245,9 @@ def test_poses_match():
 
 @pytest.mark.parametrize(
     "n_cameras,handedness,unregistered,seed,zero",
-    [(3, "right", (), 0, "first"), (5, "left", (), 1, "absolute"), (4, "right", (3,), 2, "first"),
-     (5, "left", (0,), 3, "first")],
-    ids=["C3-right", "C5-left-absolute", "C4-right-unregistered", "C5-left-unregistered"],
+    [(3, "right", (), 0, "first"), (5, "left", (), 1, "absolute"), (4, "right", (3,), 2, "rest"),
+     (5, "left", (0,), 3, "rest")],
+    ids=["C3-right", "C5-left-absolute", "C4-right-unregistered-rest", "C5-left-unregistered-rest"],
 )
 def test_engine_matches_reference(n_cameras, handedness, unregistered, seed, zero):
     """Default variants: choices, angles, NaN patterns, n_cameras."""

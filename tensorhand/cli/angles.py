@@ -14,13 +14,21 @@ from ..layout import load_layout
 from ..selection import load_overrides
 
 
+#: The paper-faithful configuration (``--paper``): its methods, variants and zero. ``process --paper`` adds the
+#: paper's detector corners (OpenCV sub-pixel refinement), the closed-form rig and whole-frame offsets.
+PAPER_METHODS = ("pos", "orient_x", "orient_mat")
+PAPER_VARIANTS = {"pos": "paper", "orient_x": "paper", "orient_mat": "mean"}
+PAPER_ZERO = "first"
+
+
 def parse_zero(text: str):
-    if text in ("first", "absolute"):
+    if text in ("rest", "first", "absolute"):
         return text
     try:
         a, b = (int(x) for x in text.split(":"))
     except ValueError:
-        raise InputError(f"--zero: expected 'first', 'absolute' or F0:F1 (a frame window), got {text!r}") from None
+        raise InputError(f"--zero: expected 'rest', 'first', 'absolute' or F0:F1 (a frame window), "
+                         f"got {text!r}") from None
     return (a, b)
 
 
@@ -38,10 +46,19 @@ def add_engine_options(p: argparse.ArgumentParser, layout: bool = True, chunks: 
     """The engine's options, shared by ``angles`` and ``process`` (which has its own layout and chunks)."""
     if layout:
         p.add_argument("--layout", default="right_hand", help="bundled layout name or YAML path (default right_hand)")
-    p.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of pos,orient_x,orient_mat")
+    p.add_argument("--methods", default=None,
+                   help=f"comma-separated subset of {','.join(METHODS)} (default: all; with --paper: "
+                        f"{','.join(PAPER_METHODS)})")
     p.add_argument("--variant", action="append", default=[], metavar="METHOD=VARIANT",
                    help="pos/orient_x: paper|projected; orient_mat: mean|rotavg|median (repeatable)")
-    p.add_argument("--zero", default="first", help="resting pose: first (default), absolute, or F0:F1")
+    p.add_argument("--zero", default=None,
+                   help="resting pose: rest (default: median over the first well-measured frames of each series), "
+                        "first (the paper: the first measured frame; default with --paper), absolute, or F0:F1")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper-faithful configuration (Yuan et al. 2022), for method comparisons: its three "
+                        "methods and variants, first-frame zero" + (
+                            "; with process also OpenCV sub-pixel corners, the closed-form rig (no bundle "
+                            "adjustment) and whole-frame sync offsets" if not layout else ""))
     p.add_argument("--overrides", type=Path, help="manual-override CSV: camera,marker,first_frame,last_frame,u")
     p.add_argument("--delta", type=int, default=15, help="Algorithm 2 half window in frames (default 15)")
     p.add_argument("--device", default="cpu", help="torch device: cpu (default), cuda, cuda:1, …")
@@ -61,10 +78,16 @@ def engine_options(args: argparse.Namespace, progress: bool = True, chunks: bool
         if args.threads < 0:
             raise InputError(f"--threads: expected a positive number, got {args.threads}")
         torch.set_num_threads(args.threads)
-    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    paper = bool(getattr(args, "paper", False))
+    if args.methods is None:
+        methods = PAPER_METHODS if paper else tuple(METHODS)
+    else:
+        methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    variants = {**(PAPER_VARIANTS if paper else {}), **parse_variants(args.variant)}
+    zero = parse_zero(args.zero if args.zero is not None else (PAPER_ZERO if paper else "rest"))
     extra = {"chunk_frames": args.chunk_frames} if chunks else {}
     return EngineOptions(
-        methods=methods, variants=parse_variants(args.variant), zero=parse_zero(args.zero),
+        methods=methods, variants=variants, zero=zero,
         overrides=load_overrides(args.overrides) if args.overrides else (), delta=args.delta,
         device=args.device, progress=progress, compile=args.compile, **extra,
     )
