@@ -263,6 +263,7 @@ def main(argv=None) -> int:
                     help="reuse complete process outputs (process_report.json written) in the work folder "
                          "(default: rerun process on this code)")
     ap.add_argument("--jobs", type=int, default=None, help="detection processes passed to process (default: its own)")
+    ap.add_argument("--parallel", type=int, default=1, help="process runs at the same time (default 1)")
     ap.add_argument("--head-on-deg", type=float, default=10.0)
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results",
                     help="results folder (accuracy_video.json / .md)")
@@ -285,31 +286,43 @@ def main(argv=None) -> int:
            "seeds": seeds, "cameras": a.cameras, "frames": frames, "board_frames": board_frames,
            "checker_frames": checker_frames, "configs": configs, "head_on_deg": a.head_on_deg, "runs": []}
     a.work.mkdir(parents=True, exist_ok=True)
+    from tensorhand.io.outputs import write_json
+
+    def save() -> None:
+        res["summary"] = aggregate(res["runs"])
+        a.out.mkdir(parents=True, exist_ok=True)
+        write_json(a.out / "accuracy_video.json", res)
+        (a.out / "accuracy_video.md").write_text(markdown(res))
+
+    jobs = []
     for seed in seeds:
         t = time.perf_counter()
         rd = render_dir(a.work, seed, frames, board_frames, checker_frames, a.cameras)
         print(f"seed {seed}: session {rd} ({time.perf_counter() - t:.0f} s)", file=sys.stderr)
         res["image_size"] = "×".join(str(v) for v in
                                      json.loads((rd / "truth_render.json").read_text())["sim_config"]["image_size"])
-        for name, flags in configs.items():
-            pr = run_process(rd, name, shlex.split(flags), a.reuse_process, a.jobs)
-            ev = None
-            if pr["returncode"] == 0:
-                ev = evaluate_process_output(rd / f"out_{name}", rd, a.head_on_deg)
-                row = next((r for r in ev["angles"] if r["truth"] == "bone" and r["dof"] == "flex_ext"
-                            and r["method"] == "orient_mat"), None)
-                print(f"seed {seed} {name}: process {pr.get('wall_s', 0):.0f} s; orient_mat flex_ext RMSE vs bone "
-                      f"{_f(row and row['rmse_deg'])}", file=sys.stderr)
-            else:
-                print(f"seed {seed} {name}: process failed rc {pr['returncode']}:\n{pr['stderr_tail']}",
-                      file=sys.stderr)
-            res["runs"].append({"seed": seed, "config": name, "render_dir": str(rd), "process": pr, "eval": ev})
-    res["summary"] = aggregate(res["runs"])
-    from tensorhand.io.outputs import write_json
+        jobs += [(seed, rd, name, flags) for name, flags in configs.items()]
 
-    a.out.mkdir(parents=True, exist_ok=True)
-    write_json(a.out / "accuracy_video.json", res)
-    (a.out / "accuracy_video.md").write_text(markdown(res))
+    def one(job):
+        seed, rd, name, flags = job
+        pr = run_process(rd, name, shlex.split(flags), a.reuse_process, a.jobs)
+        ev = evaluate_process_output(rd / f"out_{name}", rd, a.head_on_deg) if pr["returncode"] == 0 else None
+        return {"seed": seed, "config": name, "render_dir": str(rd), "process": pr, "eval": ev}
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=max(1, a.parallel)) as ex:  # process runs are subprocesses
+        for r in ex.map(one, jobs):
+            res["runs"].append(r)
+            if r["eval"] is not None:
+                row = next((x for x in r["eval"]["angles"] if x["truth"] == "bone" and x["dof"] == "flex_ext"
+                            and x["method"] == "orient_mat"), None)
+                print(f"seed {r['seed']} {r['config']}: process {r['process'].get('wall_s', 0):.0f} s; orient_mat "
+                      f"flex_ext RMSE vs bone {_f(row and row['rmse_deg'])}", file=sys.stderr)
+            else:
+                print(f"seed {r['seed']} {r['config']}: process failed rc {r['process']['returncode']}:\n"
+                      f"{r['process']['stderr_tail']}", file=sys.stderr)
+            save()  # results so far, after every run
     print(markdown(res))
     return 0
 
