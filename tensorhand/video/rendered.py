@@ -8,6 +8,13 @@ noise at a known per-camera start offset, a checkerboard video per camera
 (for intrinsics), true intrinsics as OpenCV YAML, a ``session.yaml`` and the
 ground truth.
 
+Presets: :func:`small_sim_config` + ``RenderConfig()`` (fast test sessions,
+integer offsets) and :func:`realistic_sim_config` + :func:`realistic_render_config`
+(the issue-9 validation sessions: 5 cameras, 2560×1440, the paper's wide lens,
+~26 px markers printed on paper on skin, blur, noise, fractional offsets, every
+camera calibrated from its checkerboard video); ``tensorhand render-session OUT
+--preset realistic``.
+
 Convention: every camera records the *scene* from its own start time
 ``a_j + φ_j`` (frames; ``a_j`` an integer, ``φ_j ∈ [0, 1)`` its fractional part
 when ``RenderConfig.fractional_offsets``, else 0); camera frame i is the scene
