@@ -133,7 +133,7 @@ def _fit_edges(
 
 
 _SHIFT = np.linspace(-0.5, 0.5, 17)  # px, model-pass search around the gradient-peak edge
-_SIGMA = np.geomspace(0.45, 2.4, 10)  # px, blur of the edge profile
+_SIGMA = np.geomspace(0.45, 2.4, 7)  # px, blur of the edge profile
 
 
 def _model_rss(y: np.ndarray, d: np.ndarray, q: np.ndarray, cell: np.ndarray, dd: np.ndarray, ss: np.ndarray,
@@ -247,7 +247,7 @@ def refine_corners_edges(
     cells_across: int = 6,
     quiet_cells: float = 0.5,
     n_along: int = 12,
-    n_across: int = 24,
+    n_across: int = 16,
     trim: float = 0.18,
     iterations: int = 2,
     max_shift_px: float = 3.0,

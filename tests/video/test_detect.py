@@ -92,3 +92,16 @@ def test_corrupt_frames_reported_not_fatal(tmp_path):
     bad.write_bytes(bytes(data))
     c, msgs = detect_video(bad, [0, 1], tmp_path / "w", camera="cx")
     assert c.shape[0] <= 40  # decoded what it could; did not raise
+
+
+def test_corner_refinement_setting_default_and_fingerprint(tmp_path):
+    from tensorhand.video.detect import _fingerprint, make_detector
+
+    assert DetectorSettings().corner_refinement == "edges"  # the measured best (experiments/corner_bias.py)
+    a = _fingerprint(VIDEO, IDS, DetectorSettings(), 32)
+    b = _fingerprint(VIDEO, IDS, DetectorSettings(corner_refinement="subpix"), 32)
+    assert a["settings"]["corner_refinement"] == "edges" and a != b  # a changed refinement restarts detection
+    for m in ("edges", "subpix", "contour", "apriltag", "none"):
+        make_detector(DetectorSettings(corner_refinement=m))
+    with pytest.raises(ValueError):
+        make_detector(DetectorSettings(corner_refinement="bogus"))
