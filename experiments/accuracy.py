@@ -42,8 +42,11 @@ def main(argv=None) -> int:
                            device=a.device)
         reps.append(rep)
         o = next(r for r in rep["rmse"] if (r["method"], r["variant"], r["dof"]) == ("orient_mat", "mean", "flex_ext"))
+        fu = next((r for r in rep["rmse"] if (r["method"], r["dof"]) == ("fused", "flex_ext")), None)
         print(f"{hand} hand, seed {seed}: orient_mat flex_ext RMSE {o['rmse_deg']:.2f} deg "
-              f"(oracle {o['oracle_rmse_deg']:.2f}); undecided {100 * rep['selection']['undecided_fraction']:.2f} %; "
+              f"(oracle {o['oracle_rmse_deg']:.2f})"
+              + (f", fused {fu['rmse_deg']:.2f} deg" if fu else "")
+              + f"; undecided {100 * rep['selection']['undecided_fraction']:.2f} %; "
               f"selection {100 * rep['selection']['accuracy']:.2f} % right", file=sys.stderr)
     keys = [(r["method"], r["variant"], r["dof"]) for r in reps[0]["rmse"]]
     table = []
@@ -63,7 +66,8 @@ def main(argv=None) -> int:
         + ", ".join(f"{h} hand seed {s}" for h, s in runs) + "), extrinsics and marker sizes from a simulated "
         "board video. RMSE (deg) against the truth of the marker poses, relative to the resting pose; mean over "
         "runs (max in brackets). *Oracle*: the same engine with, for every entry, the solution closer to the "
-        "true rotation.",
+        "true rotation. *fused*: one robust multi-view pose per segment from all corners of both markers "
+        "(tensorhand.fused); its oracle column starts the fit from the oracle's solutions.",
         "",
         "| method | variant | DOF | RMSE (deg) | oracle RMSE (deg) | p95 abs error (deg) |",
         "| --- | --- | --- | --- | --- | --- |",

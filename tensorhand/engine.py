@@ -73,8 +73,8 @@ class EngineOptions:
         fused_iters: Levenberg–Marquardt iterations of the fused method.
         fused_huber_px: its Huber threshold (px, undistorted image).
         fused_chunk_frames: frames per chunk of the fused fit (its temporaries
-            hold ~100 float64 per corner: 256 frames of 5 cameras × 40 markers
-            ≈ 80 MB).
+            grow with the corners seen: ~90,000 in 256 frames of a simulated
+            5-camera, 40-marker session).
         offset_frames: at most this many evenly spaced frames estimate the
             markers' offsets on their segments (fixed per session).
     """
