@@ -109,3 +109,30 @@ def test_marker_size_factor_closed_form():
     f, n = marker_size_factors(t, vis, torch.tensor([[0, 1], [1, 2]]), 24.0)
     torch.testing.assert_close(f, torch.tensor([1.0, 1 / 1.04], dtype=torch.float64))
     assert n.tolist() == [10, 12]
+
+
+def test_board_registration_residuals_measure_the_extrinsics():
+    """Whole-board registration: ~0 for the true rig (noise-free corners), the perturbation for a perturbed one."""
+    import sys
+    from pathlib import Path
+
+    import cv2
+    from tensorhand.intercalib import board_registration_residuals
+    from tensorhand.io.rig import CameraModel, Rig
+
+    sys.path.insert(0, str(Path(__file__).parent / "ba"))
+    from _fixture import make_board_session
+
+    det, rig, board, _ = make_board_session(n_frames=10, n_cams=3, noise_px=0.0, seed=2)
+    res = board_registration_residuals(det, rig, board)
+    ref = det.camera_names.index(rig.reference_camera)
+    for j, r in enumerate(res):
+        if j != ref:
+            assert r["n"] >= 4 and r["mean_mm"] < 0.01 and r["mean_deg"] < 0.01, r
+    n = det.camera_names[0]
+    c = rig.cameras[n]
+    bad = dict(rig.cameras)
+    bad[n] = CameraModel(n, c.K, c.dist, c.width, c.height, cv2.Rodrigues(np.array([0.0, 0.0, np.radians(0.5)]))[0]
+                         @ c.R_to_ref, c.T_to_ref + np.array([2.0, 0.0, 0.0]), c.marker_size_mm)
+    res_bad = board_registration_residuals(det, Rig(rig.reference_camera, rig.marker_size_mm, bad), board)
+    assert abs(res_bad[0]["mean_deg"] - 0.5) < 0.01 and res_bad[0]["mean_mm"] > 1.0

@@ -28,7 +28,7 @@ from ..io.detections import Detections
 from ..io.rig import CameraModel, Rig
 from .model import pad_dist
 from .problem import BAArrays, BAConfig, PriorTerm, cameras, object_poses, raw_errors
-from .solver import BASolution, solve
+from .solver import BASolution, _compiled, solve
 
 __all__ = ["BARefinement", "refine_board_session", "refine_hand_session", "board_problem", "rig_from_theta",
            "planar_poses"]
@@ -276,8 +276,9 @@ def registration_table(det: Detections, rig: Rig, board: BoardSpec) -> list[dict
     """The paper's Table 2 for a rig: per camera, registered marker positions vs the reference's.
 
     Per-marker planar poses (:func:`tensorhand.pose.solve_marker_poses` at each
-    camera's apparent side, σ_j × the board markers' true side), mapped by the rig's extrinsics; mean ± SD of the distance
-    (mm) and of the rotation angle (deg) to the reference camera's.
+    camera's apparent side, σ_j × the board markers' true side), mapped by the
+    rig's extrinsics; mean ± SD of the distance (mm) and of the rotation angle
+    (deg) to the reference camera's.
     """
     try:
         from ..intercalib import registration_residuals, select_board_solutions
@@ -321,7 +322,9 @@ def refine_board_session(det: Detections, rig: Rig, board: BoardSpec, *, refine_
         max_steps: outer LM steps.
         min_markers: markers a camera must see in a frame for that view to
             start the board pose / link cameras.
-        table2: compute the registration residuals (the paper's Table 2) before/after.
+        table2: compute the registration residuals before/after: the paper's Table 2
+            (``registered_*``, one planar pose per marker) and the whole-board version
+            (``registered_board_*``, :func:`tensorhand.intercalib.board_registration_residuals`).
 
     Returns:
         :class:`BARefinement`; ``rig.extra["bundle_adjustment"]`` holds the report.
@@ -350,18 +353,20 @@ def refine_board_session(det: Detections, rig: Rig, board: BoardSpec, *, refine_
 
 
 def _report(det, rig, new, board, a, cfg, sol, meta, pre_warn, table2) -> dict[str, Any]:
-    import jax
-
     names, C = meta["names"], len(meta["names"])
     G = a.Ro0.shape[0]
-    err = jax.jit(lambda t_, x_, a_: raw_errors(t_, x_, a_, cfg))
-    e0 = np.asarray(err(jnp.zeros(sol.theta.shape), jnp.asarray(sol.xi_start), a))
+    th0, xs = jnp.zeros(sol.theta.shape), jnp.asarray(sol.xi_start)
+    err = _compiled("raw_errors", cfg, False, lambda: (lambda t_, x_, a_: raw_errors(t_, x_, a_, cfg)), th0, xs, a)
+    e0 = np.asarray(err(th0, xs, a))
     e1 = np.asarray(err(jnp.asarray(sol.theta), jnp.asarray(sol.xi), a))
     cam = np.asarray(a.obs_cam)
     rp0, rp1 = _reproj_table(e0, cam, C), _reproj_table(e1, cam, C)
-    reg0 = reg1 = None
+    reg0 = reg1 = brd0 = brd1 = None
     if table2 and board is not None:
+        from ..intercalib import board_registration_residuals
+
         reg0, reg1 = registration_table(det, rig, board), registration_table(det, new, board)
+        brd0, brd1 = board_registration_residuals(det, rig, board), board_registration_residuals(det, new, board)
     cams = {}
     for j, n in enumerate(names):
         c0, c1 = rig.cameras[n], new.cameras[n]
@@ -376,6 +381,7 @@ def _report(det, rig, new, board, a, cfg, sol, meta, pre_warn, table2) -> dict[s
             d["translation_change_mm"] = float(np.linalg.norm(c1.T_to_ref - c0.T_to_ref))
         if reg0 is not None and j != meta["ref"]:
             d["registered_before"], d["registered_after"] = reg0[j], reg1[j]
+            d["registered_board_before"], d["registered_board_after"] = brd0[j], brd1[j]
         cams[n] = d
     return {"method": "bundle adjustment (variable projection, optimistix LM)",
             "loss": cfg.loss, "loss_scale_px": cfg.loss_scale_px,

@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -194,8 +195,9 @@ def _linearize(obj, camo, ob: ObsConst, cfg: BAConfig, loss_scale, with_cam: boo
     with k columns: 6 for the object's local pose perturbation
     (``R_o ← exp(φ) R_o``, ``t_o ← t_o + dt``, reference frame), then with
     ``with_cam`` 7 for the camera's (``R_c ← exp(φ_c) R_c``, ``t_c ← t_c + ε``,
-    ``σ_c ← σ_c e^{du}``, which scales the observed marker about its centre). Only the distortion's 2 × 2 Jacobian comes from
-    forward-mode AD (so every OpenCV term, tilt included, is covered); the
+    ``σ_c ← σ_c e^{du}``, which scales the observed marker about its centre).
+    Only the distortion's 2 × 2 Jacobian comes from forward-mode AD (so every
+    OpenCV term, tilt included, is covered); the
     rest is the chain rule written out.
     """
     token = loss_scale > -1.0
@@ -580,6 +582,27 @@ def make_solver(cfg: BAConfig, obs_sorted: bool = False):
     return run
 
 
+#: Compiled executables of this process, keyed by function, settings and argument shapes: a
+#: second problem of the same shapes (a rerun, a rejected refinement retried, tests) skips
+#: XLA's compilation, which dominates the wall time of a board refinement (tens of seconds).
+_COMPILED: "OrderedDict[tuple, Any]" = OrderedDict()
+_COMPILED_MAX = 8
+
+
+def _compiled(name: str, cfg: BAConfig, obs_sorted: bool, make, *args):
+    """``jax.jit(make()).lower(*args).compile()``, reused for equal (name, cfg, shapes)."""
+    leaves, tree = jax.tree.flatten(args)
+    key = (name, cfg, obs_sorted, tree, tuple((tuple(x.shape), str(x.dtype)) for x in leaves))
+    if key in _COMPILED:
+        _COMPILED.move_to_end(key)
+        return _COMPILED[key]
+    fn = jax.jit(make()).lower(*args).compile()
+    _COMPILED[key] = fn
+    while len(_COMPILED) > _COMPILED_MAX:
+        _COMPILED.popitem(last=False)
+    return fn
+
+
 def _obs_sorted(a: BAArrays) -> bool:
     P = int(a.Ro0.shape[1])
     C = int(a.fx.shape[0])
@@ -613,9 +636,10 @@ def solve(a: BAArrays, cfg: BAConfig, theta0: np.ndarray | None = None,
 
     t0 = time.perf_counter()
     a1 = dataclasses.replace(a, loss_scale=jnp.asarray(1.0))
-    compiled = jax.jit(make_solver(cfg, _obs_sorted(a))).lower(theta0, xi0, a1).compile()
-    cost_fn = jax.jit(final_cost).lower(theta0, xi0, a1).compile()
-    err_fn = jax.jit(max_err2).lower(theta0, xi0, a1).compile() if len(stages) > 1 else None
+    srt = _obs_sorted(a)
+    compiled = _compiled("solver", cfg, srt, lambda: make_solver(cfg, srt), theta0, xi0, a1)
+    cost_fn = _compiled("cost", cfg, srt, lambda: final_cost, theta0, xi0, a1)
+    err_fn = _compiled("max_err2", cfg, srt, lambda: max_err2, theta0, xi0, a1) if len(stages) > 1 else None
     t1 = time.perf_counter()
     theta, xi = theta0, xi0
     steps_total, xi_start = 0, None

@@ -30,6 +30,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--corner-refinement", choices=("edges", "subpix", "contour", "apriltag", "none"),
                    default="edges", help="marker corners: 'edges' (default: fitted edge lines, unbiased on small "
                    "blurred markers), 'subpix' (OpenCV's sub-pixel corners, the paper's), or OpenCV's others")
+    p.add_argument("--no-refine", dest="refine", action="store_false",
+                   help="keep the closed-form rig from the board (paper, SPEC §4.3-§4.4) instead of refining it "
+                        "by the board bundle adjustment (default: refine; a refinement that is worse for any "
+                        "camera is rejected and reported)")
+    p.add_argument("--no-subframe", dest="subframe", action="store_false",
+                   help="align the cameras by the rounded audio offsets only (default: interpolate each camera's "
+                        "corners in time to the reference camera's frame times)")
     add_engine_options(p, layout=False, chunks=False)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--stop-after-chunks", type=int, default=None, help=argparse.SUPPRESS)  # test hook
@@ -47,11 +54,13 @@ def run(args: argparse.Namespace) -> int:
                          plots=not args.no_plots, progress=not args.quiet, max_new_chunks=args.stop_after_chunks,
                          detector=DetectorSettings(downscale=args.detect_downscale,
                                                    relative_window=args.subpix_window,
-                                                   corner_refinement=args.corner_refinement))
+                                                   corner_refinement=args.corner_refinement),
+                         refine=args.refine, subframe=args.subframe)
     rep = process_session(args.session, args.out, opt)
     print(f"tensorhand process: {rep['n_frames']} frames, cameras {rep['cameras']}, offsets {json.dumps(rep['offsets'])}")
     for p in rep["problems"]:
         print(f"  problem [{p['stage']}]: {p['message']}")
-    print(f"tensorhand process: wrote {args.out} (angles.parquet, angles.csv, rig.json, detections.npz, "
-          f"selection.json, plots/, process_report.json)")
+    print(f"tensorhand process: rig from the board: {rep.get('rig_used') or 'none'}")
+    print(f"tensorhand process: wrote {args.out} (angles.parquet, angles.csv, rig.json, rig_closed_form.json, "
+          f"board.json, board_report.json, detections.npz, selection.json, plots/, process_report.json)")
     return 0

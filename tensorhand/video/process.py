@@ -5,12 +5,20 @@ Stages (each one's output is written before the next starts, atomically):
 1. check every video (exists, opens, frame rate = the session's) and load or
    calibrate the intrinsics (``DIR/intrinsics/<cam>.yaml`` for calibrated ones);
 2. synchronise the hand videos and the board videos (audio, none, or given
-   offsets) → ``DIR/sync.json``;
+   offsets) → ``DIR/sync.json``; the rounded offsets align the frames and the
+   sub-frame remainders are removed by interpolating each camera's corners in
+   time onto the reference's frame times (:mod:`tensorhand.video.subframe`;
+   ``subframe``, the default);
 3. detect the board markers and the hand markers in every frame of every video
    (parallel, resumable from ``DIR/work/``) → ``DIR/board_detections.npz``,
    ``DIR/detections.npz``;
-4. board stage: per-camera marker size and extrinsics → ``DIR/rig.json``,
-   ``DIR/board_report.json`` (residuals per camera, like the paper's Table 2);
+4. board stage: per-camera marker size and extrinsics in closed form (SPEC
+   §4.3–§4.4) → ``DIR/rig_closed_form.json``, then (``refine``, the default)
+   the board bundle adjustment (SPEC §7) from there, kept only where it lowers
+   the registered-marker residuals (the paper's Table 2) and the reprojection
+   RMS of every camera → ``DIR/rig.json`` (the rig the engine uses),
+   ``DIR/board.json`` (the board spec used), ``DIR/board_report.json``
+   (closed-form report, ``bundle_adjustment`` report, ``rig_used``);
 5. engine → ``DIR/angles.parquet``, ``DIR/angles.csv``, ``DIR/selection.json``;
 6. plots → ``DIR/plots/*.png``; and ``DIR/process_report.json`` (problems,
    offsets, timings).
@@ -23,6 +31,7 @@ stops when nothing sensible is left (e.g. the reference camera's hand video).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -40,9 +49,10 @@ from .detect import DetectorSettings, assemble_detections, detect_cameras
 from .intrinsics import Intrinsics, calibrate_from_video, load_intrinsics, save_intrinsics
 from .media import probe_video
 from .session import Session, load_session
+from .subframe import DEFAULT_MIN_SHIFT, resample_to_reference_times, subframe_shifts
 from .sync import DEFAULT_MIN_CONFIDENCE, audio_offsets
 
-__all__ = ["ProcessOptions", "process_session"]
+__all__ = ["ProcessOptions", "process_session", "refine_board_rig", "refinement_regressions"]
 
 
 @dataclass
@@ -59,6 +69,12 @@ class ProcessOptions:
         fps_tolerance: relative frame-rate mismatch accepted between a video and the session.
         max_new_chunks: test hook: stop detection after writing this many new chunks per camera.
         detector: ArUco detector settings (the dictionary comes from the session).
+        refine: run the board bundle adjustment after the closed-form rig (False:
+            the closed-form rig of the paper, SPEC §4.3–§4.4).
+        refine_max_steps: outer LM steps of that bundle adjustment.
+        subframe: interpolate each camera's corners in time by its sub-frame offset
+            remainder (False: rounded offsets only, as in the paper).
+        subframe_min_shift: remainders (frames) below which a camera keeps its frames.
     """
 
     jobs: int | None = None
@@ -70,6 +86,10 @@ class ProcessOptions:
     fps_tolerance: float = 0.002
     max_new_chunks: int | None = None
     detector: DetectorSettings | None = None
+    refine: bool = True
+    refine_max_steps: int = 60
+    subframe: bool = True
+    subframe_min_shift: float = DEFAULT_MIN_SHIFT
 
 
 @dataclass
@@ -181,8 +201,31 @@ def _sync(sess: Session, kind: str, videos: dict[str, Path], problems: _Problems
         report["cameras"][n] = {"offset_frames": r.offsets[n], "offset_exact_frames": r.offsets_exact[n],
                                 "lag_s": r.lags_s[n], "confidence": r.confidence[n]}
     offsets[ref] = 0
-    report["cameras"][ref] = {"offset_frames": 0, "reference": True}
+    report["cameras"][ref] = {"offset_frames": 0, "offset_exact_frames": 0.0, "reference": True}
     return {n: offsets[n] for n in usable if n in offsets}, report
+
+
+def _exact_offsets(det, report: dict) -> np.ndarray:
+    """(C,) audio offsets before rounding (the rounded ones where sync was not by audio)."""
+    rounded = det.extra["frame_offsets"].astype(np.float64)
+    cams = report.get("cameras", {})
+    return np.array([float(cams.get(n, {}).get("offset_exact_frames", rounded[j]))
+                     for j, n in enumerate(det.camera_names)])
+
+
+def _subframe(det, report: dict, opt: ProcessOptions) -> dict[str, Any]:
+    """Resample ``det``'s corners in place to the reference's frame times; returns a summary."""
+    exact = _exact_offsets(det, report)
+    shift = subframe_shifts(exact, det.extra["frame_offsets"])
+    det.extra["frame_offsets_exact"] = exact
+    if not opt.subframe:
+        return {"applied": False, "shift_frames": dict(zip(det.camera_names, shift.tolist()))}
+    det.corners, interp = resample_to_reference_times(det.corners, shift, opt.subframe_min_shift)
+    det.extra["subframe_shift"] = shift
+    n = interp.sum((0, 2))
+    return {"applied": True, "min_shift_frames": opt.subframe_min_shift,
+            "shift_frames": dict(zip(det.camera_names, shift.tolist())),
+            "interpolated_entries": dict(zip(det.camera_names, (int(v) for v in n)))}
 
 
 def _detect(kind: str, videos: dict[str, Path], offsets: dict[str, int], ids, dictionary: str, sess: Session,
@@ -200,6 +243,105 @@ def _detect(kind: str, videos: dict[str, Path], offsets: dict[str, int], ids, di
     det = assemble_detections({n: r[0] for n, r in res.items()}, names, ids, sess.fps, offsets,
                               reference_camera=ref)
     return det
+
+
+def refinement_regressions(report: dict[str, Any], rel_tol: float = 1e-3,
+                           n_se: float = 2.0) -> list[tuple[str | None, str]]:
+    """What makes a board bundle adjustment worse than its start, from its report.
+
+    A refinement is kept only when the solver reports success and, for every
+    camera, neither the reprojection RMS (px) nor the registered-marker
+    residuals (mean distance, mm, and angle, deg, of the board's markers
+    registered to the reference through the rig) are higher after than before
+    (``rel_tol`` relative slack for round-off).
+
+    The registered-marker residuals: the whole-board ones (``registered_board_*``:
+    one board pose per camera view from all its marker centres,
+    :func:`tensorhand.intercalib.board_registration_residuals`) for distance and
+    angle, and the paper's Table 2 (``registered_*``: one planar pose per marker,
+    independent of the board's layout, so it also catches a board spec that
+    does not match the video) for the angle. The Table-2 distance is reported
+    but only used where a camera shares no board pose with the reference (then
+    with ``n_se`` standard errors of slack): its distances are
+    dominated by the depth noise and view-dependent bias of single 9 mm markers
+    (SD 1.5–3 mm), which the closed-form Kabsch fit — the least-squares fit of
+    exactly those positions — absorbs into the extrinsics. Measured on the
+    rendered test session: the bundle adjustment moves a camera from 2.3 mm /
+    0.71° off the true extrinsics to 0.16 mm / 0.035°, its whole-board residual
+    falls from 0.76 to 0.33 mm, but the paper's per-marker mean distance rises
+    from 1.19 to 1.43 mm.
+
+    Args:
+        report: ``BARefinement.report`` (``refine_board_session(..., table2=True)``).
+
+    Returns:
+        ``(camera or None, message)`` for every failed check; empty = keep it.
+    """
+    bad: list[tuple[str | None, str]] = []
+    if not report["solver"]["success"]:
+        bad.append((None, f"bundle adjustment did not converge (result {report['solver']['result']!r})"))
+    for n, c in report["cameras"].items():
+        rb, ra = c["reprojection_before"]["rms_px"], c["reprojection_after"]["rms_px"]
+        checks = [("reprojection RMS", "px", rb, ra, rb * rel_tol)]
+        b, a = c.get("registered_before"), c.get("registered_after")
+        if b is not None:
+            checks.append(("registered-marker angle (per-marker poses)", "deg", b.get("mean_deg"), a.get("mean_deg"),
+                           (b.get("mean_deg") or 0.0) * rel_tol))
+        wb, wa = c.get("registered_board_before"), c.get("registered_board_after")
+        if wb is not None and wb["n"] > 0:
+            checks += [("registered-marker distance (whole-board poses)", "mm", wb["mean_mm"], wa["mean_mm"],
+                        wb["mean_mm"] * rel_tol),
+                       ("registered-marker angle (whole-board poses)", "deg", wb["mean_deg"], wa["mean_deg"],
+                        wb["mean_deg"] * rel_tol)]
+        elif b is not None:
+            se = b["sd_mm"] / np.sqrt(max(b["n"], 1)) if np.isfinite(b.get("sd_mm", np.nan)) else 0.0
+            checks.append(("registered-marker distance (per-marker poses)", "mm", b["mean_mm"], a["mean_mm"],
+                           n_se * se))
+        for what, unit, before, after, slack in checks:
+            if before is None or not np.isfinite(before):
+                continue
+            if after is None or not np.isfinite(after) or after > before + slack:
+                bad.append((n, f"camera {n!r}: the bundle adjustment raises the {what} "
+                               f"from {before:.3f} to {after:.3f} {unit}"))
+    return bad
+
+
+def refine_board_rig(det_b, rig_cf: Rig, board, max_steps: int = 60) -> tuple[Rig, dict[str, Any],
+                                                                              list[tuple[str | None, str]]]:
+    """Board bundle adjustment from the closed-form rig, kept only if it is better for every camera.
+
+    Returns:
+        ``(rig, report, problems)``: the refined rig (its ``extra`` holds the
+        report under ``bundle_adjustment``) or, when the solver fails, produces
+        non-finite values or :func:`refinement_regressions` finds a camera it
+        makes worse, ``rig_cf`` unchanged with the reasons in ``problems``
+        (camera, message) — never a worse rig silently.
+    """
+    from ..ba import refine_board_session
+    from ..errors import TensorhandError
+
+    found: list[tuple[str | None, str]] = []
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            res = refine_board_session(det_b, rig_cf, board, max_steps=max_steps, source="board detections")
+    except (TensorhandError, InputError) as e:
+        return rig_cf, {"accepted": False, "error": str(e)}, [(None, f"{e}; the closed-form rig is kept")]
+    report = dict(res.report)
+    for w in caught:
+        msg = str(w.message)
+        found.append((next((n for n in det_b.camera_names if f"'{n}'" in msg), None), msg))
+    worse = refinement_regressions(report)
+    for n, c in res.rig.cameras.items():
+        if c.has_extrinsics and not (np.isfinite(c.R_to_ref).all() and np.isfinite(c.T_to_ref).all()
+                                     and np.isfinite(c.marker_size_mm or 1.0)):
+            worse.append((n, f"camera {n!r}: the bundle adjustment gave non-finite values"))
+    report["accepted"] = not worse
+    if not report["accepted"]:
+        cams = sorted({c for c, _ in worse if c is not None})
+        return rig_cf, report, found + [(c, f"{m}; the closed-form rig is kept") for c, m in worse] + \
+            ([(None, f"bundle adjustment rejected (cameras {cams}); rig.json is the closed-form rig")] if cams else [])
+    return res.rig, report, found
 
 
 def _plots(out: Path, result, det, truth=None) -> list[str]:
@@ -278,11 +420,14 @@ def process_session(session_yaml: str | os.PathLike, out_dir: str | os.PathLike,
     # 3. detection
     t2 = time.perf_counter()
     det_b = None
+    subframe: dict[str, Any] = {}
     if off_b:
         det_b = _detect("board", board_videos, off_b, sess.board.marker_ids, sess.board.dictionary, sess, out, opt,
                         problems)
+        subframe["board"] = _subframe(det_b, rep_b, opt)
         save_detections(out / "board_detections.npz", det_b)
     det_h = _detect("hand", hand_videos, off_h, layout.marker_ids, sess.dictionary, sess, out, opt, problems)
+    subframe["hand"] = _subframe(det_h, rep_h, opt)
     save_detections(out / "detections.npz", det_h)
     timings["detection_s"] = time.perf_counter() - t2
 
@@ -298,6 +443,20 @@ def process_session(session_yaml: str | os.PathLike, out_dir: str | os.PathLike,
             msg = str(w.message)
             cam = next((n for n in det_b.camera_names if f"'{n}'" in msg), None)
             problems.add("board", cam, f"{msg} (board video {sess.cameras[cam].board_video})" if cam else msg)
+        save_rig(out / "rig_closed_form.json", rig)
+        write_json(out / "board.json", dataclasses.asdict(sess.board))
+        timings["board_closed_form_s"] = time.perf_counter() - t3
+        board_report["rig_used"] = "closed_form"
+        if opt.refine:
+            _log(opt.progress, "board bundle adjustment")
+            rig, board_report["bundle_adjustment"], found = refine_board_rig(det_b, rig, sess.board,
+                                                                            max_steps=opt.refine_max_steps)
+            for cam, msg in found:
+                problems.add("board-refine", cam, msg)
+            if board_report["bundle_adjustment"].get("accepted"):
+                board_report["rig_used"] = "bundle_adjustment"
+                rig.extra.pop("bundle_adjustment", None)     # the report lives in board_report.json
+            timings["board_refine_s"] = time.perf_counter() - t3 - timings["board_closed_form_s"]
     else:
         problems.add("board", None, "no usable board videos: no marker-size factors and no extrinsics; only "
                                     "orient_mat angles are meaningful")
@@ -329,7 +488,8 @@ def process_session(session_yaml: str | os.PathLike, out_dir: str | os.PathLike,
     report = {
         "session": str(sess.source), "out": str(out), "cameras": det_h.camera_names,
         "reference_camera": ref, "n_frames": int(det_h.shape[0]),
-        "offsets": {"hand": off_h, "board": off_b},
+        "offsets": {"hand": off_h, "board": off_b}, "subframe": subframe,
+        "rig_used": board_report.get("rig_used"),
         "detected_entries_per_camera": {n: int(vis[:, j].sum()) for j, n in enumerate(det_h.camera_names)},
         "problems": problems.items, "timings": timings, "files": files,
     }

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 import tensorhand.ba as ba
-from tensorhand.intercalib import calibrate_rig_from_board
+from tensorhand.intercalib import board_registration_residuals, calibrate_rig_from_board
 from tensorhand.io.detections import Detections
 from tensorhand.pose import solve_marker_poses
 
@@ -88,3 +88,11 @@ def test_closed_form_factor_is_the_shrink():
         new, rep = calibrate_rig_from_board(det, rig, board)
     got = np.array([rep["cameras"][n]["size_factor"] for n in det.camera_names])
     np.testing.assert_allclose(got, SHRINK, atol=2e-3)
+
+
+def test_whole_board_registration_ignores_the_shrink(shrunk):
+    """Marker centres (diagonals' intersection) do not move when the markers shrink about them."""
+    det, rig, board, _, _ = shrunk
+    res = board_registration_residuals(det, rig, board)
+    ref = det.camera_names.index(rig.reference_camera)
+    assert all(r["n"] >= 4 and r["mean_mm"] < 0.01 and r["mean_deg"] < 0.01 for j, r in enumerate(res) if j != ref)

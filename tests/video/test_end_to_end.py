@@ -5,6 +5,7 @@ true start frames → offsets, true K), never from the code under test.
 """
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -20,6 +21,12 @@ from tensorhand.video.detect import DetectionInterrupted, DetectorSettings, asse
 from tensorhand.video.intrinsics import load_intrinsics
 from tensorhand.video.process import ProcessOptions, process_session
 from tensorhand.video.render import write_video
+
+# process runs the board bundle adjustment; XLA's CPU backend spends most of it compiling, and its LLVM
+# optimisation level barely matters for this tiny problem (as in tests/ba/conftest.py; read when the
+# backend starts, i.e. before any JAX computation of the session)
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 DOFS = ["flex_ext", "rad_uln", "self_rot"]
 pytestmark = pytest.mark.slow  # renders and processes a small session (~20 s on 2 cores)
@@ -37,9 +44,12 @@ def processed(rendered, tmp_path_factory):
     return out, rep
 
 
-def _rmse_vs_truth(df, truth, method="orient_mat", key="angles_orient_mat"):
+def _rmse_vs_truth(df, truth, method="orient_mat", key="angles_orient_mat", out=None):
+    """RMSE (deg) against the truth zeroed like the engine: over each series' resting window recorded in
+    ``out/selection.json`` (``rest``: median of the frames it used) or, without it, at the first measured frame."""
     jn = list(truth["joint_names"])
     T = truth[key]
+    rest = json.loads((out / "selection.json").read_text()).get("rest", {}).get(method, {}) if out else {}
     errs = []
     for (j, d), g in df[df["method"] == method].groupby(["joint", "dof"], observed=True):
         a = g["angle_deg"].to_numpy()
@@ -48,8 +58,13 @@ def _rmse_vs_truth(df, truth, method="orient_mat", key="angles_orient_mat"):
         if not ok.any():
             continue
         ji, di = jn.index(j), DOFS.index(d)
-        t = T[f, ji, di] - T[f[ok][0], ji, di]  # the engine reports relative to the first measured frame
-        errs.append(a[ok] - t[ok])
+        w = rest.get(j, {}).get(d)
+        if w is not None and w["n_frames"] > 0:
+            win = f[ok][(f[ok] >= w["first_frame"]) & (f[ok] <= w["last_frame"])]
+            zero = np.median(T[win, ji, di]) if win.size else T[f[ok][0], ji, di]
+        else:
+            zero = T[f[ok][0], ji, di]  # the engine reports relative to the first measured frame
+        errs.append(a[ok] - (T[f, ji, di] - zero)[ok])
     e = np.concatenate(errs)
     return float(np.sqrt(np.mean(e ** 2))), e.size
 
@@ -75,7 +90,7 @@ def test_intrinsics_from_checkerboard_video_within_1pct(processed, rendered):
 def test_orient_mat_angles_within_3deg_rmse(processed, rendered):
     out, rep = processed
     df = pd.read_parquet(out / "angles.parquet")
-    rmse, n = _rmse_vs_truth(df, rendered["truth"])
+    rmse, n = _rmse_vs_truth(df, rendered["truth"], out=out)
     assert n > 500  # most joints measured in most frames
     assert rmse < 3.0, rmse
     assert not [p for p in rep["problems"] if p["stage"] != "engine"], rep["problems"]  # front end: all clean
@@ -83,8 +98,8 @@ def test_orient_mat_angles_within_3deg_rmse(processed, rendered):
 
 def test_outputs_written(processed):
     out, rep = processed
-    for name in ("angles.parquet", "angles.csv", "rig.json", "detections.npz", "board_detections.npz",
-                 "selection.json", "sync.json", "board_report.json", "process_report.json",
+    for name in ("angles.parquet", "angles.csv", "rig.json", "rig_closed_form.json", "board.json", "detections.npz",
+                 "board_detections.npz", "selection.json", "sync.json", "board_report.json", "process_report.json",
                  "plots/marker_counts.png", "plots/angles_flex_ext.png"):
         assert (out / name).is_file(), name
     rig = load_rig(out / "rig.json")
@@ -148,7 +163,7 @@ def test_bad_input_named_and_rest_computed(processed, rendered, tmp_path, capsys
     res = tmp_path / "out"
     shutil.copytree(out / "work", res / "work")  # unchanged videos resume from the finished chunks
     shutil.copytree(out / "intrinsics", res / "intrinsics")
-    assert main(["process", str(yml), "--out", str(res), "--jobs", "1", "--quiet", "--no-plots"]) == 0
+    assert main(["process", str(yml), "--out", str(res), "--jobs", "1", "--quiet", "--no-plots", "--no-refine"]) == 0
     rep = json.loads((res / "process_report.json").read_text())
     msgs = " | ".join(p["message"] for p in rep["problems"])
     assert "'cam2'" in msgs and "missing_cam2.mp4" in msgs and "not found" in msgs
@@ -185,7 +200,8 @@ def test_explicit_offsets_give_the_same_detections(processed, rendered, tmp_path
     res = tmp_path / "out"
     shutil.copytree(out / "work", res / "work")
     shutil.copytree(out / "intrinsics", res / "intrinsics")
-    process_session(tmp_path / "s.yaml", res, ProcessOptions(jobs=1, progress=False, chunk_frames=16, plots=False))
+    process_session(tmp_path / "s.yaml", res, ProcessOptions(jobs=1, progress=False, chunk_frames=16, plots=False,
+                                                             refine=False))
     np.testing.assert_array_equal(load_detections(res / "detections.npz").corners,
                                   load_detections(out / "detections.npz").corners)
     assert json.loads((res / "sync.json").read_text())["hand"]["method"] == "offsets"
@@ -202,11 +218,73 @@ def test_board_never_seen_by_a_camera(processed, rendered, tmp_path):
     shutil.copytree(out / "work", res / "work")
     shutil.copytree(out / "intrinsics", res / "intrinsics")
     rep = process_session(tmp_path / "s.yaml", res, ProcessOptions(jobs=1, progress=False, chunk_frames=16,
-                                                                   plots=False))
+                                                                   plots=False, refine=False))
     msgs = [p["message"] for p in rep["problems"] if p["stage"] == "board"]
     assert any("'cam2'" in m and "never saw the board" in m and "cam0_checker.mp4" in m for m in msgs), msgs
     rig = load_rig(res / "rig.json")
     assert not rig.cameras["cam2"].has_extrinsics and rig.cameras["cam0"].has_extrinsics
     df = pd.read_parquet(res / "angles.parquet")
-    rmse, n = _rmse_vs_truth(df, rendered["truth"])
+    rmse, n = _rmse_vs_truth(df, rendered["truth"], out=res)
     assert n > 300 and rmse < 3.0  # cam0 + cam1 registered: the engine still decides and measures
+
+
+def _rig_errors(rig, truth):
+    """Per non-reference camera: (rotation deg, translation mm) against the renderer's true extrinsics."""
+    out = {}
+    for j, n in enumerate(str(x) for x in truth["camera_names"]):
+        c = rig.cameras[n]
+        dR = truth["R_to_ref"][j].T @ c.R_to_ref
+        out[n] = (float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))),
+                  float(np.linalg.norm(c.T_to_ref - truth["T_to_ref"][j])))
+    return out
+
+
+def test_board_bundle_adjustment_is_the_default_and_better(processed, rendered):
+    """rig.json is the board BA's, closer to the renderer's truth than rig_closed_form.json, with lower
+    reprojection RMS and registered-marker residuals (whole-board poses; the paper's per-marker angle too)."""
+    out, rep = processed
+    board = json.loads((out / "board_report.json").read_text())
+    assert rep["rig_used"] == board["rig_used"] == "bundle_adjustment", rep["problems"]
+    ba = board["bundle_adjustment"]
+    assert ba["accepted"] and ba["solver"]["success"]
+    truth = rendered["truth"]
+    cf, rf = _rig_errors(load_rig(out / "rig_closed_form.json"), truth), _rig_errors(load_rig(out / "rig.json"), truth)
+    ref = str(truth["camera_names"][int(truth["reference"])])
+    for n in cf:
+        if n == ref:
+            continue
+        assert rf[n][0] < 0.5 * cf[n][0] and rf[n][1] < 0.5 * cf[n][1], (n, cf[n], rf[n])
+        assert rf[n][0] < 0.3 and rf[n][1] < 1.0, (n, rf[n])
+        c = ba["cameras"][n]
+        b, a = c["registered_before"], c["registered_after"]
+        assert a["mean_deg"] < b["mean_deg"]
+        wb, wa = c["registered_board_before"], c["registered_board_after"]
+        assert wb["n"] > 5 and wa["mean_mm"] < wb["mean_mm"] and wa["mean_deg"] < wb["mean_deg"]
+    for n, c in ba["cameras"].items():
+        assert c["reprojection_after"]["rms_px"] < c["reprojection_before"]["rms_px"]
+    # rig.json's sizes mean the same as the closed form's: apparent / true side x s0, within the corners' bias
+    rig = load_rig(out / "rig.json")
+    true_size = float(yaml.safe_load((rendered["dir"] / "session.yaml").read_text())["marker_size_mm"])
+    assert all(abs(c.marker_size_mm / true_size - 1) < 0.05 for c in rig.cameras.values())
+    from tensorhand.board import BoardSpec
+    assert BoardSpec(**json.loads((out / "board.json").read_text())).marker_ids.size > 0
+
+
+def test_a_worse_bundle_adjustment_is_rejected_with_a_problem(processed, rendered):
+    """A board spec that does not match the video (the other marker pattern, ``legacy`` flipped) makes the
+    BA worse: the closed-form rig is kept and the cameras are named."""
+    from tensorhand.board import BoardSpec
+    from tensorhand.video.process import refine_board_rig
+
+    out, _ = processed
+    good = BoardSpec(**json.loads((out / "board.json").read_text()))
+    broken = BoardSpec(**{**json.loads((out / "board.json").read_text()), "legacy": not good.legacy})
+    assert not np.allclose(broken.marker_corners(), good.marker_corners())
+    det_b = load_detections(out / "board_detections.npz")
+    cf = load_rig(out / "rig_closed_form.json")
+    rig, report, problems = refine_board_rig(det_b, cf, broken)
+    assert not report["accepted"]
+    for n, c in cf.cameras.items():
+        assert rig.cameras[n] is c
+    named = {c for c, m in problems if c is not None and "closed-form rig is kept" in m}
+    assert named, problems
