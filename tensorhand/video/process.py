@@ -245,6 +245,22 @@ def _detect(kind: str, videos: dict[str, Path], offsets: dict[str, int], ids, di
     return det
 
 
+def _jax_compilation_cache(path: Path) -> None:
+    """Keep JAX's compiled executables under ``path`` unless the user configured a cache.
+
+    A rerun of ``process`` on the same output folder (resuming, other engine
+    options) then loads the board bundle adjustment instead of compiling it
+    (measured on the rendered test session: 60 → 16 s of compile time; the
+    rest is tracing, which is not cached). Executables depend on the problem's
+    shapes, so another session compiles anew.
+    """
+    import jax
+
+    if jax.config.jax_compilation_cache_dir is None:
+        path.mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", str(path))
+
+
 def refinement_regressions(report: dict[str, Any], rel_tol: float = 1e-3,
                            n_se: float = 2.0) -> list[tuple[str | None, str]]:
     """What makes a board bundle adjustment worse than its start, from its report.
@@ -449,6 +465,7 @@ def process_session(session_yaml: str | os.PathLike, out_dir: str | os.PathLike,
         board_report["rig_used"] = "closed_form"
         if opt.refine:
             _log(opt.progress, "board bundle adjustment")
+            _jax_compilation_cache(out / "work" / "jax_cache")
             rig, board_report["bundle_adjustment"], found = refine_board_rig(det_b, rig, sess.board,
                                                                             max_steps=opt.refine_max_steps)
             for cam, msg in found:
