@@ -226,12 +226,13 @@ def markdown(res: dict) -> str:
                  f"{_f(r['tilted']['inward_bias_px'], 3)} ({r['tilted']['n_markers']}) | "
                  f"{', '.join(r['truth_basis'])} |")
     L += ["", "## Sync and selection", "",
-          "| config | used offset max abs error (frames) | audio estimate max abs error (frames) | undecided % "
-          "mean / max |", "| --- | --- | --- | --- |"]
+          "| config | integer offset (sync.json) max abs error (frames) | exact audio offset max abs error (frames) | "
+          "corners resampled to reference times | undecided % mean / max |", "| --- | --- | --- | --- | --- |"]
     for c in s["selection"]:
         y = s["sync"].get(c, {})
         u = s["selection"][c]
-        L.append(f"| {c} | {_f(y.get('used_max_abs_frames'), 3)} | {_f(y.get('exact_max_abs_frames'), 4)} | "
+        rs = "yes" if s["corners"].get(c, {}).get("truth_basis") == ["reference_frame_times"] else "no"
+        L.append(f"| {c} | {_f(y.get('used_max_abs_frames'), 3)} | {_f(y.get('exact_max_abs_frames'), 4)} | {rs} | "
                  f"{_f(u['undecided_pct_mean'], 3)} / {_f(u['undecided_pct_max'], 3)} |")
     L += ["", "## Runs", "", "| seed | config | code (git HEAD at the process run) | process wall s |",
           "| --- | --- | --- | --- |"]
