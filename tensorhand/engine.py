@@ -89,10 +89,10 @@ class EngineOptions:
     progress: bool = False
     undistort_iters: int = 20
     compile: bool = False
-    fused_iters: int = 2
+    fused_iters: int = 3
     fused_huber_px: float = 1.0
     fused_chunk_frames: int = 256
-    offset_frames: int = 4096
+    offset_frames: int = 1024
 
     def variant(self, method: str) -> str:
         return self.variants.get(method, DEFAULT_VARIANTS[method])
@@ -340,17 +340,23 @@ def _selected_block(st: SessionTensors, f0: int, f1: int) -> tuple[torch.Tensor,
     return R, t * st.size_factor[None, :, None, None], decided
 
 
-def segment_offsets(st: SessionTensors, idx: LayoutIndices, max_frames: int = 4096,
-                    chunk_frames: int = 2048) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Each segment's distal marker in its proximal marker's frame, from the session.
+def segment_offsets(st: SessionTensors, idx: LayoutIndices, max_frames: int = 1024, chunk_frames: int = 2048,
+                    iters: int = 3, huber_px: float = 1.0, compile: bool = False,
+                    min_samples: int = 10) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each segment's distal marker in its proximal marker's frame, from the session (fixed: glued markers).
 
-    See :func:`tensorhand.fused.marker_offsets`.
+    Two stages, each robust (:func:`tensorhand.fused.marker_offsets`), over at most ``max_frames`` frames:
 
-    Samples: at most ``max_frames`` evenly spaced frames, every camera (registered or not: the offset needs no
-    rig) that sees both markers of the segment with both solutions decided.
+    1. per camera, the selected IPPE solutions of both markers (every camera that sees both decided; evenly
+       spaced frames) — a start, and the fallback;
+    2. each marker's own multi-view pose (its 4 corners in every registered camera, the same robust fit as
+       the fused method, started from stage 1), in 8 evenly spaced blocks of frames: samples where both
+       markers are fitted by ≥ 2 cameras, weighted by the inverse of their fits' rotation variances. A
+       head-on single-camera IPPE rotation errs by several degrees; these do not. Segments with fewer than
+       ``min_samples`` such samples keep stage 1.
 
     Returns:
-        R_off (S, 3, 3), t_off (S, 3) mm, n_used int (S,).
+        R_off (S, 3, 3), t_off (S, 3) mm, n_used int (S,) (samples behind the estimate).
     """
     dev = st.choice.device
     F = st.choice.shape[0]
@@ -366,40 +372,75 @@ def segment_offsets(st: SessionTensors, idx: LayoutIndices, max_frames: int = 40
         keep.append((R[:, :, sp].flatten(0, 1), t[:, :, sp].flatten(0, 1), R[:, :, sd].flatten(0, 1),
                      t[:, :, sd].flatten(0, 1), ok))
     Rp, tp, Rd, td, ok = (torch.cat(x) for x in zip(*keep))
-    return FU.marker_offsets(Rp, tp, Rd, td, ok)
+    R1, t1, n1 = FU.marker_offsets(Rp, tp, Rd, td, ok)
+    # stage 2: multi-view single-marker fits in evenly spaced blocks of frames
+    n_blocks = 8
+    L = max(1, -(-min(F, max_frames) // n_blocks))
+    starts = sorted(set(int(round(x)) for x in np.linspace(0, max(0, F - L), n_blocks))) if F > 0 else []
+    fits = []
+    for f0 in starts:  # a few blocks, not a loop over frames
+        f1 = min(F, f0 + L)
+        fits.append([_fit_segments(st, m, None, None, f0, f1, iters, huber_px, compile) for m in (sp, sd)])
+    if not fits:
+        return R1, t1, n1
+    Pp = [f[0] for f in fits]
+    Pd = [f[1] for f in fits]
+    cat = lambda ps, a: torch.cat([getattr(p, a) for p in ps])  # noqa: E731
+    two = (cat(Pp, "n_cameras") >= 2) & (cat(Pd, "n_cameras") >= 2)
+    w = 1.0 / (torch.deg2rad(cat(Pp, "rot_std_deg")) ** 2 + torch.deg2rad(cat(Pd, "rot_std_deg")) ** 2)
+    R2, t2, n2 = FU.marker_offsets(cat(Pp, "R"), cat(Pp, "t"), cat(Pd, "R"), cat(Pd, "t"), two, weight=w)
+    use2 = (n2 >= min_samples) & torch.isfinite(R2).all(-1).all(-1) & torch.isfinite(t2).all(-1)
+    return (torch.where(use2[:, None, None], R2, R1), torch.where(use2[:, None], t2, t1),
+            torch.where(use2, n2, n1))
 
 
-def fused_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Tensor, torch.Tensor],
-                f0: int, f1: int, iters: int = 2, huber_px: float = 1.0, compile: bool = False) -> FU.FusedPoses:
-    """Fused segment poses (:func:`tensorhand.fused.fuse_segment_poses`) of frames f0…f1−1.
-
-    Inputs: the raw corners of each segment's two markers in every registered camera (undistorted here, with
-    the session's intrinsics), the selected IPPE solutions as the starting point, the rig, and the markers'
-    offsets on their segments (:func:`segment_offsets`). Cameras without extrinsics do not contribute.
-    """
+def _fit_segments(st: SessionTensors, prox: torch.Tensor, dist: torch.Tensor | None,
+                  offsets: tuple[torch.Tensor, torch.Tensor] | None, f0: int, f1: int, iters: int, huber_px: float,
+                  compile: bool) -> FU.FusedPoses:
+    """Rigid poses (f, S) of marker sets: each segment's markers ``prox`` (S,) and ``dist`` (S,) slots with the
+    offsets, or the markers ``prox`` alone (``dist`` None: single-marker multi-view fits)."""
     if st.K is None or st.dist is None:
         raise InputError("the session tensors carry no intrinsics (K, dist): build them with prepare()")
-    dev = st.choice.device
-    sp = torch.as_tensor(idx.seg_prox, device=dev)
-    sd = torch.as_tensor(idx.seg_dist, device=dev)
-    both = torch.stack([sp, sd], 1)  # (S, 2)
+    S = prox.shape[0]
+    dt, dev = torch.float64, st.choice.device
+    if dist is None:
+        both = torch.stack([prox, prox], 1)
+        R_off = torch.full((S, 3, 3), float("nan"), dtype=dt, device=dev)
+        t_off = torch.full((S, 3), float("nan"), dtype=dt, device=dev)
+    else:
+        both = torch.stack([prox, dist], 1)  # (S, 2)
+        R_off, t_off = offsets
     R, t, dec = _selected_block(st, f0, f1)
     vis = st.visible[f0:f1]
     reg = st.registered[None, :, None]
-    ok = (dec & vis & reg)[:, :, both]  # (f, C, S, 2)
-    R_off, t_off = offsets
+    seen = (vis & reg)[:, :, both]  # (f, C, S, 2)
+    if dist is None:
+        seen = seen & torch.tensor([True, False], device=dev)
+    ok = seen & dec[:, :, both]
     R0, t0 = FU.initial_segment_poses(R[:, :, both], t[:, :, both], ok, R_off, t_off, st.R_cam, st.T_cam)
-    f, C = vis.shape[:2]
-    S = both.shape[0]
+    f = vis.shape[0]
     # the observations: (frame, camera, segment, marker) seen by a registered camera
-    fi, ci, si, ki = (vis & reg)[:, :, both].nonzero(as_tuple=True)
-    c = st.corners[f0:f1][fi, ci, both[si, ki]].to(torch.float64)  # (G, 4, 2) raw pixels
+    fi, ci, si, ki = seen.nonzero(as_tuple=True)
+    c = st.corners[f0:f1][fi, ci, both[si, ki]].to(dt)  # (G, 4, 2) raw pixels
     xy = (_UNDISTORT_KERNEL if compile else undistort_to_normalized)(c, st.K[ci], st.dist[ci], st.undistort_iters)
     X = FU.segment_points(R_off, t_off, st.marker_size_mm, st.size_factor)
     focal = torch.stack([st.K[:, 0, 0], st.K[:, 1, 1]], -1)
     fp = FU.fuse_segment_poses(xy, fi * S + si, ci, ki, X, st.R_cam, st.T_cam, focal, R0.reshape(f * S, 3, 3),
                                t0.reshape(f * S, 3), iters=iters, huber_px=huber_px, compile=compile)
     return fp.reshape(f, S)
+
+
+def fused_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Tensor, torch.Tensor],
+                f0: int, f1: int, iters: int = 3, huber_px: float = 1.0, compile: bool = False) -> FU.FusedPoses:
+    """Fused segment poses (:func:`tensorhand.fused.fuse_segment_poses`) of frames f0…f1−1, (f, S).
+
+    Inputs: the raw corners of each segment's two markers in every registered camera (undistorted here, with
+    the session's intrinsics), the selected IPPE solutions as the starting point, the rig, and the markers'
+    offsets on their segments (:func:`segment_offsets`). Cameras without extrinsics do not contribute.
+    """
+    dev = st.choice.device
+    return _fit_segments(st, torch.as_tensor(idx.seg_prox, device=dev), torch.as_tensor(idx.seg_dist, device=dev),
+                         offsets, f0, f1, iters, huber_px, compile)
 
 
 _UNDISTORT_KERNEL = CompiledOrEager(undistort_to_normalized, "the fused method's undistortion")
@@ -414,7 +455,8 @@ def fused_angles(st: SessionTensors, idx: LayoutIndices, options: EngineOptions)
     step = max(1, options.fused_chunk_frames)
     # many small ops per chunk: on the CPU one torch thread (several stall on a busy machine, see pose._one_thread)
     with _one_thread(dev.type == "cpu"):
-        R_off, t_off, _ = segment_offsets(st, idx, options.offset_frames, options.chunk_frames)
+        R_off, t_off, _ = segment_offsets(st, idx, options.offset_frames, options.chunk_frames, options.fused_iters,
+                                          options.fused_huber_px, options.compile)
         for f0 in range(0, F, step):  # chunks bound the memory of the per-corner temporaries
             fp = fused_poses(st, idx, (R_off, t_off), f0, min(F, f0 + step), options.fused_iters,
                              options.fused_huber_px, options.compile)

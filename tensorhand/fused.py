@@ -106,11 +106,12 @@ def _chordal_mean(R: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 
 def marker_offsets(
     R_prx: torch.Tensor, t_prx: torch.Tensor, R_dis: torch.Tensor, t_dis: torch.Tensor, ok: torch.Tensor,
-    min_inlier_deg: float = 2.0, inlier_factor: float = 2.5,
+    min_inlier_deg: float = 2.0, inlier_factor: float = 2.5, weight: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The distal marker's pose in the segment (= proximal marker) frame, robustly over samples.
 
-    Each sample is one camera seeing both markers of a segment in one frame, with both solutions decided:
+    Each sample is one pair of poses of the two markers in a common frame — one camera seeing both markers of a
+    segment in one frame with both solutions decided, or both markers' multi-view poses in the RCS:
     ``R_off = R_pᵀ R_d``, ``t_off = R_pᵀ (t_d − t_p)``. This is fixed per session (the markers are glued), so a
     few thousand frames suffice (the caller may subsample). Rotation: weighted chordal mean projected to SO(3),
     weight ``min(sin² tilt_p, sin² tilt_d)`` (a head-on marker's IPPE rotation is several times noisier than a
@@ -119,9 +120,10 @@ def marker_offsets(
     inliers.
 
     Args:
-        R_prx, R_dis: (N, S, 3, 3) selected marker → camera rotations of each segment's proximal / distal marker.
-        t_prx, t_dis: (N, S, 3) their centres in the camera frame, mm (size-scaled).
+        R_prx, R_dis: (N, S, 3, 3) rotations of each segment's proximal / distal marker into a common frame.
+        t_prx, t_dis: (N, S, 3) their centres in that frame, mm (size-scaled).
         ok: bool (N, S) samples where both are visible and decided (others are ignored; may hold NaN).
+        weight: optional (N, S) sample weights instead of the tilt weights (e.g. inverse variances).
 
     Returns:
         R_off (S, 3, 3), t_off (S, 3) mm (NaN for a segment without samples), n_used int (S,) inliers.
@@ -136,7 +138,8 @@ def marker_offsets(
     trel = (Rp.transpose(-1, -2) @ (t_dis - t_prx).to(torch.float64)[..., None])[..., 0]
     good = ok & torch.isfinite(Rrel).all(-1).all(-1) & torch.isfinite(trel).all(-1)
     sp, sd = torch.sin(view_tilt(Rp, t_prx.to(torch.float64))), torch.sin(view_tilt(Rd, t_dis.to(torch.float64)))
-    w = torch.where(good, torch.minimum(sp * sp, sd * sd).clamp(min=1e-3), torch.zeros_like(sp))
+    w0 = torch.minimum(sp * sp, sd * sd).clamp(min=1e-3) if weight is None else weight.to(torch.float64)
+    w = torch.where(good & torch.isfinite(w0), w0, torch.zeros_like(sp))
     R0 = _chordal_mean(Rrel, w)  # (S, 3, 3)
     tr = (Rrel * R0[None]).sum((-1, -2))
     dev = torch.arccos(((tr - 1) / 2).clamp(-1.0, 1.0))  # (N, S) angle to the first mean
@@ -304,7 +307,7 @@ _LM_KERNEL = CompiledOrEager(_lm, "the fused-pose kernel")
 def fuse_segment_poses(
     xy: torch.Tensor, problem: torch.Tensor, camera: torch.Tensor, marker: torch.Tensor, X: torch.Tensor,
     R_cam: torch.Tensor, T_cam: torch.Tensor, focal: torch.Tensor, R0: torch.Tensor, t0: torch.Tensor,
-    iters: int = 2, huber_px: float = 1.0, damping: float = 1e-3, compile: bool = False,
+    iters: int = 3, huber_px: float = 1.0, damping: float = 1e-3, compile: bool = False,
 ) -> FusedPoses:
     """Robust multi-view rigid pose of every (frame, segment) problem at once.
 
@@ -328,8 +331,8 @@ def fuse_segment_poses(
         R_cam, T_cam: (C, 3, 3), (C, 3) camera → RCS (``P_ref = R_j p_j − T_j``).
         focal: (C, 2) fx, fy (px): residuals in pixels.
         R0, t0: (P, 3, 3), (P, 3) starting poses (:func:`initial_segment_poses`), NaN = no start.
-        iters: LM iterations (from the IPPE start, 2 reach the noise floor: further ones change the median
-            rotation error by < 0.001°);
+        iters: LM iterations (from the IPPE start, 2–3 reach the noise floor: on a rendered session the
+            median rotation error is 0.54° after 2, 0.53° after 3 or 4; converged (``ok``) 48 %, 75 %, 87 %);
         huber_px: Huber threshold (px); damping: initial LM damping (relative to diag H);
         compile: run the iterations through ``torch.compile`` (the per-corner arithmetic fuses).
 

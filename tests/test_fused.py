@@ -41,7 +41,7 @@ def test_marker_offsets_from_the_session_match_the_mounting_truth(session):
     R_off, t_off, n = segment_offsets(res.session, idx)
     Rt, tt = _truth_offsets(sim, idx)
     err = _rot_err_deg(R_off, Rt)
-    assert (n > 20).all()
+    assert (n >= 10).all()
     assert float(err.max()) < 0.3
     assert float((t_off - tt).norm(dim=-1).max()) < 0.6
     # the mounting errors (2 deg RMS per marker) are real: the nominal placement (identity) would fail
