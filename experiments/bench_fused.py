@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import subprocess
@@ -169,6 +170,7 @@ def main(argv=None) -> int:
         print(f"{big['frames']} frames, default methods (fused included): {big['engine_s']:.1f} s, peak RSS "
               f"{big['peak_rss_gb']:.2f} GB", flush=True)
     rep = {"ratio": ratio, "big": big, "compile": a.compile, "device": a.device, "torch": torch.__version__,
+           "load_average_1_5_15": list(os.getloadavg()),
            "threads": torch.get_num_threads(), "machine": platform.platform(), "processor": platform.processor(),
            "command": "python experiments/bench_fused.py " + " ".join(argv if argv is not None else sys.argv[1:])}
     a.out.mkdir(parents=True, exist_ok=True)

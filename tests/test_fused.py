@@ -221,3 +221,34 @@ def test_normal_equations_match_autograd():
     torch.testing.assert_close(g, torch.stack([J[:, 6 * p:6 * p + 6].T @ r for p in range(3)]), rtol=1e-8, atol=1e-8)
     torch.testing.assert_close(cost, torch.zeros(3, dtype=torch.float64).index_add_(
         0, args["problem"].repeat_interleave(8), 0.5 * r ** 2), rtol=1e-10, atol=1e-12)
+
+
+def test_marker_offsets_reject_wrongly_selected_samples():
+    """20 % of the samples from a wrong solution (25 deg off): the robust estimate stays at the truth."""
+    gen = torch.Generator().manual_seed(1)
+    N, S = 400, 2
+
+    def rand_rot(n, scale):
+        return FU.project_to_so3(torch.eye(3, dtype=torch.float64) + scale * torch.randn(n, 3, 3, generator=gen,
+                                                                                          dtype=torch.float64))
+
+    R_off = rand_rot(S, 0.05)
+    t_off = torch.tensor([[15.0, 0.4, -0.3], [11.0, -0.5, 0.2]], dtype=torch.float64)
+    Rp = rand_rot(N * S, 0.4).reshape(N, S, 3, 3)
+    tp = torch.tensor([0.0, 0.0, 250.0], dtype=torch.float64) + 10 * torch.randn(N, S, 3, generator=gen,
+                                                                                 dtype=torch.float64)
+    Rd = Rp @ R_off @ rand_rot(N * S, 0.01).reshape(N, S, 3, 3)  # ~1 deg noise
+    td = tp + (Rp @ t_off[..., None])[..., 0] + 0.2 * torch.randn(N, S, 3, generator=gen, dtype=torch.float64)
+    bad = torch.rand(N, S, generator=gen) < 0.2
+    c, s_ = np.cos(np.deg2rad(25.0)), np.sin(np.deg2rad(25.0))
+    tilt = torch.tensor([[1.0, 0.0, 0.0], [0.0, c, -s_], [0.0, s_, c]], dtype=torch.float64)  # the other solution
+    Rd = torch.where(bad[..., None, None], Rd @ tilt, Rd)
+    td = torch.where(bad[..., None], td + 5.0, td)
+    ok = torch.ones(N, S, dtype=torch.bool)
+    R_est, t_est, n = FU.marker_offsets(Rp, tp, Rd, td, ok)
+    assert float(_rot_err_deg(R_est, R_off).max()) < 0.3
+    assert float((t_est - t_off).norm(dim=-1).max()) < 0.1
+    assert ((n < 0.85 * N) & (n > 0.7 * N)).all()  # the wrong ones are left out
+    # a plain (non-robust) mean would not be
+    plain = FU.project_to_so3((Rp.transpose(-1, -2) @ Rd).mean(0))
+    assert float(_rot_err_deg(plain, R_off).min()) > 2.0
