@@ -261,8 +261,8 @@ def _jax_compilation_cache(path: Path) -> None:
         jax.config.update("jax_compilation_cache_dir", str(path))
 
 
-def refinement_regressions(report: dict[str, Any], rel_tol: float = 1e-3,
-                           n_se: float = 2.0) -> list[tuple[str | None, str]]:
+def refinement_regressions(report: dict[str, Any], rel_tol: float = 1e-3, n_se: float = 2.0,
+                           gross: float = 0.25) -> list[tuple[str | None, str]]:
     """What makes a board bundle adjustment worse than its start, from its report.
 
     A refinement is kept only when the solver reports success and, for every
@@ -271,21 +271,23 @@ def refinement_regressions(report: dict[str, Any], rel_tol: float = 1e-3,
     registered to the reference through the rig) are higher after than before
     (``rel_tol`` relative slack for round-off).
 
-    The registered-marker residuals: the whole-board ones (``registered_board_*``:
-    one board pose per camera view from all its marker centres,
-    :func:`tensorhand.intercalib.board_registration_residuals`) for distance and
-    angle, and the paper's Table 2 (``registered_*``: one planar pose per marker,
-    independent of the board's layout, so it also catches a board spec that
-    does not match the video) for the angle. The Table-2 distance is reported
-    but only used where a camera shares no board pose with the reference (then
-    with ``n_se`` standard errors of slack): its distances are
-    dominated by the depth noise and view-dependent bias of single 9 mm markers
-    (SD 1.5–3 mm), which the closed-form Kabsch fit — the least-squares fit of
-    exactly those positions — absorbs into the extrinsics. Measured on the
-    rendered test session: the bundle adjustment moves a camera from 2.3 mm /
-    0.71° off the true extrinsics to 0.16 mm / 0.035°, its whole-board residual
-    falls from 0.76 to 0.33 mm, but the paper's per-marker mean distance rises
-    from 1.19 to 1.43 mm.
+    The registered-marker residuals used are the whole-board ones
+    (``registered_board_*``: one board pose per camera view from all its
+    marker centres, :func:`tensorhand.intercalib.board_registration_residuals`).
+    The paper's Table 2 (``registered_*``: one planar pose per marker) only has
+    to stay within ``gross`` (relative) of its value before: it is independent
+    of the board's layout, so a board spec that does not match the video shows
+    there as a gross rise (measured: the other ``legacy`` pattern, 1.2 → 14.8°
+    and 1.2 → 27.6 mm), but its values are dominated by the depth noise and
+    view-dependent bias of single 9 mm markers (SD 1.5–3 mm, 1–5°), which the
+    closed-form Kabsch fit — the least-squares fit of exactly those positions —
+    absorbs into the extrinsics. Measured on rendered sessions: a camera the
+    bundle adjustment moves from 2.3 mm / 0.71° to 0.16 mm / 0.035° off the
+    true extrinsics has its per-marker mean distance rise from 1.19 to 1.43 mm
+    (whole-board residual 0.89 → 0.52 mm); one whose whole-board residual falls
+    from 14.6 mm / 0.68° to 0.37 mm / 0.22° has its per-marker angle rise from
+    1.69 to 1.72°. Where a camera shares no whole-board pose with the reference,
+    its per-marker distance must not rise by more than ``n_se`` standard errors.
 
     Args:
         report: ``BARefinement.report`` (``refine_board_session(..., table2=True)``).
@@ -300,10 +302,12 @@ def refinement_regressions(report: dict[str, Any], rel_tol: float = 1e-3,
         rb, ra = c["reprojection_before"]["rms_px"], c["reprojection_after"]["rms_px"]
         checks = [("reprojection RMS", "px", rb, ra, rb * rel_tol)]
         b, a = c.get("registered_before"), c.get("registered_after")
-        if b is not None:
-            checks.append(("registered-marker angle (per-marker poses)", "deg", b.get("mean_deg"), a.get("mean_deg"),
-                           (b.get("mean_deg") or 0.0) * rel_tol))
         wb, wa = c.get("registered_board_before"), c.get("registered_board_after")
+        if b is not None:
+            checks += [("registered-marker angle (per-marker poses)", "deg", b.get("mean_deg"), a.get("mean_deg"),
+                        (b.get("mean_deg") or 0.0) * gross),
+                       ("registered-marker distance (per-marker poses)", "mm", b["mean_mm"], a["mean_mm"],
+                        b["mean_mm"] * gross)]
         if wb is not None and wb["n"] > 0:
             checks += [("registered-marker distance (whole-board poses)", "mm", wb["mean_mm"], wa["mean_mm"],
                         wb["mean_mm"] * rel_tol),

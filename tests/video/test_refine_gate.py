@@ -1,0 +1,28 @@
+"""The gate that keeps a board bundle adjustment only when no camera gets worse (pure function on a report)."""
+
+from tensorhand.video.process import refinement_regressions
+
+
+def _report(board_after=(0.4, 0.2), marker_after=(1.4, 1.72), rms_after=0.3, success=True):
+    cam = {"reprojection_before": {"rms_px": 2.0}, "reprojection_after": {"rms_px": rms_after},
+           "registered_before": {"n": 5000, "mean_mm": 1.2, "sd_mm": 1.5, "mean_deg": 1.69},
+           "registered_after": {"n": 5000, "mean_mm": marker_after[0], "mean_deg": marker_after[1]},
+           "registered_board_before": {"n": 100, "mean_mm": 14.6, "mean_deg": 0.68},
+           "registered_board_after": {"n": 100, "mean_mm": board_after[0], "mean_deg": board_after[1]}}
+    ref = {"reprojection_before": {"rms_px": 1.0}, "reprojection_after": {"rms_px": 0.5}}
+    return {"solver": {"success": success, "result": "successful" if success else "max_steps"},
+            "cameras": {"cam0": cam, "cam1": ref}}
+
+
+def test_better_rig_with_noisy_per_marker_table_is_kept():
+    assert refinement_regressions(_report()) == []
+
+
+def test_each_regression_names_the_camera():
+    for kw, what in ((dict(board_after=(15.0, 0.2)), "whole-board"), (dict(board_after=(0.4, 0.7)), "whole-board"),
+                     (dict(rms_after=2.5), "reprojection RMS"), (dict(marker_after=(1.4, 14.8)), "per-marker"),
+                     (dict(marker_after=(27.6, 1.7)), "per-marker")):
+        bad = refinement_regressions(_report(**kw))
+        assert [c for c, _ in bad] == ["cam0"] and what in bad[0][1], (kw, bad)
+    bad = refinement_regressions(_report(success=False))
+    assert bad and bad[0][0] is None and "did not converge" in bad[0][1]
