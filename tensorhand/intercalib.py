@@ -308,17 +308,22 @@ def registration_residuals(
     for j in range(positions.shape[1]):
         m = both[:, j]
         dj = d[:, j][m]
-        row = {"n": int(m.sum()), "mean_mm": _f(dj.mean()), "sd_mm": _f(dj.std())}
+        row = {"n": int(m.sum()), "mean_mm": _f(dj.mean()), "sd_mm": _sd(dj)}
         if rotations is not None:
             aj = ang[:, j][m]
             aj = aj[torch.isfinite(aj)]
-            row.update(mean_deg=_f(aj.mean()), sd_deg=_f(aj.std()))
+            row.update(mean_deg=_f(aj.mean()), sd_deg=_sd(aj))
         out.append(row)
     return out
 
 
 def _f(x: torch.Tensor) -> float:
     return float(x) if x.numel() else float("nan")
+
+
+def _sd(x: torch.Tensor) -> float:
+    """Sample SD of a 1-D tensor; NaN (without torch's warning) for fewer than 2 values."""
+    return float(x.std()) if x.numel() > 1 else float("nan")
 
 
 def select_board_solutions(R: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
