@@ -300,6 +300,8 @@ def render_view(
             # supersampled patch: x_S = S x + (S − 1)/2 maps 1× pixel centres to S× pixel centres
             dst = S * (p - [x0c, y0c]) + (S - 1) / 2.0
             Hm = cv2.getPerspectiveTransform(src, dst.astype(np.float32))
+            if not np.isfinite(Hm).all():  # a quad seen (nearly) edge-on projects to a line: nothing to draw
+                continue
             size = (x1c - x0c, y1c - y0c)
             sizeS = (S * size[0], S * size[1])
             tex = cv2.warpPerspective(img, Hm, sizeS, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -317,6 +319,9 @@ def render_view(
                 cosang = float(np.dot(n[i], centre[i]) / (np.linalg.norm(n[i]) * np.linalg.norm(centre[i]) + 1e-12))
                 tex = tex * (0.55 + 0.45 * cosang)
             roi = canvas[y0c:y1c, x0c:x1c]
+            bad = ~np.isfinite(tex)
+            if bad.any():  # degenerate warps leave no colour: those pixels keep the canvas
+                tex[bad], alpha = 0.0, np.where(bad, 0.0, alpha).astype(np.float32)
             roi += alpha * (tex - roi)
     img = cv2.remap(canvas, dmap.map_x, dmap.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     img = black + (white - black) * img
