@@ -180,14 +180,14 @@ def markdown(res: dict) -> str:
         floor = {(r["config"], r["method"], r["variant"], r["dof"]): r for r in s["angles"]
                  if r["truth"] == "bone_floor"}
         fl = truth == "bone"
-        L += [f"## {title}", "", "| config | method | variant | dof | RMSE ° | p95 ° | worst bias ° | coverage % |"
-              + (" floor RMSE ° |" if fl else ""), "| --- | --- | --- | --- | --- | --- | --- | --- |"
+        L += [f"## {title}", "", "| config | method | variant | dof | seeds | RMSE ° | p95 ° | worst bias ° | "
+              "coverage % |" + (" floor RMSE ° |" if fl else ""), "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"
               + (" --- |" if fl else "")]
         for r in s["angles"]:
             if r["truth"] != truth:
                 continue
             fr = floor.get((r["config"], r["method"], r["variant"], r["dof"]), {})
-            L.append(f"| {r['config']} | {r['method']} | {r['variant']} | {r['dof']} | {_f(r['rmse_deg'])} "
+            L.append(f"| {r['config']} | {r['method']} | {r['variant']} | {r['dof']} | {r['n_seeds']} | {_f(r['rmse_deg'])} "
                      f"[{_f(r['rmse_deg_max'])}] | {_f(r['p95_abs_deg'])} | {_f(r['worst_bias_deg'])} | "
                      f"{_f(None if r['coverage'] is None else 100 * r['coverage'], 1)} |"
                      + (f" {_f(fr.get('rmse_deg'))} |" if fl else ""))
