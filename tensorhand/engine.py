@@ -33,11 +33,11 @@ from .geometry.camera import undistort_to_normalized
 from .io.detections import Detections
 from .io.rig import Rig
 from .layout import DOFS, HandLayout, LayoutIndices
-from .rest import REST_MIN_CAMERAS, REST_WINDOW, RestReference, zero_series
+from .rest import REST_MIN_CAMERAS, REST_WINDOW, RestReference, rest_relative_rotations, zero_series
 from .pose import PackedPoses, PoseSolutions, _one_thread, corners_visible, solve_visible_poses
 from .selection import (
-    STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_TIME, Override, across_cameras_from_normals, apply_overrides,
-    select_along_time, selection_report,
+    STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_PREDICTED, STAGE_TIME, Override, across_cameras_from_normals,
+    apply_overrides, select_along_time, select_from_predicted, selection_report,
 )
 
 __all__ = ["EngineOptions", "EngineResult", "SessionTensors", "prepare", "run_engine", "METHODS"]
@@ -70,6 +70,8 @@ class EngineOptions:
         compile: fuse the pose arithmetic with ``torch.compile`` (faster on
             long sessions; one-off compilation, see
             :func:`tensorhand.pose.solve_marker_poses`).
+        fused_selection: decide the entries Algorithms 1 and 2 leave undecided from the fused
+            segment poses (:func:`select_from_fused`; off = the paper's selection).
         fused_iters: Levenberg–Marquardt iterations of the fused method.
         fused_huber_px: its Huber threshold (px, undistorted image).
         fused_chunk_frames: frames per chunk of the fused fit (its temporaries
@@ -89,6 +91,7 @@ class EngineOptions:
     progress: bool = False
     undistort_iters: int = 20
     compile: bool = False
+    fused_selection: bool = True
     fused_iters: int = 3
     fused_huber_px: float = 1.0
     fused_chunk_frames: int = 256
@@ -316,14 +319,19 @@ def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOption
         for method, (ang, n) in _chunk_angles(st, st.packed.slots(sl.start, sl.stop), sl, idx, kernel_opt).items():
             parts[method].append(ang)
             nparts[method].append(n)
+    J_fused = None
     if "fused" in options.methods:
-        ang, n = fused_angles(st, idx, options)
+        ang, n, J_fused = fused_angles(st, idx, options)
         parts["fused"].append(ang)
         nparts["fused"].append(n)
     out, ncam, zeros, rest = {}, {}, {}, {}
     for method in options.methods:
         ncam[method] = torch.cat(nparts[method])
-        out[method], zeros[method], info = zero_series(torch.cat(parts[method]), ncam[method], options.zero)
+        if method == "fused" and options.zero == "rest":  # relative rotation to rest (tensorhand.rest)
+            out[method], info = rest_relative_rotations(J_fused, ncam[method], float(idx.handedness_sign))
+            zeros[method] = info.first
+        else:
+            out[method], zeros[method], info = zero_series(torch.cat(parts[method]), ncam[method], options.zero)
         if info is not None:
             rest[method] = info
     return (out, ncam, zeros, rest) if with_rest else (out, ncam, zeros)
@@ -446,12 +454,14 @@ def fused_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Ten
 _UNDISTORT_KERNEL = CompiledOrEager(undistort_to_normalized, "the fused method's undistortion")
 
 
-def fused_angles(st: SessionTensors, idx: LayoutIndices, options: EngineOptions) -> tuple[torch.Tensor, torch.Tensor]:
-    """Absolute angles (F, J, 3) degrees and n_cameras (F, J) of the fused method, in chunks of frames."""
+def fused_angles(st: SessionTensors, idx: LayoutIndices,
+                 options: EngineOptions) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Absolute angles (F, J, 3) degrees, n_cameras (F, J) and joint rotations ``R_seg_prxᵀ R_seg_dis``
+    (F, J, 3, 3; NaN where not measured) of the fused method, in chunks of frames."""
     dev = st.choice.device
     F = st.choice.shape[0]
     jp, jd = torch.as_tensor(idx.joint_prox, device=dev), torch.as_tensor(idx.joint_dist, device=dev)
-    angs, ns = [], []
+    angs, ns, Js = [], [], []
     step = max(1, options.fused_chunk_frames)
     # many small ops per chunk: on the CPU one torch thread (several stall on a busy machine, see pose._one_thread)
     with _one_thread(dev.type == "cpu"):
@@ -461,13 +471,94 @@ def fused_angles(st: SessionTensors, idx: LayoutIndices, options: EngineOptions)
             fp = fused_poses(st, idx, (R_off, t_off), f0, min(F, f0 + step), options.fused_iters,
                              options.fused_huber_px, options.compile)
             a, n = FU.fused_joint_angles(fp.R, fp.n_cameras, jp, jd, float(idx.handedness_sign))
+            Jr = fp.R[:, jp].transpose(-1, -2) @ fp.R[:, jd]
             angs.append(a)
             ns.append(n)
+            Js.append(torch.where(torch.isfinite(a).all(-1)[..., None, None], Jr, torch.full_like(Jr, float("nan"))))
     if not angs:
         J = len(idx.joint_prox)
         return (torch.empty((0, J, 3), dtype=torch.float64, device=dev),
-                torch.empty((0, J), dtype=torch.long, device=dev))
-    return torch.cat(angs), torch.cat(ns)
+                torch.empty((0, J), dtype=torch.long, device=dev),
+                torch.empty((0, J, 3, 3), dtype=torch.float64, device=dev))
+    return torch.cat(angs), torch.cat(ns), torch.cat(Js)
+
+
+def select_from_fused(st: SessionTensors, idx: LayoutIndices, options: EngineOptions) -> SessionTensors:
+    """Decide the entries Algorithms 1 and 2 left undecided from the fused segment poses (SPEC §8).
+
+    An entry is undecided when one camera sees the marker and no decided neighbour lies within ±δ frames. Its
+    segment's fused pose (:func:`fused_poses`: both markers' corners in every registered camera) predicts its
+    rotation in that camera — ``R_camᵀ R_seg`` for the proximal marker, ``R_camᵀ R_seg R_off`` for the distal
+    one — and :func:`tensorhand.selection.select_from_predicted` takes the solution nearer to it (or abstains).
+    Algorithm 2 then runs again, so that the neighbours of newly decided entries can follow. Only frames that
+    hold an undecided entry of a registered camera are fitted.
+
+    Returns:
+        The session tensors with the new ``choice`` and ``decided_by`` (stage ``STAGE_PREDICTED``).
+    """
+    und = st.visible & (st.choice < 0) & st.registered[None, :, None]
+    if not bool(und.any()):
+        return st
+    dev = st.choice.device
+    F, C, M = st.choice.shape
+    sp = torch.as_tensor(idx.seg_prox, device=dev)
+    sd = torch.as_tensor(idx.seg_dist, device=dev)
+    choice, decided_by = st.choice.clone(), st.decided_by.clone()
+    step = max(1, options.fused_chunk_frames)
+    frames_und = und.any(2).any(1)
+    with _one_thread(dev.type == "cpu"):
+        R_off, t_off, _ = segment_offsets(st, idx, options.offset_frames, options.chunk_frames, options.fused_iters,
+                                          options.fused_huber_px, options.compile)
+        for f0 in range(0, F, step):  # chunks bound the memory; chunks without undecided entries are skipped
+            f1 = min(F, f0 + step)
+            if not bool(frames_und[f0:f1].any()):
+                continue
+            fp = fused_poses(st, idx, (R_off, t_off), f0, f1, options.fused_iters, options.fused_huber_px,
+                             options.compile)
+            R_seg = torch.where(fp.ok[..., None, None], fp.R, torch.full_like(fp.R, float("nan")))  # (f, S, 3, 3)
+            lost = ~fp.ok & (und[f0:f1][:, :, sp] | und[f0:f1][:, :, sd]).any(1)  # (f, S) no decided start
+            if bool(lost.any()):
+                R_seg = torch.where(lost[..., None, None], _hypothesis_poses(st, idx, (R_off, t_off), f0, f1, und,
+                                                                             options), R_seg)
+            Rc_t = st.R_cam.transpose(-1, -2)[None, :, None]  # (1, C, 1, 3, 3) RCS → camera
+            pred = torch.full((f1 - f0, C, M, 3, 3), float("nan"), dtype=torch.float64, device=dev)
+            pred[:, :, sp] = Rc_t @ R_seg[:, None]
+            pred[:, :, sd] = Rc_t @ (R_seg @ R_off)[:, None]
+            fi, ci, mi = und[f0:f1].nonzero(as_tuple=True)
+            slot = st.packed.slots(f0, f1)[fi, ci, mi]
+            R_sol = _packed_rows(st.packed)[0][slot.clamp(min=0)]  # (k, 2, 3, 3)
+            u = select_from_predicted(R_sol, pred[fi, ci, mi])
+            new = u >= 0
+            choice[f0 + fi[new], ci[new], mi[new]] = u[new]
+            decided_by[f0 + fi[new], ci[new], mi[new]] = STAGE_PREDICTED
+    choice, it = select_along_time(st.normals, st.visible, choice, delta=options.delta)
+    decided_by = torch.where((choice >= 0) & (decided_by == STAGE_NONE), STAGE_TIME, decided_by).to(torch.int8)
+    return replace(st, choice=choice, decided_by=decided_by, alg2_iterations=st.alg2_iterations + it)
+
+
+def _hypothesis_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Tensor, torch.Tensor],
+                      f0: int, f1: int, und: torch.Tensor, options: EngineOptions,
+                      min_ratio: float = 1.5, min_gap_px: float = 0.2) -> torch.Tensor:
+    """Segment poses (f, S, 3, 3) for segments none of whose entries is decided: fit both hypotheses.
+
+    The fused fit starts from a decided solution; where a segment has none, it is fitted twice, from every
+    undecided entry's solution 0 and from its solution 1, and the hypothesis whose fit reprojects clearly
+    better (RMS lower by ``min_ratio`` and ``min_gap_px``) is kept: the segment's other marker, or another
+    camera, disagrees with the wrong one. NaN where neither is clearly better (e.g. one marker in one camera:
+    both solutions reproject its four corners about equally — the IPPE ambiguity itself).
+    """
+    fits = []
+    for v in (0, 1):
+        ch = torch.where(und, torch.full_like(st.choice, v), st.choice)
+        fits.append(fused_poses(replace(st, choice=ch), idx, offsets, f0, f1, options.fused_iters,
+                                options.fused_huber_px, options.compile))
+    a, b = fits
+    ra = torch.where(a.ok, a.rms_px, torch.full_like(a.rms_px, float("inf")))
+    rb = torch.where(b.ok, b.rms_px, torch.full_like(b.rms_px, float("inf")))
+    a_wins = (rb > min_ratio * ra) & (rb > ra + min_gap_px)
+    b_wins = (ra > min_ratio * rb) & (ra > rb + min_gap_px)
+    nan = torch.full_like(a.R, float("nan"))
+    return torch.where(a_wins[..., None, None], a.R, torch.where(b_wins[..., None, None], b.R, nan))
 
 
 def _angles_block(Rpk: torch.Tensor, tpk: torch.Tensor, slot: torch.Tensor, choice: torch.Tensor,
@@ -607,6 +698,8 @@ def run_engine(
             raise InputError(f"unknown variant {m}={v}; variants: pos/orient_x {A.VECTOR_VARIANTS}, "
                              f"orient_mat {A.ORIENT_MAT_VARIANTS}, fused {FUSED_VARIANTS}")
     st, msgs = prepare(det, rig, layout, opt, source)
+    if opt.fused_selection:
+        st = select_from_fused(st, layout.indices(st.marker_ids), opt)
     ang, ncam, zeros, rest = compute_angles(st, layout, opt, with_rest=True)
     report = selection_report(st.visible, st.decided_by, st.camera_names, st.marker_ids,
                               alg2_iterations=st.alg2_iterations, delta=opt.delta)

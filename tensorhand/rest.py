@@ -29,7 +29,7 @@ import torch
 
 from .errors import ShapeError
 
-__all__ = ["RestReference", "rest_reference", "zero_series", "ZERO_MODES", "REST_WINDOW", "REST_MIN_CAMERAS"]
+__all__ = ["RestReference", "rest_reference", "rest_relative_rotations", "zero_series", "ZERO_MODES", "REST_WINDOW", "REST_MIN_CAMERAS"]
 
 #: Default number of frames in the resting window (0.5 s at 30 fps).
 REST_WINDOW = 15
@@ -156,3 +156,44 @@ def zero_series(
         return rel, info.first, info
     rel, first = zero_reference(angles, mode)
     return rel, first, None
+
+
+def rest_relative_rotations(
+    J: torch.Tensor, n_cameras: torch.Tensor | None, handedness_sign: float = 1.0,
+    window: int = REST_WINDOW, min_cameras: int = REST_MIN_CAMERAS,
+) -> tuple[torch.Tensor, RestReference]:
+    """Joint angles of the rotation relative to the resting rotation: ``yzx(J_restᵀ J)``.
+
+    Subtracting Euler angles (the paper's zero) is exact only where the resting rotation is small. A marker
+    sits on its bone with a fixed rotation, and some joints rest far from the identity (the thumb's MC2 → MC1
+    by tens of degrees about two axes): with ``J = M_pᵀ B_rest B(θ) M_d`` (mounting rotations M, the joint's
+    resting rotation B_rest, the anatomical rotation B(θ)), ``J_restᵀ J = M_dᵀ B(θ) M_d`` — the anatomical
+    rotation seen in the distal marker's frame, free of B_rest and M_p. Its YZX angles are the joint angles
+    up to the small mounting rotation M_d, whereas the difference of Euler angles mixes the axes by B_rest
+    (9° RMSE at the rendered thumb TMCJ, against 0.1–0.2° at the fingers).
+
+    ``J_rest`` is the chordal mean (projected to SO(3)) of J over the resting window that
+    :func:`rest_reference` picks for the series (the same frames for all three DOFs of a joint).
+
+    Args:
+        J: (F, J, 3, 3) joint rotations ``R_prxᵀ R_dis`` (absolute), NaN where not measured.
+        n_cameras: (F, J) cameras behind each value (None: every finite frame counts as well measured).
+        handedness_sign: +1 right hand, −1 left (flips rad_uln and self_rot, as orient-mat).
+
+    Returns:
+        (angles (F, J, 3) degrees relative to rest, :class:`RestReference` with ``value_deg`` the
+        resting rotation's own angles).
+    """
+    from .angles import project_to_so3, yzx_angles
+
+    flip = torch.tensor([1.0, handedness_sign, handedness_sign], dtype=J.dtype, device=J.device)
+    absolute = torch.rad2deg(yzx_angles(J)) * flip  # (F, J, 3)
+    n = None if n_cameras is None else n_cameras[..., None]
+    _, info = rest_reference(absolute, n, window=window, min_cameras=min_cameras)
+    used = info.used.all(-1) if J.shape[0] else info.used.any(-1)  # (F, J): the DOFs share their frames
+    Jsum = torch.where(used[..., None, None], J, torch.zeros_like(J)).sum(0)
+    J_rest = project_to_so3(Jsum / used.sum(0).clamp(min=1)[:, None, None])
+    J_rest = torch.where(used.any(0)[:, None, None], J_rest, torch.full_like(J_rest, float("nan")))
+    rel = torch.rad2deg(yzx_angles(J_rest.transpose(-1, -2)[None] @ J)) * flip
+    info.value_deg = torch.rad2deg(yzx_angles(J_rest)) * flip
+    return rel, info

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from tensorhand.errors import ShapeError
-from tensorhand.rest import rest_reference
+from tensorhand.rest import rest_reference, rest_relative_rotations
 
 
 def _series(F=200, S=4, seed=0):
@@ -113,3 +113,37 @@ def test_zero_series_modes_agree_with_their_definitions():
     assert torch.allclose(rel + info.value_deg[None], A, equal_nan=True)
     rel, first, info = zero_series(A, n, (10, 19))
     assert torch.allclose(rel[10:20].nanmean(0), torch.zeros(2, 3, dtype=A.dtype), atol=1e-12)
+
+
+def test_rest_relative_rotations_remove_a_large_resting_rotation():
+    """J = M_pᵀ B_rest B(θ) M_d: the angles of J_restᵀ J are θ (up to M_d), the Euler difference is not."""
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    from tensorhand.angles import yzx_angles
+
+    def R(aa):
+        return axis_angle_to_rotation_matrix(torch.as_tensor(aa, dtype=torch.float64).reshape(-1, 3))
+
+    def ry(b):
+        return R(torch.stack([torch.zeros_like(b), b, torch.zeros_like(b)], -1))
+
+    F = 80
+    theta = torch.cat([torch.zeros(20), torch.linspace(0, 1.0, 60)]).double()  # flexion only, rad
+    B = ry(theta)  # (F, 3, 3)
+    B_rest = R([0.5, -0.4, 0.7])[0]  # a thumb-like resting rotation, ~55 deg
+    M_p, M_d = R([0.0, 0.0, 0.0])[0], R([0.0, 0.0, 0.0])[0]
+    J = (M_p.T @ B_rest @ B @ M_d)[:, None]  # (F, 1, 3, 3)
+    rel, info = rest_relative_rotations(J, torch.full((F, 1), 2))
+    assert torch.allclose(rel[:, 0, 0], torch.rad2deg(theta), atol=1e-9)
+    assert rel[:, 0, 1:].abs().max() < 1e-9
+    assert info.first.tolist() == [[0, 0, 0]] and info.n_frames.tolist() == [[15, 15, 15]]
+    euler = torch.rad2deg(yzx_angles(J))[:, 0]
+    assert (euler - euler[0] - torch.stack([torch.rad2deg(theta)] + [torch.zeros(F, dtype=torch.float64)] * 2,
+                                         -1)).abs().max() > 5  # the paper's subtraction mixes the axes
+    # left hand: rad_uln and self_rot flip sign, flexion does not
+    rel_l, _ = rest_relative_rotations(J, None, handedness_sign=-1.0)
+    assert torch.allclose(rel_l[..., 0], rel[..., 0]) and torch.allclose(rel_l[..., 1:], -rel[..., 1:])
+    # never measured joint: NaN
+    Jn = torch.cat([J, torch.full_like(J, float("nan"))], 1)
+    rel_n, info_n = rest_relative_rotations(Jn, None)
+    assert torch.isnan(rel_n[:, 1]).all() and torch.isnan(info_n.value_deg[1]).all()
