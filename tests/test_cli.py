@@ -64,3 +64,36 @@ def test_bad_files_name_the_file(tmp_path, session_dir, capsys):
     assert main(["angles", str(session_dir / "detections.npz"), "--rig", str(bad), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "rig.json" in err and "cameras.cam0" in err
+
+
+def _process_options(monkeypatch, argv):
+    """The ProcessOptions that ``tensorhand process ARGV`` hands to process_session (which is not run)."""
+    import tensorhand.video.process as vp
+    from tensorhand.cli import build_parser
+
+    seen = {}
+
+    def fake(session, out, opt):
+        seen["opt"] = opt
+        return {"n_frames": 0, "cameras": [], "offsets": {}, "problems": []}
+
+    monkeypatch.setattr(vp, "process_session", fake)
+    args = build_parser().parse_args(["process", "s.yaml", "--out", "o", "--quiet"] + argv)
+    assert args.func(args) == 0
+    return seen["opt"]
+
+
+def test_process_defaults_are_the_accurate_path_and_paper_is_one_flag_away(monkeypatch):
+    d = _process_options(monkeypatch, [])
+    assert d.detector.corner_refinement == "edges" and d.refine and d.subframe
+    assert "fused" in d.engine.methods and d.engine.zero == "rest" and d.engine.fused_selection
+    p = _process_options(monkeypatch, ["--paper"])
+    assert p.detector.corner_refinement == "subpix" and p.detector.relative_window == 0.3
+    assert not p.refine and not p.subframe and not p.engine.fused_selection
+    assert tuple(p.engine.methods) == ("pos", "orient_x", "orient_mat") and p.engine.zero == "first"
+    assert p.engine.variant("pos") == "paper" and p.engine.variant("orient_mat") == "mean"
+    # explicit options still win over --paper
+    q = _process_options(monkeypatch, ["--paper", "--zero", "rest", "--methods", "orient_mat,fused",
+                                       "--corner-refinement", "edges"])
+    assert q.engine.zero == "rest" and tuple(q.engine.methods) == ("orient_mat", "fused")
+    assert q.detector.corner_refinement == "edges"

@@ -87,7 +87,7 @@ def engine_options(args: argparse.Namespace, progress: bool = True, chunks: bool
     zero = parse_zero(args.zero if args.zero is not None else (PAPER_ZERO if paper else "rest"))
     extra = {"chunk_frames": args.chunk_frames} if chunks else {}
     return EngineOptions(
-        methods=methods, variants=variants, zero=zero,
+        methods=methods, variants=variants, zero=zero, fused_selection=not paper,
         overrides=load_overrides(args.overrides) if args.overrides else (), delta=args.delta,
         device=args.device, progress=progress, compile=args.compile, **extra,
     )

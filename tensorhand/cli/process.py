@@ -28,8 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--subpix-window", type=float, default=0.3,
                    help="sub-pixel window as a fraction of a marker cell (OpenCV's default 0.3)")
     p.add_argument("--corner-refinement", choices=("edges", "subpix", "contour", "apriltag", "none"),
-                   default="edges", help="marker corners: 'edges' (default: fitted edge lines, unbiased on small "
-                   "blurred markers), 'subpix' (OpenCV's sub-pixel corners, the paper's), or OpenCV's others")
+                   default=None, help="marker corners: 'edges' (default: fitted edge lines, unbiased on small "
+                   "blurred markers), 'subpix' (OpenCV's sub-pixel corners, the paper's; default with --paper), "
+                   "or OpenCV's others")
     p.add_argument("--no-refine", dest="refine", action="store_false",
                    help="keep the closed-form rig from the board (paper, SPEC §4.3-§4.4) instead of refining it "
                         "by the board bundle adjustment (default: refine; a refinement that is worse for any "
@@ -49,12 +50,15 @@ def run(args: argparse.Namespace) -> int:
     from .angles import engine_options
 
     eopt = engine_options(args, progress=not args.quiet, chunks=False)
+    if args.paper:  # the paper's corners, closed-form rig and whole-frame offsets (the engine part: engine_options)
+        args.refine, args.subframe = False, False
+    corners = args.corner_refinement or ("subpix" if args.paper else "edges")
     opt = ProcessOptions(jobs=args.jobs, chunk_frames=args.chunk_frames,
                          allow_low_sync_confidence=args.allow_low_sync_confidence, engine=eopt,
                          plots=not args.no_plots, progress=not args.quiet, max_new_chunks=args.stop_after_chunks,
                          detector=DetectorSettings(downscale=args.detect_downscale,
                                                    relative_window=args.subpix_window,
-                                                   corner_refinement=args.corner_refinement),
+                                                   corner_refinement=corners),
                          refine=args.refine, subframe=args.subframe)
     rep = process_session(args.session, args.out, opt)
     print(f"tensorhand process: {rep['n_frames']} frames, cameras {rep['cameras']}, offsets {json.dumps(rep['offsets'])}")
