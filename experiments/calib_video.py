@@ -8,7 +8,9 @@ here to the same detections) and reports, against the renderer's truth
 (truth.npz: true extrinsics; truth_render.json: true offsets):
 
 * rig errors per camera (rotation deg, translation mm, marker size % of the
-  true printed size) of ``rig_closed_form.json`` and of ``rig.json`` (board BA);
+  true printed size) of ``rig_closed_form.json`` and of ``rig.json`` (board BA),
+  both from the rounded-offset board detections, and of both again from the
+  board detections resampled to the reference's frame times (the default path);
 * the registered-marker residuals (the paper's Table 2) and reprojection RMS
   before/after the BA, BA compile and solve time;
 * angle RMSE of every method against the true marker-pose angles (relative to
@@ -25,7 +27,6 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
 from tensorhand.engine import EngineOptions, run_engine
 from tensorhand.io import Detections, load_detections, load_rig
@@ -101,7 +102,12 @@ def main():
     rep = json.loads((out / "process_report.json").read_text())
     board = json.loads((out / "board_report.json").read_text())
     cf, rf = load_rig(out / "rig_closed_form.json"), load_rig(out / "rig.json")
-    res = {"rig_used": board.get("rig_used"), "timings": rep["timings"],
+    import subprocess
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                           text=True).stdout.split()[1::2]
+    res = {"code": {"git_head": head, "modified": dirty, "time_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())},
+           "rig_used": board.get("rig_used"), "timings": rep["timings"],
            "rig_errors": {"closed_form": rig_errors(cf, truth, true_size)}}
     ba = board.get("bundle_adjustment", {})
     res["ba_solver"] = ba.get("solver")
@@ -117,6 +123,24 @@ def main():
         ref = refine_board_session(det_b, cf, bspec)
         ba_rig, ba_cams = ref.rig, ref.report["cameras"]
     res["rig_errors"]["bundle_adjustment"] = rig_errors(ba_rig, truth, true_size)
+    # the default path: the board detections resampled to the reference's frame times too (the board moves)
+    from tensorhand.ba import refine_board_session
+    from tensorhand.board import BoardSpec
+    from tensorhand.video.process import refinement_regressions
+    det_b = load_detections(out / "board_detections.npz")
+    sb = subframe_shifts(det_b.extra["frame_offsets_exact"], det_b.extra["frame_offsets"])
+    cb, _ = resample_to_reference_times(det_b.corners, sb)
+    det_bs = Detections(cb, det_b.marker_ids, det_b.camera_names, det_b.fps, dict(det_b.extra))
+    from tensorhand.intercalib import calibrate_rig_from_board
+    cf_s = calibrate_rig_from_board(det_bs, cf, BoardSpec(**json.loads((out / "board.json").read_text())))[0]
+    t = time.perf_counter()
+    ref_s = refine_board_session(det_bs, cf_s, BoardSpec(**json.loads((out / "board.json").read_text())))
+    res["ba_subframe_board"] = {"wall_s": time.perf_counter() - t, "solver": ref_s.report["solver"],
+                                "accepted": not refinement_regressions(ref_s.report),
+                                "regressions": refinement_regressions(ref_s.report),
+                                "board_shift_frames": dict(zip(det_b.camera_names, sb.tolist()))}
+    res["rig_errors"]["closed_form_subframe_board"] = rig_errors(cf_s, truth, true_size)
+    res["rig_errors"]["bundle_adjustment_subframe_board"] = rig_errors(ref_s.rig, truth, true_size)
     res["table2"] = {n: {k: c.get(k) for k in ("registered_before", "registered_after", "registered_board_before",
                                                  "registered_board_after", "reprojection_before",
                                                  "reprojection_after")} for n, c in ba_cams.items()}
@@ -130,7 +154,8 @@ def main():
     det_s = Detections(resampled, det.marker_ids, det.camera_names, det.fps, dict(det.extra))
     res["interpolated_fraction"] = float(interp.sum() / max(det.visible.sum(), 1))
     ang = {}
-    for rn, rig in (("closed_form", cf), ("bundle_adjustment", ba_rig)):
+    for rn, rig in (("closed_form", cf), ("bundle_adjustment", ba_rig),
+                    ("bundle_adjustment_subframe_board", ref_s.rig)):
         for dn, d in (("rounded", det), ("subframe", det_s)):
             df = run_engine(d, rig, layout, EngineOptions(progress=False)).angles
             ang[f"{rn}/{dn}"] = {m: rmse_vs_truth(df, truth, m) for m in TRUTH_KEY if (df["method"] == m).any()}
