@@ -33,7 +33,8 @@ from .geometry.camera import undistort_to_normalized
 from .io.detections import Detections
 from .io.rig import Rig
 from .layout import DOFS, HandLayout, LayoutIndices
-from .rest import REST_MIN_CAMERAS, REST_WINDOW, RestReference, rest_relative_rotations, zero_series
+from .rest import (REST_MIN_CAMERAS, REST_WINDOW, RestReference, rest_reference, rest_relative_rotations,
+                   zero_series)
 from .pose import PackedPoses, PoseSolutions, _one_thread, corners_visible, solve_visible_poses
 from .selection import (
     STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_PREDICTED, STAGE_TIME, Override, across_cameras_from_normals,
@@ -325,16 +326,44 @@ def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOption
         parts["fused"].append(ang)
         nparts["fused"].append(n)
     out, ncam, zeros, rest = {}, {}, {}, {}
-    for method in options.methods:
+    # fused first: with zero="rest" its resting rotation also zeroes orient_mat (below)
+    for method in sorted(options.methods, key=lambda m: m != "fused"):
         ncam[method] = torch.cat(nparts[method])
         if method == "fused" and options.zero == "rest":  # relative rotation to rest (tensorhand.rest)
             out[method], info = rest_relative_rotations(J_fused, ncam[method], float(idx.handedness_sign))
             zeros[method] = info.first
+        elif method == "orient_mat" and options.zero == "rest" and "fused" in rest:
+            out[method], zeros[method], info = _zero_on_fused_rest(torch.cat(parts[method]), ncam[method],
+                                                                  rest["fused"])
         else:
             out[method], zeros[method], info = zero_series(torch.cat(parts[method]), ncam[method], options.zero)
         if info is not None:
             rest[method] = info
+    out, ncam, zeros = ({m: d[m] for m in options.methods} for d in (out, ncam, zeros))
     return (out, ncam, zeros, rest) if with_rest else (out, ncam, zeros)
+
+
+def _zero_on_fused_rest(angles: torch.Tensor, n_cameras: torch.Tensor,
+                        fused_rest: RestReference) -> tuple[torch.Tensor, torch.Tensor, RestReference]:
+    """orient-mat angles (F, J, 3) relative to the session's resting pose as the fused fit measured it.
+
+    orient-mat measures a joint only in frames where one camera sees both proximal markers; a joint can lack
+    such frames while the subject holds still, and its own resting window then falls in the movement (a
+    −50° bias on a whole DIP series of a rendered session). Both methods measure the same rotation
+    ``R_prxᵀ R_dis``, and the fused fit sees almost every joint at rest, so the fused resting rotation's angles
+    are the reference (Euler difference, as the paper's zero); series the fused fit has no rest for keep their
+    own window (:func:`tensorhand.rest.rest_reference`).
+    """
+    _, own = rest_reference(angles, n_cameras[..., None])
+    have = torch.isfinite(fused_rest.value_deg)
+    ref = torch.where(have, fused_rest.value_deg, own.value_deg)
+    pick = lambda a, b: torch.where(have, a, b)  # noqa: E731
+    info = RestReference(value_deg=ref, first=pick(fused_rest.first, own.first), last=pick(fused_rest.last, own.last),
+                         n_frames=pick(fused_rest.n_frames, own.n_frames),
+                         min_cameras=pick(fused_rest.min_cameras, own.min_cameras),
+                         spread_deg=pick(fused_rest.spread_deg, own.spread_deg),
+                         used=torch.where(have[None], fused_rest.used, own.used))
+    return angles - ref[None], info.first, info
 
 
 def _selected_block(st: SessionTensors, f0: int, f1: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

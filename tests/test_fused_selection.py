@@ -38,3 +38,26 @@ def test_predicted_stage_decides_what_the_paper_leaves_and_picks_the_true_soluti
     assert torch.equal(o.choice[newly], oracle[newly])
     assert ours.selection_report["undecided_fraction"] < 0.5 * paper.selection_report["undecided_fraction"]
     assert ours.selection_report["decided"]["predicted"] == int(pred.sum())
+
+
+def test_orient_mat_takes_the_fused_resting_reference_where_fused_has_one():
+    """A joint orient-mat measures only once the hand moves is zeroed on the fused fit's resting pose."""
+    from tensorhand.engine import _zero_on_fused_rest
+    from tensorhand.rest import rest_reference
+
+    F = 90
+    t = torch.arange(F, dtype=torch.float64)
+    truth = torch.where(t < 20, torch.zeros_like(t), 1.0 * (t - 20))  # rest, then flexes 1 deg/frame
+    absolute = (truth + 7.0)[:, None, None].repeat(1, 2, 3)  # the rest is at 7 deg absolute
+    fused_abs = absolute.clone()
+    om = absolute.clone()
+    om[:30, 0] = float("nan")  # joint 0: orient-mat sees it only from frame 30 on (moving)
+    n = torch.full((F, 2), 2)
+    _, fused_rest = rest_reference(fused_abs, n[..., None])
+    fused_rest.value_deg[1] = float("nan")  # joint 1: no fused rest -> orient-mat keeps its own window
+    rel, first, info = _zero_on_fused_rest(om, n, fused_rest)
+    assert torch.allclose(rel[30:, 0, 0], truth[30:])  # right despite no measurement at rest
+    assert first[0, 0] == 0 and first[1, 0] == 0
+    own, _ = rest_reference(om, n[..., None])
+    assert torch.allclose(rel[:, 1], own[:, 1], equal_nan=True)
+    assert info.used[:, 0].any(0).all() and torch.equal(info.used[:, 1], _.used[:, 1])

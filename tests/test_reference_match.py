@@ -141,6 +141,7 @@ def session(**kw):
 
 def run_both(det, rig, layout, **kw):
     kw.setdefault("methods", ("pos", "orient_x", "orient_mat"))  # the methods the reference implements (not fused)
+    kw.setdefault("fused_selection", False)  # the reference implements the paper's selection (Algorithms 1, 2)
     opts = EngineOptions(**kw)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
