@@ -115,6 +115,9 @@ class SessionTensors:
         decided_by: int8 (F, C, M) stage codes (:mod:`tensorhand.selection`).
         R_cam, T_cam: (C, 3, 3), (C, 3) extrinsics; registered: bool (C,).
         size_factor: (C,) s_j / s0.
+        fused: the fused segment poses of every frame, (F, S) :class:`tensorhand.fused.FusedPoses`, when
+            :func:`select_from_fused` fitted them (the fused method then reuses them; they belong to this
+            ``choice``: replace it and set ``fused=None``).
         K, dist: (C, 3, 3), (C, D) intrinsics; marker_size_mm: nominal side s0; undistort_iters: as
             :class:`EngineOptions` (the fused method reprojects the raw corners).
 
@@ -139,6 +142,7 @@ class SessionTensors:
     dist: torch.Tensor | None = None
     marker_size_mm: float = float("nan")
     undistort_iters: int = 20
+    fused: FU.FusedPoses | None = None
     _dense: PoseSolutions | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
@@ -494,11 +498,15 @@ def fused_angles(st: SessionTensors, idx: LayoutIndices,
     step = max(1, options.fused_chunk_frames)
     # many small ops per chunk: on the CPU one torch thread (several stall on a busy machine, see pose._one_thread)
     with _one_thread(dev.type == "cpu"):
-        R_off, t_off, _ = segment_offsets(st, idx, options.offset_frames, options.chunk_frames, options.fused_iters,
-                                          options.fused_huber_px, options.compile)
+        if st.fused is None:
+            R_off, t_off, _ = segment_offsets(st, idx, options.offset_frames, options.chunk_frames,
+                                              options.fused_iters, options.fused_huber_px, options.compile)
         for f0 in range(0, F, step):  # chunks bound the memory of the per-corner temporaries
-            fp = fused_poses(st, idx, (R_off, t_off), f0, min(F, f0 + step), options.fused_iters,
-                             options.fused_huber_px, options.compile)
+            if st.fused is not None:  # fitted by select_from_fused for this selection
+                fp = st.fused.slice(f0, min(F, f0 + step))
+            else:
+                fp = fused_poses(st, idx, (R_off, t_off), f0, min(F, f0 + step), options.fused_iters,
+                                 options.fused_huber_px, options.compile)
             a, n = FU.fused_joint_angles(fp.R, fp.n_cameras, jp, jd, float(idx.handedness_sign))
             Jr = fp.R[:, jp].transpose(-1, -2) @ fp.R[:, jd]
             angs.append(a)
@@ -512,7 +520,8 @@ def fused_angles(st: SessionTensors, idx: LayoutIndices,
     return torch.cat(angs), torch.cat(ns), torch.cat(Js)
 
 
-def select_from_fused(st: SessionTensors, idx: LayoutIndices, options: EngineOptions) -> SessionTensors:
+def select_from_fused(st: SessionTensors, idx: LayoutIndices, options: EngineOptions,
+                      keep_poses: bool = False) -> SessionTensors:
     """Decide the entries Algorithms 1 and 2 left undecided from the fused segment poses (SPEC §8).
 
     An entry is undecided when one camera sees the marker and no decided neighbour lies within ±δ frames. Its
@@ -522,11 +531,15 @@ def select_from_fused(st: SessionTensors, idx: LayoutIndices, options: EngineOpt
     Algorithm 2 then runs again, so that the neighbours of newly decided entries can follow. Only frames that
     hold an undecided entry of a registered camera are fitted.
 
+    With ``keep_poses`` every frame is fitted and the poses are kept in the result's ``fused`` (the fused
+    method then reuses them instead of fitting again; segments fitted by the two-hypothesis test keep the
+    winner's pose).
+
     Returns:
         The session tensors with the new ``choice`` and ``decided_by`` (stage ``STAGE_PREDICTED``).
     """
     und = st.visible & (st.choice < 0) & st.registered[None, :, None]
-    if not bool(und.any()):
+    if not bool(und.any()) and not keep_poses:
         return st
     dev = st.choice.device
     F, C, M = st.choice.shape
@@ -535,20 +548,22 @@ def select_from_fused(st: SessionTensors, idx: LayoutIndices, options: EngineOpt
     choice, decided_by = st.choice.clone(), st.decided_by.clone()
     step = max(1, options.fused_chunk_frames)
     frames_und = und.any(2).any(1)
+    kept: list[FU.FusedPoses] = []
     with _one_thread(dev.type == "cpu"):
         R_off, t_off, _ = segment_offsets(st, idx, options.offset_frames, options.chunk_frames, options.fused_iters,
                                           options.fused_huber_px, options.compile)
         for f0 in range(0, F, step):  # chunks bound the memory; chunks without undecided entries are skipped
             f1 = min(F, f0 + step)
-            if not bool(frames_und[f0:f1].any()):
+            if not keep_poses and not bool(frames_und[f0:f1].any()):
                 continue
             fp = fused_poses(st, idx, (R_off, t_off), f0, f1, options.fused_iters, options.fused_huber_px,
                              options.compile)
-            R_seg = torch.where(fp.ok[..., None, None], fp.R, torch.full_like(fp.R, float("nan")))  # (f, S, 3, 3)
             lost = ~fp.ok & (und[f0:f1][:, :, sp] | und[f0:f1][:, :, sd]).any(1)  # (f, S) no decided start
             if bool(lost.any()):
-                R_seg = torch.where(lost[..., None, None], _hypothesis_poses(st, idx, (R_off, t_off), f0, f1, und,
-                                                                             options), R_seg)
+                fp = FU.FusedPoses.where(lost, _hypothesis_poses(st, idx, (R_off, t_off), f0, f1, und, options), fp)
+            if keep_poses:
+                kept.append(fp)
+            R_seg = torch.where(fp.ok[..., None, None], fp.R, torch.full_like(fp.R, float("nan")))  # (f, S, 3, 3)
             Rc_t = st.R_cam.transpose(-1, -2)[None, :, None]  # (1, C, 1, 3, 3) RCS → camera
             pred = torch.full((f1 - f0, C, M, 3, 3), float("nan"), dtype=torch.float64, device=dev)
             pred[:, :, sp] = Rc_t @ R_seg[:, None]
@@ -562,19 +577,20 @@ def select_from_fused(st: SessionTensors, idx: LayoutIndices, options: EngineOpt
             decided_by[f0 + fi[new], ci[new], mi[new]] = STAGE_PREDICTED
     choice, it = select_along_time(st.normals, st.visible, choice, delta=options.delta)
     decided_by = torch.where((choice >= 0) & (decided_by == STAGE_NONE), STAGE_TIME, decided_by).to(torch.int8)
-    return replace(st, choice=choice, decided_by=decided_by, alg2_iterations=st.alg2_iterations + it)
+    return replace(st, choice=choice, decided_by=decided_by, alg2_iterations=st.alg2_iterations + it,
+                   fused=FU.FusedPoses.cat(kept) if keep_poses and kept else None)
 
 
 def _hypothesis_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Tensor, torch.Tensor],
                       f0: int, f1: int, und: torch.Tensor, options: EngineOptions,
-                      min_ratio: float = 1.5, min_gap_px: float = 0.2) -> torch.Tensor:
-    """Segment poses (f, S, 3, 3) for segments none of whose entries is decided: fit both hypotheses.
+                      min_ratio: float = 1.5, min_gap_px: float = 0.2) -> FU.FusedPoses:
+    """Segment poses (f, S) for segments none of whose entries is decided: fit both hypotheses.
 
     The fused fit starts from a decided solution; where a segment has none, it is fitted twice, from every
     undecided entry's solution 0 and from its solution 1, and the hypothesis whose fit reprojects clearly
     better (RMS lower by ``min_ratio`` and ``min_gap_px``) is kept: the segment's other marker, or another
     camera, disagrees with the wrong one. NaN where neither is clearly better (e.g. one marker in one camera:
-    both solutions reproject its four corners about equally — the IPPE ambiguity itself).
+    both solutions reproject its four corners about equally — the IPPE ambiguity itself; ``ok`` False).
     """
     fits = []
     for v in (0, 1):
@@ -586,8 +602,10 @@ def _hypothesis_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[tor
     rb = torch.where(b.ok, b.rms_px, torch.full_like(b.rms_px, float("inf")))
     a_wins = (rb > min_ratio * ra) & (rb > ra + min_gap_px)
     b_wins = (ra > min_ratio * rb) & (ra > rb + min_gap_px)
-    nan = torch.full_like(a.R, float("nan"))
-    return torch.where(a_wins[..., None, None], a.R, torch.where(b_wins[..., None, None], b.R, nan))
+    neither = FU.FusedPoses.where(torch.ones_like(a.ok), a, a)
+    neither.R = torch.full_like(a.R, float("nan"))
+    neither.ok = torch.zeros_like(a.ok)
+    return FU.FusedPoses.where(a_wins, a, FU.FusedPoses.where(b_wins, b, neither))
 
 
 def _angles_block(Rpk: torch.Tensor, tpk: torch.Tensor, slot: torch.Tensor, choice: torch.Tensor,
@@ -728,7 +746,7 @@ def run_engine(
                              f"orient_mat {A.ORIENT_MAT_VARIANTS}, fused {FUSED_VARIANTS}")
     st, msgs = prepare(det, rig, layout, opt, source)
     if opt.fused_selection:
-        st = select_from_fused(st, layout.indices(st.marker_ids), opt)
+        st = select_from_fused(st, layout.indices(st.marker_ids), opt, keep_poses="fused" in opt.methods)
     ang, ncam, zeros, rest = compute_angles(st, layout, opt, with_rest=True)
     report = selection_report(st.visible, st.decided_by, st.camera_names, st.marker_ids,
                               alg2_iterations=st.alg2_iterations, delta=opt.delta)

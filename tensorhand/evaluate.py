@@ -95,7 +95,7 @@ def selection_accuracy(st: SessionTensors, oracle: torch.Tensor, min_separation_
 
 def oracle_angles(result: EngineResult, oracle: torch.Tensor, options: EngineOptions, with_rest: bool = False):
     """Angles with the oracle's choice for every entry (the best any selection could do)."""
-    st = replace(result.session, choice=oracle)
+    st = replace(result.session, choice=oracle, fused=None)  # fused poses belong to the engine's own choice
     return compute_angles(st, result.layout, options, with_rest=with_rest)
 
 

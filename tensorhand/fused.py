@@ -75,6 +75,25 @@ class FusedPoses:
     rot_std_deg: torch.Tensor
     ok: torch.Tensor
 
+    def _fields(self) -> tuple[torch.Tensor, ...]:
+        return (self.R, self.t, self.n_cameras, self.rms_px, self.rot_std_deg, self.ok)
+
+    def slice(self, f0: int, f1: int) -> "FusedPoses":
+        """The poses of frames f0…f1−1 (leading frame axis)."""
+        return FusedPoses(*(x[f0:f1] for x in self._fields()))
+
+    @staticmethod
+    def cat(parts: "list[FusedPoses]") -> "FusedPoses":
+        """Blocks of frames joined along the leading frame axis."""
+        return FusedPoses(*(torch.cat(xs) for xs in zip(*(p._fields() for p in parts))))
+
+    @staticmethod
+    def where(mask: torch.Tensor, a: "FusedPoses", b: "FusedPoses") -> "FusedPoses":
+        """Per problem (``mask`` shaped like ``ok``), the poses of ``a`` where True, else ``b``."""
+        def w(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+            return torch.where(mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim)), x, y)
+        return FusedPoses(*(w(x, y) for x, y in zip(a._fields(), b._fields())))
+
     def reshape(self, *lead: int) -> "FusedPoses":
         """The same poses with leading shape ``lead`` (e.g. ``(F, S)``)."""
         n = len(self.ok.shape)
