@@ -15,7 +15,8 @@ import numpy as np
 
 from .angles import ORIENT_MAT_VARIANTS, VECTOR_VARIANTS
 from .engine import EngineOptions, compute_angles, run_engine
-from .evaluate import angle_errors, oracle_angles, oracle_choice, rmse_table, selection_accuracy, truth_angles
+from .evaluate import (angle_errors, oracle_angles, oracle_choice, rest_relative_truth, rmse_table, selection_accuracy,
+                       truth_angles)
 from .intercalib import calibrate_rig_from_board
 from .io.rig import CameraModel, Rig
 
@@ -95,6 +96,12 @@ def run_accuracy(cfg, extrinsics: str = "board", device: str = "cpu", board_fram
         o = replace(opt, methods=(method,), variants={method: variant})
         ang, _, zeros, rest = compute_angles(res.session, sim.layout, o, with_rest=True)
         oang, _, ozeros, orest = oracle_angles(res, oracle, o, with_rest=True)
+        if method == "fused" and o.zero == "rest":  # relative rotations to rest: the truth's own
+            errors[(method, variant)] = ang[method].cpu().numpy() - rest_relative_truth(
+                sim.truth, sim.layout, _used(rest, method))
+            oracle_errors[(method, variant)] = oang[method].cpu().numpy() - rest_relative_truth(
+                sim.truth, sim.layout, _used(orest, method))
+            continue
         tru = truth_angles(sim.truth, method, variant)
         errors[(method, variant)] = angle_errors(ang[method].cpu().numpy(), tru, zeros[method].cpu().numpy(),
                                                  _used(rest, method))
@@ -139,7 +146,7 @@ def format_report(rep: dict[str, Any]) -> str:
     s, sr = rep["selection"], rep["selection_report"]
     d = sr["decided"]
     lines.append(f"\nselection: {sr['n_visible']} visible entries; Algorithm 1 {d['across_cameras']}, "
-                 f"Algorithm 2 {d['along_time']}, undecided {d['undecided']} ({100 * sr['undecided_fraction']:.2f} %)")
+                 f"Algorithm 2 {d['along_time']}, from the fused poses {d.get('predicted', 0)}, undecided {d['undecided']} ({100 * sr['undecided_fraction']:.2f} %)")
     lines.append(f"  entries whose solutions differ by > {s['min_separation_deg']:g} deg: {s['separated_decided']} "
                  f"decided, {100 * s['accuracy']:.2f} % pick the solution closer to the truth")
     lines.append("\nerror against the truth of the marker poses (deg; relative to the resting pose):")

@@ -16,7 +16,7 @@ import torch
 from .engine import EngineOptions, EngineResult, SessionTensors, compute_angles
 from .layout import DOFS
 
-__all__ = ["truth_angles", "angle_errors", "oracle_choice", "selection_accuracy", "oracle_angles", "rmse_table"]
+__all__ = ["truth_angles", "rest_relative_truth", "angle_errors", "oracle_choice", "selection_accuracy", "oracle_angles", "rmse_table"]
 
 
 def truth_angles(truth: dict[str, np.ndarray], method: str, variant: str) -> np.ndarray:
@@ -55,6 +55,38 @@ def angle_errors(
         ref = np.take_along_axis(t, np.clip(z, 0, None)[None], 0)[0]
         t = t - np.where(z >= 0, ref, np.nan)[None]
     return engine_deg - t
+
+
+def rest_relative_truth(truth: dict[str, np.ndarray], layout, used: np.ndarray | None) -> np.ndarray:
+    """The true joint rotations relative to their resting rotation, as YZX angles (F, J, 3) deg.
+
+    The truth side of the fused method's zero (``yzx(J_restᵀ J)``, :func:`tensorhand.rest.rest_relative_rotations`)
+    computed from the simulator's true marker rotations with its own numpy decomposition
+    (:func:`tensorhand.synth.truth.orient_mat_angles`): ``J = R_prxᵀ R_dis`` of the two segments' proximal
+    markers, ``J_rest`` their chordal mean over the frames the engine used for its resting reference
+    (``used`` (F, J, 3) bool; None = frame 0), projected to SO(3) by SVD.
+    """
+    from .synth.truth import orient_mat_angles
+
+    R = np.asarray(truth["R_marker"], dtype=np.float64)  # (F, M, 3, 3) marker → common frame
+    idx = layout.indices([int(m) for m in truth["marker_ids"]])
+    mp = np.asarray(idx.seg_prox)[np.asarray(idx.joint_prox)]
+    md = np.asarray(idx.seg_prox)[np.asarray(idx.joint_dist)]
+    J = np.einsum("fjba,fjbc->fjac", R[:, mp], R[:, md])  # (F, J, 3, 3)
+    F, NJ = J.shape[:2]
+    w = np.zeros((F, NJ), bool)
+    if used is None:
+        w[0] = True
+    else:
+        w = np.asarray(used, bool).any(-1)
+    Jm = np.einsum("fj,fjab->jab", w.astype(np.float64), J) / np.maximum(w.sum(0), 1)[:, None, None]
+    U, _, Vt = np.linalg.svd(Jm)
+    d = np.sign(np.linalg.det(U @ Vt))
+    J_rest = U @ (np.eye(3) * np.stack([np.ones_like(d), np.ones_like(d), d], -1)[:, None, :]) @ Vt
+    out = orient_mat_angles(np.broadcast_to(J_rest[None], J.shape), J, float(truth.get("handedness_sign", 1.0))
+                            if "handedness_sign" in truth else float(layout.handedness_sign))
+    out[:, ~w.any(0)] = np.nan
+    return out
 
 
 def oracle_choice(st: SessionTensors, R_true_cam: np.ndarray | torch.Tensor) -> torch.Tensor:
