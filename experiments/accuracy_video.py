@@ -231,7 +231,8 @@ def markdown(res: dict) -> str:
     for c in s["selection"]:
         y = s["sync"].get(c, {})
         u = s["selection"][c]
-        rs = "yes" if s["corners"].get(c, {}).get("truth_basis") == ["reference_frame_times"] else "no"
+        tb = s["corners"].get(c, {}).get("truth_basis") or []
+        rs = {("reference_frame_times",): "yes", ("camera_frame_times",): "no"}.get(tuple(tb), "some seeds")
         L.append(f"| {c} | {_f(y.get('used_max_abs_frames'), 3)} | {_f(y.get('exact_max_abs_frames'), 4)} | {rs} | "
                  f"{_f(u['undecided_pct_mean'], 3)} / {_f(u['undecided_pct_max'], 3)} |")
     L += ["", "## Runs", "", "| seed | config | code (git HEAD at the process run) | process wall s |",
