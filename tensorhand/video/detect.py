@@ -125,7 +125,7 @@ def make_detector(settings: DetectorSettings = DetectorSettings()) -> "cv2.aruco
 
 def detect_markers(
     gray: np.ndarray, detector: "cv2.aruco.ArucoDetector", marker_ids: Sequence[int], downscale: float = 1.0,
-    corner_refinement: str = "subpix",
+    corner_refinement: str | None = None,
 ) -> np.ndarray:
     """Detect markers in one image and scatter them into the fixed marker axis.
 
@@ -139,7 +139,11 @@ def detect_markers(
         corner_refinement: ``"edges"`` refines OpenCV's corners with
             :func:`~tensorhand.video.corners.refine_corners_edges` on the full-resolution
             image (after ``downscale`` too); markers whose edge fit is degenerate keep
-            OpenCV's corners. Other values: the detector's own refinement only.
+            OpenCV's corners. Other values: the detector's own refinement only. None (default):
+            ``"edges"`` when the detector does no OpenCV refinement of its own (as
+            :func:`make_detector` builds it for the default ``DetectorSettings()``), else the
+            detector's corners as they are — so a detector from :func:`make_detector` gives the
+            corners its settings ask for without repeating the setting here.
 
     Returns:
         float32 (M, 4, 2) corners, NaN where a marker was not found. A marker ID
@@ -150,6 +154,9 @@ def detect_markers(
     d = float(downscale)
     img = gray if d <= 1 else cv2.resize(gray, (int(round(gray.shape[1] / d)), int(round(gray.shape[0] / d))),
                                          interpolation=cv2.INTER_AREA)
+    if corner_refinement is None:
+        none = detector.getDetectorParameters().cornerRefinementMethod == cv2.aruco.CORNER_REFINE_NONE
+        corner_refinement = "edges" if none else "opencv"
     corners, ids, _ = detector.detectMarkers(img)
     if ids is None or len(corners) == 0:
         return out
