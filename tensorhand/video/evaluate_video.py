@@ -303,9 +303,17 @@ def evaluate_process_output(out_dir: str | Path, render_dir: str | Path, head_on
     arrays, present = angle_arrays(df, joints, F), series_present(df, joints)
     bone = relative_truth(truth["joint_angles_kinematic"])
     rows = []
+    layout = None
     for (m, v), est in arrays.items():
         key = marker_truth_key(m, v, truth.keys())
         mt = relative_truth(_pad3(truth[key]))
+        if m == "fused":  # fused reports the rotation relative to rest: its truth is the true one (frame 0)
+            from ..evaluate import rest_relative_truth
+            from ..layout import load_layout
+
+            sc = info.get("sim_config", {})
+            layout = layout or load_layout(sc.get("layout") or f"{sc.get('handedness', 'right')}_hand")
+            mt, key = rest_relative_truth(truth, layout, None), "R_marker (rotation relative to frame 0)"
         # bone_floor: the method's own definition on the TRUE marker poses against the bone truth
         # (what a perfect measurement of that definition would score against the bones)
         for tname, e, t in (("marker", est, mt), ("bone", est, bone), ("bone_floor", mt, bone)):
