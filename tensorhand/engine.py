@@ -437,9 +437,10 @@ def segment_offsets(st: SessionTensors, idx: LayoutIndices, max_frames: int = 10
 
 def _fit_segments(st: SessionTensors, prox: torch.Tensor, dist: torch.Tensor | None,
                   offsets: tuple[torch.Tensor, torch.Tensor] | None, f0: int, f1: int, iters: int, huber_px: float,
-                  compile: bool) -> FU.FusedPoses:
+                  compile: bool, only: torch.Tensor | None = None) -> FU.FusedPoses:
     """Rigid poses (f, S) of marker sets: each segment's markers ``prox`` (S,) and ``dist`` (S,) slots with the
-    offsets, or the markers ``prox`` alone (``dist`` None: single-marker multi-view fits)."""
+    offsets, or the markers ``prox`` alone (``dist`` None: single-marker multi-view fits). ``only``: bool (f, S),
+    fit just these problems (the others get no observations: NaN, not ok)."""
     if st.K is None or st.dist is None:
         raise InputError("the session tensors carry no intrinsics (K, dist): build them with prepare()")
     S = prox.shape[0]
@@ -457,6 +458,8 @@ def _fit_segments(st: SessionTensors, prox: torch.Tensor, dist: torch.Tensor | N
     seen = (vis & reg)[:, :, both]  # (f, C, S, 2)
     if dist is None:
         seen = seen & torch.tensor([True, False], device=dev)
+    if only is not None:
+        seen = seen & only[:, None, :, None]
     ok = seen & dec[:, :, both]
     R0, t0 = FU.initial_segment_poses(R[:, :, both], t[:, :, both], ok, R_off, t_off, st.R_cam, st.T_cam)
     f = vis.shape[0]
@@ -472,16 +475,18 @@ def _fit_segments(st: SessionTensors, prox: torch.Tensor, dist: torch.Tensor | N
 
 
 def fused_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Tensor, torch.Tensor],
-                f0: int, f1: int, iters: int = 3, huber_px: float = 1.0, compile: bool = False) -> FU.FusedPoses:
+                f0: int, f1: int, iters: int = 3, huber_px: float = 1.0, compile: bool = False,
+                only: torch.Tensor | None = None) -> FU.FusedPoses:
     """Fused segment poses (:func:`tensorhand.fused.fuse_segment_poses`) of frames f0…f1−1, (f, S).
 
     Inputs: the raw corners of each segment's two markers in every registered camera (undistorted here, with
     the session's intrinsics), the selected IPPE solutions as the starting point, the rig, and the markers'
     offsets on their segments (:func:`segment_offsets`). Cameras without extrinsics do not contribute.
+    ``only``: bool (f, S), fit just these (frame, segment) problems.
     """
     dev = st.choice.device
     return _fit_segments(st, torch.as_tensor(idx.seg_prox, device=dev), torch.as_tensor(idx.seg_dist, device=dev),
-                         offsets, f0, f1, iters, huber_px, compile)
+                         offsets, f0, f1, iters, huber_px, compile, only)
 
 
 _UNDISTORT_KERNEL = CompiledOrEager(undistort_to_normalized, "the fused method's undistortion")
@@ -560,7 +565,8 @@ def select_from_fused(st: SessionTensors, idx: LayoutIndices, options: EngineOpt
                              options.compile)
             lost = ~fp.ok & (und[f0:f1][:, :, sp] | und[f0:f1][:, :, sd]).any(1)  # (f, S) no decided start
             if bool(lost.any()):
-                fp = FU.FusedPoses.where(lost, _hypothesis_poses(st, idx, (R_off, t_off), f0, f1, und, options), fp)
+                fp = FU.FusedPoses.where(lost, _hypothesis_poses(st, idx, (R_off, t_off), f0, f1, und, options, lost),
+                                         fp)
             if keep_poses:
                 kept.append(fp)
             R_seg = torch.where(fp.ok[..., None, None], fp.R, torch.full_like(fp.R, float("nan")))  # (f, S, 3, 3)
@@ -582,11 +588,12 @@ def select_from_fused(st: SessionTensors, idx: LayoutIndices, options: EngineOpt
 
 
 def _hypothesis_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Tensor, torch.Tensor],
-                      f0: int, f1: int, und: torch.Tensor, options: EngineOptions,
+                      f0: int, f1: int, und: torch.Tensor, options: EngineOptions, lost: torch.Tensor,
                       min_ratio: float = 1.5, min_gap_px: float = 0.2) -> FU.FusedPoses:
     """Segment poses (f, S) for segments none of whose entries is decided: fit both hypotheses.
 
-    The fused fit starts from a decided solution; where a segment has none, it is fitted twice, from every
+    The fused fit starts from a decided solution; where a segment has none (``lost`` (f, S): only those
+    problems are fitted), it is fitted twice, from every
     undecided entry's solution 0 and from its solution 1, and the hypothesis whose fit reprojects clearly
     better (RMS lower by ``min_ratio`` and ``min_gap_px``) is kept: the segment's other marker, or another
     camera, disagrees with the wrong one. NaN where neither is clearly better (e.g. one marker in one camera:
@@ -596,7 +603,7 @@ def _hypothesis_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[tor
     for v in (0, 1):
         ch = torch.where(und, torch.full_like(st.choice, v), st.choice)
         fits.append(fused_poses(replace(st, choice=ch), idx, offsets, f0, f1, options.fused_iters,
-                                options.fused_huber_px, options.compile))
+                                options.fused_huber_px, options.compile, only=lost))
     a, b = fits
     ra = torch.where(a.ok, a.rms_px, torch.full_like(a.rms_px, float("inf")))
     rb = torch.where(b.ok, b.rms_px, torch.full_like(b.rms_px, float("inf")))
