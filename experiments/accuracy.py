@@ -77,7 +77,7 @@ def main(argv=None) -> int:
                      f"| {t['oracle_rmse_deg']:.2f} | {t['p95_abs_deg']:.2f} |")
     lines += [
         "",
-        f"Selection (Algorithms 1 + 2): undecided {100 * sel['undecided_fraction']:.2f} % of visible entries "
+        f"Selection (Algorithms 1 + 2, then the fused-pose stage): undecided {100 * sel['undecided_fraction']:.2f} % of visible entries "
         f"(max {100 * sel['undecided_fraction_max']:.2f} %); on entries whose two solutions differ by more than "
         f"5 deg, {100 * sel['accuracy']:.2f} % (min {100 * sel['accuracy_min']:.2f} %) pick the solution closer to "
         "the truth.",

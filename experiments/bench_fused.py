@@ -8,7 +8,9 @@ Same simulated input (``tensorhand.synth``, C = 5 cameras, M = 40 markers, 0.3 p
      angle methods, table, report);
    * *fused*: ``compute_angles`` of ``fused`` alone on the same session tensors (marker offsets from the
      session, the fit in chunks, angles, zero reference);
-   and their ratio (target ≤ 3).
+   * *default*: ``run_engine`` with the defaults (the fused selection stage, whose fit the fused method reuses,
+     and the four methods);
+   and the ratios fused / rest (target ≤ 3) and default / rest. *rest* runs without the fused selection stage.
 2. ``--big-frames`` (default 100,000) through ``run_engine`` with the default methods (fused included) in a
    fresh child process: wall time and peak RSS (``ru_maxrss`` of the child: input, torch and every tensor).
    The input is simulated in another child and handed over as ``detections.npz`` in a temporary folder.
@@ -78,9 +80,12 @@ def bench_ratio(args) -> dict:
     sess = simulate_session(SimConfig(n_frames=args.frames, n_cameras=args.cameras, seed=args.seed))
     det, rig, layout = sess.detections, sess.rig, sess.layout
     opt = EngineOptions(device=args.device, compile=args.compile)
-    rest_opt, fused_opt = replace(opt, methods=REST), replace(opt, methods=("fused",))
+    # rest: the engine without anything fused (the paper's selection); fused: the fused method alone on those
+    # session tensors; default: the whole default engine (fused selection stage + the four methods)
+    rest_opt = replace(opt, methods=REST, fused_selection=False)
+    fused_opt = replace(opt, methods=("fused",))
     warm = _warm(det, rig, layout, opt) if args.compile else 0.0
-    rest, fused = [], []
+    rest, fused, full = [], [], []
     for _ in range(args.repeat):
         _sync(args.device)
         t0 = time.perf_counter()
@@ -90,11 +95,17 @@ def bench_ratio(args) -> dict:
         compute_angles(res.session, layout, fused_opt)
         _sync(args.device)
         t2 = time.perf_counter()
+        run_engine(det, rig, layout, opt)
+        _sync(args.device)
+        t3 = time.perf_counter()
         rest.append(t1 - t0)
         fused.append(t2 - t1)
+        full.append(t3 - t2)
     return {"frames": args.frames, "cameras": det.shape[1], "markers": det.shape[2],
             "visible_fraction": float(det.visible.mean()), "rest_s": min(rest), "fused_s": min(fused),
-            "ratio": min(fused) / min(rest), "rest_runs_s": rest, "fused_runs_s": fused, "warmup_s": warm}
+            "ratio": min(fused) / min(rest), "default_engine_s": min(full),
+            "default_over_rest": min(full) / min(rest), "rest_runs_s": rest, "fused_runs_s": fused,
+            "default_runs_s": full, "warmup_s": warm}
 
 
 def _child_generate(args) -> None:
@@ -163,7 +174,8 @@ def main(argv=None) -> int:
         ratio = bench_ratio(a) if a.frames > 0 else None
     if ratio:
         print(f"{ratio['frames']} frames x {ratio['cameras']} cameras x {ratio['markers']} markers: rest of the "
-              f"engine {ratio['rest_s']:.2f} s, fused {ratio['fused_s']:.2f} s, ratio {ratio['ratio']:.2f} "
+              f"engine {ratio['rest_s']:.2f} s, fused {ratio['fused_s']:.2f} s, ratio {ratio['ratio']:.2f}; "
+              f"the default engine {ratio['default_engine_s']:.2f} s ({ratio['default_over_rest']:.2f}x the rest) "
               f"(compile={a.compile}, {torch.get_num_threads()} threads)", flush=True)
     big = bench_big(a) if a.big_frames > 0 else None
     if big:
