@@ -26,6 +26,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -259,8 +260,9 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="one seed, short videos")
     ap.add_argument("--variant", action="append", default=[], metavar='NAME="--flag ..."',
                     help="an extra configuration: process with these CLI flags (repeatable)")
-    ap.add_argument("--work", type=Path, default=Path("/work/renders/accuracy_video"),
-                    help="where rendered sessions and process outputs are cached")
+    ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "tensorhand_accuracy_video",
+                    help="where rendered sessions and process outputs are cached (default: under the system's "
+                         "temporary folder; this project's runs used /work/renders/accuracy_video)")
     ap.add_argument("--reuse-process", action="store_true",
                     help="reuse complete process outputs (process_report.json written) in the work folder "
                          "(default: rerun process on this code)")
