@@ -23,6 +23,7 @@ even count is the lower of the two middle values (torch's ``nanmedian``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -96,12 +97,17 @@ def rest_reference(
     delay = 2 * window if max_delay is None else int(max_delay)
     F = angles.shape[0]
     S = angles.shape[1:]
-    A = angles.reshape(F, -1)
+    if F == 0:  # nothing measured: NaN references, no window
+        none = torch.full(tuple(S), -1, dtype=torch.long, device=angles.device)
+        nan = torch.full(tuple(S), float("nan"), dtype=angles.dtype, device=angles.device)
+        return angles, RestReference(nan, none, none.clone(), torch.zeros_like(none), torch.zeros_like(none),
+                                     nan.clone(), torch.zeros(angles.shape, dtype=torch.bool, device=angles.device))
+    A = angles.reshape(F, math.prod(S))
     fin = torch.isfinite(A)
     if n_cameras is None:
         good = fin
     else:
-        N = torch.as_tensor(n_cameras, device=angles.device).expand(angles.shape).reshape(F, -1)
+        N = torch.as_tensor(n_cameras, device=angles.device).expand(angles.shape).reshape(F, math.prod(S))
         good = fin & (N >= min_cameras)
     none = torch.full((A.shape[1],), -1, dtype=torch.long, device=A.device)
     has_any, has_good = fin.any(0), good.any(0)
@@ -114,8 +120,8 @@ def rest_reference(
     cand = mask & (frames >= first[None]) & (frames < first[None] + span)
     used = cand & (torch.cumsum(cand.to(torch.int32), 0) <= window)
     masked = torch.where(used, A, torch.full_like(A, float("nan")))
-    ref = masked.nanmedian(0).values if F > 0 else torch.full((A.shape[1],), float("nan"), dtype=A.dtype)
-    spread = (masked - ref[None]).abs().nanmedian(0).values if F > 0 else ref
+    ref = masked.nanmedian(0).values
+    spread = (masked - ref[None]).abs().nanmedian(0).values
     last = torch.where(has_any, torch.where(used, frames, torch.full_like(frames, -1)).amax(0), none)
     mc = torch.where(use_good, torch.full_like(none, int(min_cameras) if n_cameras is not None else 1),
                      torch.where(has_any, torch.ones_like(none), torch.zeros_like(none)))
@@ -190,7 +196,7 @@ def rest_relative_rotations(
     absolute = torch.rad2deg(yzx_angles(J)) * flip  # (F, J, 3)
     n = None if n_cameras is None else n_cameras[..., None]
     _, info = rest_reference(absolute, n, window=window, min_cameras=min_cameras)
-    used = info.used.all(-1) if J.shape[0] else info.used.any(-1)  # (F, J): the DOFs share their frames
+    used = info.used.all(-1)  # (F, J): the DOFs of a joint share their frames
     Jsum = torch.where(used[..., None, None], J, torch.zeros_like(J)).sum(0)
     J_rest = project_to_so3(Jsum / used.sum(0).clamp(min=1)[:, None, None])
     J_rest = torch.where(used.any(0)[:, None, None], J_rest, torch.full_like(J_rest, float("nan")))

@@ -147,3 +147,9 @@ def test_rest_relative_rotations_remove_a_large_resting_rotation():
     Jn = torch.cat([J, torch.full_like(J, float("nan"))], 1)
     rel_n, info_n = rest_relative_rotations(Jn, None)
     assert torch.isnan(rel_n[:, 1]).all() and torch.isnan(info_n.value_deg[1]).all()
+
+
+def test_empty_session():
+    rel, info = rest_reference(torch.zeros(0, 2, 3, dtype=torch.float64))
+    assert rel.shape == (0, 2, 3) and (info.first == -1).all() and (info.last == -1).all()
+    assert torch.isnan(info.value_deg).all()
