@@ -609,9 +609,7 @@ def _hypothesis_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[tor
     rb = torch.where(b.ok, b.rms_px, torch.full_like(b.rms_px, float("inf")))
     a_wins = (rb > min_ratio * ra) & (rb > ra + min_gap_px)
     b_wins = (ra > min_ratio * rb) & (ra > rb + min_gap_px)
-    neither = FU.FusedPoses.where(torch.ones_like(a.ok), a, a)
-    neither.R = torch.full_like(a.R, float("nan"))
-    neither.ok = torch.zeros_like(a.ok)
+    neither = replace(a, R=torch.full_like(a.R, float("nan")), ok=torch.zeros_like(a.ok))
     return FU.FusedPoses.where(a_wins, a, FU.FusedPoses.where(b_wins, b, neither))
 
 

@@ -83,8 +83,8 @@ def rest_relative_truth(truth: dict[str, np.ndarray], layout, used: np.ndarray |
     U, _, Vt = np.linalg.svd(Jm)
     d = np.sign(np.linalg.det(U @ Vt))
     J_rest = U @ (np.eye(3) * np.stack([np.ones_like(d), np.ones_like(d), d], -1)[:, None, :]) @ Vt
-    out = orient_mat_angles(np.broadcast_to(J_rest[None], J.shape), J, float(truth.get("handedness_sign", 1.0))
-                            if "handedness_sign" in truth else float(layout.handedness_sign))
+    hs = float(truth["handedness_sign"]) if "handedness_sign" in truth else float(layout.handedness_sign)
+    out = orient_mat_angles(np.broadcast_to(J_rest[None], J.shape), J, hs)
     out[:, ~w.any(0)] = np.nan
     return out
 

@@ -58,6 +58,6 @@ def test_orient_mat_takes_the_fused_resting_reference_where_fused_has_one():
     rel, first, info = _zero_on_fused_rest(om, n, fused_rest)
     assert torch.allclose(rel[30:, 0, 0], truth[30:])  # right despite no measurement at rest
     assert first[0, 0] == 0 and first[1, 0] == 0
-    own, _ = rest_reference(om, n[..., None])
+    own, own_info = rest_reference(om, n[..., None])
     assert torch.allclose(rel[:, 1], own[:, 1], equal_nan=True)
-    assert info.used[:, 0].any(0).all() and torch.equal(info.used[:, 1], _.used[:, 1])
+    assert info.used[:, 0].any(0).all() and torch.equal(info.used[:, 1], own_info.used[:, 1])

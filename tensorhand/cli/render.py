@@ -49,18 +49,12 @@ def run(args: argparse.Namespace) -> int:
         sim["focal_px"] = args.focal_px or base_f * W / base_W
     elif args.focal_px is not None:
         sim["focal_px"] = args.focal_px
-    if args.marker_mm is not None:
-        sim["marker_size_mm"] = args.marker_mm
-    if args.distance_mm is not None:
-        sim["camera_distance_mm"] = args.distance_mm
+    sim.update({k: v for k, v in (("marker_size_mm", args.marker_mm), ("camera_distance_mm", args.distance_mm))
+                if v is not None})
     cfg = make_cfg(**sim)
     ren: dict = {"seed": args.seed}
-    if args.frames is not None:
-        ren["n_frames"] = args.frames
-    if args.board_frames is not None:
-        ren["board_frames"] = args.board_frames
-    if args.checker_frames is not None:
-        ren["checker_frames"] = args.checker_frames
+    ren.update({k: v for k, v in (("n_frames", args.frames), ("board_frames", args.board_frames),
+                                  ("checker_frames", args.checker_frames)) if v is not None})
     cal = [c.strip() for c in args.calibrate_from_video.split(",") if c.strip()]
     if cal:
         ren["calibrate_from_video"] = "all" if cal == ["all"] else cal
