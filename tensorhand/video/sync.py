@@ -11,28 +11,42 @@ than in the reference's, i.e. camera j started recording earlier, and session
 frame k (= reference frame k) is camera j's frame ``k + offset_j`` with
 ``offset_j = round(lag_j · fps / sample_rate) > 0``.
 
-Confidence: peak-to-sidelobe ratio, ``(peak − mean) / std`` of the correlation
-outside ±``exclude_s`` around the peak. A clap in noise gives values of 20 and
-more; unrelated signals stay around 5. Results below ``min_confidence`` are
-refused (:class:`~tensorhand.errors.InputError` naming camera and file) unless
-``allow_low_confidence``.
+Confidence: the *peak ratio*, the correlation's highest value over its highest
+value outside ±10 ms of that peak. Two recordings of one take share the
+waveform: one peak stands far above the rest. Two different takes that both
+start with claps share only the claps' envelopes: the correlation holds a
+cluster of random peaks where the envelopes line up, its top barely above the
+next one, although its peak-to-sidelobe ratio ``(peak − mean) / std`` (gated
+before, still reported as ``psr``) is as high as that of a weak true match.
+The default threshold comes from rendered sessions
+(experiments/results/sync_confidence.md: same take ≥ 2.1 with synthetic noise,
+reverberation and band-limiting, ≥ 10 without; different takes ≤ 1.8).
+Results below ``min_confidence`` are refused
+(:class:`~tensorhand.errors.InputError` naming both cameras and files) unless
+``allow_low_confidence``; so is an offset that leaves less than
+``min_overlap`` of the shorter recording overlapping the other, and a silent
+audio track.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
-
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..errors import InputError
-from .media import read_audio_mono
+from .media import probe_video, read_audio_mono
 
-__all__ = ["gcc_phat", "SyncResult", "audio_offsets", "DEFAULT_MIN_CONFIDENCE"]
+__all__ = ["gcc_phat", "peak_ratio", "overlap_fraction", "SyncResult", "audio_offsets", "DEFAULT_MIN_CONFIDENCE",
+           "DEFAULT_MIN_OVERLAP"]
 
-#: Default peak-to-sidelobe ratio below which an offset is refused.
-DEFAULT_MIN_CONFIDENCE = 8.0
+#: Default peak ratio (highest correlation peak / highest value outside ±10 ms of it) below which an
+#: offset is refused; chosen from experiments/results/sync_confidence.md.
+DEFAULT_MIN_CONFIDENCE = 2.0
+
+#: Default least fraction of the shorter recording that must overlap the other at the found offset.
+DEFAULT_MIN_OVERLAP = 0.5
 
 
 def gcc_phat(
@@ -74,6 +88,43 @@ def gcc_phat(
     return lag, psr, cc
 
 
+def peak_ratio(cc: np.ndarray, exclude: int) -> float:
+    """The highest value of a correlation over its highest value outside ±``exclude`` samples of it.
+
+    Args:
+        cc: float (N,) correlation (from :func:`gcc_phat`).
+        exclude: guard band (samples) either side of the peak.
+
+    Returns:
+        The ratio (≥ 1 for a positive peak); 0 when the correlation has no positive
+        peak (silence), inf when nothing lies outside the guard band.
+    """
+    cc = np.asarray(cc, np.float64)
+    i = int(np.argmax(cc))
+    if not cc[i] > 0:
+        return 0.0
+    mask = np.ones(len(cc), bool)
+    mask[max(0, i - exclude): i + exclude + 1] = False
+    if not mask.any():
+        return float("inf")
+    second = float(cc[mask].max())
+    return float(cc[i] / second) if second > 0 else float("inf")
+
+
+def overlap_fraction(lag_s: float, duration_x_s: float, duration_ref_s: float) -> float:
+    """Fraction of the shorter of two recordings that overlaps the other at lag ``lag_s``.
+
+    Convention: ``x(t) ≈ ref(t − lag)`` (as :func:`gcc_phat`): the reference's
+    time u is x's time u + lag, so the common stretch in x's time is
+    [max(0, lag), min(D_x, D_ref + lag)].
+    """
+    shorter = min(duration_x_s, duration_ref_s)
+    if not shorter > 0:
+        return 0.0
+    common = min(duration_x_s, duration_ref_s + lag_s) - max(0.0, lag_s)
+    return float(max(common, 0.0) / shorter)
+
+
 @dataclass
 class SyncResult:
     """Per-camera audio offsets.
@@ -82,8 +133,10 @@ class SyncResult:
         offsets: camera → integer frame offset (session frame k = camera frame k + offset).
         lags_s: camera → lag (s), sub-sample precision.
         offsets_exact: camera → ``lag · fps`` before rounding (frames).
-        confidence: camera → peak-to-sidelobe ratio (reference: inf).
+        confidence: camera → peak ratio (reference: inf).
         sample_rate: the rate used for the correlation (Hz).
+        psr: camera → peak-to-sidelobe ratio (for information; not a gate).
+        overlap: camera → fraction of the shorter recording overlapping the reference's.
     """
 
     offsets: dict[str, int]
@@ -91,11 +144,22 @@ class SyncResult:
     offsets_exact: dict[str, float]
     confidence: dict[str, float]
     sample_rate: int
+    psr: dict[str, float] = field(default_factory=dict)
+    overlap: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
+        def fin(d: dict) -> dict:
+            return {k: (None if not np.isfinite(v) else v) for k, v in d.items()}
+
         return {"offsets": self.offsets, "lags_s": self.lags_s, "offsets_exact": self.offsets_exact,
-                "confidence": {k: (None if not np.isfinite(v) else v) for k, v in self.confidence.items()},
-                "sample_rate": self.sample_rate}
+                "confidence": fin(self.confidence), "sample_rate": self.sample_rate, "psr": fin(self.psr),
+                "overlap": self.overlap}
+
+
+def _duration(path: str | os.PathLike, camera: str, audio: np.ndarray, sample_rate: int) -> float:
+    """The recording's length (s): the container's duration, else the decoded audio's."""
+    d = probe_video(path, camera).duration_s
+    return float(d) if d and d > 0 else audio.size / sample_rate
 
 
 def audio_offsets(
@@ -107,6 +171,7 @@ def audio_offsets(
     max_seconds: float | None = 600.0,
     min_confidence: float = DEFAULT_MIN_CONFIDENCE,
     allow_low_confidence: bool = False,
+    min_overlap: float = DEFAULT_MIN_OVERLAP,
 ) -> SyncResult:
     """Frame offsets of every camera relative to the reference from their audio tracks.
 
@@ -117,31 +182,59 @@ def audio_offsets(
         sample_rate: rate the audio is resampled to before correlating (Hz).
         max_offset_s: largest |offset| searched (s).
         max_seconds: only the first this many seconds of audio are used.
-        min_confidence: peak-to-sidelobe ratio needed to accept an offset.
-        allow_low_confidence: accept low-confidence offsets (with the figure in the result).
+        min_confidence: peak ratio (see the module) needed to accept an offset.
+        allow_low_confidence: accept low-confidence offsets and small overlaps (with the
+            figures in the result).
+        min_overlap: least fraction of the shorter recording that must overlap the
+            reference's at the found offset.
 
     Raises:
-        InputError: a video without audio, or a low-confidence offset (naming camera and file).
+        InputError: a video without audio or with a silent one, a low-confidence offset, or
+            an offset leaving too little overlap (naming both cameras and files).
     """
     if reference not in videos:
         raise InputError(f"audio sync: reference camera {reference!r} has no video (cameras: {list(videos)})")
+    if not fps > 0:
+        raise InputError(f"audio sync: fps must be > 0, got {fps!r}")
     audio = {n: read_audio_mono(p, sample_rate, camera=n, max_seconds=max_seconds) for n, p in videos.items()}
+    for n, x in audio.items():
+        if not np.abs(x).max() > 1e-6:
+            raise InputError(f"audio sync: camera {n!r} ({videos[n]}): the audio track is silent; record a clap "
+                             "at the start, or give frame offsets in session.yaml (sync: {offsets: ...})")
     ref = audio[reference]
+    ref_dur = _duration(videos[reference], reference, ref, sample_rate)
     res = SyncResult({}, {}, {}, {}, sample_rate)
+    exclude = int(0.01 * sample_rate)
     for n, x in audio.items():
         if n == reference:
             res.offsets[n], res.lags_s[n], res.offsets_exact[n], res.confidence[n] = 0, 0.0, 0.0, float("inf")
+            res.psr[n], res.overlap[n] = float("inf"), 1.0
             continue
-        lag, psr, _ = gcc_phat(x, ref, max_lag=int(max_offset_s * sample_rate), exclude=int(0.01 * sample_rate))
+        lag, psr, cc = gcc_phat(x, ref, max_lag=int(max_offset_s * sample_rate), exclude=exclude)
+        conf = peak_ratio(cc, exclude)
         exact = lag / sample_rate * fps
+        ov = overlap_fraction(lag / sample_rate, _duration(videos[n], n, x, sample_rate), ref_dur)
         res.offsets[n] = int(round(exact))
         res.lags_s[n] = lag / sample_rate
         res.offsets_exact[n] = exact
-        res.confidence[n] = psr
-        if psr < min_confidence and not allow_low_confidence:
+        res.confidence[n] = conf
+        res.psr[n] = psr
+        res.overlap[n] = ov
+        pair = (f"audio sync: camera {n!r} ({videos[n]}) against reference {reference!r} "
+                f"({videos[reference]})")
+        if allow_low_confidence:
+            continue
+        if not conf >= min_confidence:
             raise InputError(
-                f"audio sync: camera {n!r} ({videos[n]}): low confidence {psr:.1f} < {min_confidence} "
-                f"(peak-to-sidelobe ratio of the correlation with reference {reference!r}); "
-                "record a clap at the start, or give frame offsets in session.yaml (sync: {offsets: ...}), "
+                f"{pair}: low confidence {conf:.2f} < {min_confidence:g} (the correlation's highest peak, at "
+                f"{exact:+.1f} frames, is only {conf:.2f}x its next highest value): the two recordings do not "
+                "share a sound; are they of the same take (e.g. a board video given as a hand video)? Record a "
+                "clap at the start, or give frame offsets in session.yaml (sync: {offsets: ...}), "
                 "or pass --allow-low-sync-confidence")
+        if not ov >= min_overlap:
+            raise InputError(
+                f"{pair}: the offset found, {exact:+.1f} frames ({lag / sample_rate:+.2f} s), leaves only "
+                f"{100 * ov:.0f} % of the shorter recording overlapping the other (at least "
+                f"{100 * min_overlap:.0f} % expected): are they of the same take? Give frame offsets in "
+                "session.yaml (sync: {offsets: ...}), or pass --allow-low-sync-confidence")
     return res
