@@ -366,9 +366,53 @@ def detect_video(
 
 _PROGRESS_QUEUE = None
 
+#: Seconds between a worker's checks that its parent is still alive (the watchdog thread).
+PARENT_POLL_S = 0.5
 
-def _init_worker(q) -> None:
+
+def die_with_parent(parent_pid: int, poll_s: float = PARENT_POLL_S) -> None:
+    """Make the calling (worker) process end as soon as its parent ``parent_pid`` does.
+
+    Two mechanisms, so that a ``kill -9`` of ``tensorhand process`` leaves no
+    detection worker behind (nor, once the workers are gone, the multiprocessing
+    resource tracker, which exits when the last holder of its pipe does):
+
+    - Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` (libc via ctypes): the kernel kills
+      this process when the thread that started it ends;
+    - everywhere: a daemon thread that polls ``os.getppid()`` every ``poll_s`` seconds
+      and calls ``os._exit`` once it changes (the process was re-parented). It also
+      covers a parent that died before the ``prctl`` call.
+    """
+    import sys
+    import threading as _threading
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            import signal
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # no libc prctl: the watchdog alone
+            pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+    def watch() -> None:
+        import time
+
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    _threading.Thread(target=watch, name="tensorhand-parent-watchdog", daemon=True).start()
+
+
+def _init_worker(q, parent_pid: int | None = None) -> None:
     global _PROGRESS_QUEUE
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     _PROGRESS_QUEUE = q
     cv2.setNumThreads(1)
 
@@ -459,7 +503,7 @@ def detect_cameras(
             th.start()
             try:
                 with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
-                                         initargs=(q,)) as ex:
+                                         initargs=(q, os.getpid())) as ex:
                     futs = [ex.submit(_worker, t) for t in tasks]
                     first_exc = None
                     for f in futs:

@@ -1,6 +1,11 @@
 """Detection on real video (reference counts), resumability, offsets, corrupt input."""
 
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 
 from pathlib import Path
 
@@ -105,3 +110,64 @@ def test_corner_refinement_setting_default_and_fingerprint(tmp_path):
         make_detector(DetectorSettings(corner_refinement=m))
     with pytest.raises(ValueError):
         make_detector(DetectorSettings(corner_refinement="bogus"))
+
+
+def _children(pid: int) -> list[int]:
+    """Live (non-zombie) processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                stat = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(stat[1]) == pid and stat[0] != "Z":
+                out.append(int(d))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_die_with_a_killed_parent(tmp_path):
+    """SIGKILL of a process inside detect_cameras(jobs=2): its 2 workers and the multiprocessing
+    resource tracker are gone within 10 s (they used to detect on, then sleep forever)."""
+    script = tmp_path / "run.py"
+    script.write_text(
+        "import sys\nfrom pathlib import Path\n"
+        "from tensorhand.video.detect import DetectorSettings, detect_cameras\n"
+        "if __name__ == '__main__':\n"
+        f"    v = Path({str(VIDEO)!r})\n"
+        "    detect_cameras({f'c{i}': v for i in range(20)}, list(range(1024)), sys.argv[1],\n"
+        "                   DetectorSettings(dictionary='DICT_ARUCO_ORIGINAL'), 8, jobs=2, show_progress=False)\n")
+    work = tmp_path / "work"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+    p = subprocess.Popen([sys.executable, str(script), str(work)], env=env, stderr=subprocess.DEVNULL)
+    kids: list[int] = []
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60:  # until both workers run (a chunk written) and are listed
+            kids = _children(p.pid)
+            if len(kids) >= 3 and any(work.glob("*/chunk_*.npz")):
+                break
+            assert p.poll() is None, "the detection ended before it could be killed"
+            time.sleep(0.1)
+        cmd = [Path(f"/proc/{k}/cmdline").read_bytes() for k in kids]
+        assert sum(b"spawn_main" in c for c in cmd) == 2 and sum(b"resource_tracker" in c for c in cmd) == 1
+        p.kill()
+        p.wait()
+        t1 = time.monotonic()
+        while time.monotonic() - t1 < 10 and any(_alive(k) for k in kids):
+            time.sleep(0.1)
+        assert [k for k in kids if _alive(k)] == []
+    finally:
+        if p.poll() is None:
+            p.kill()
+        for k in kids:  # leave nothing behind when the assertion fails
+            if _alive(k):
+                os.kill(k, signal.SIGKILL)
