@@ -27,6 +27,7 @@ import numpy as np
 
 from ..errors import InputError
 from ._atomic import atomic_path
+from ._files import read_npz
 
 __all__ = ["Detections", "load_detections", "save_detections"]
 
@@ -102,38 +103,79 @@ def _validate(det: Detections, source: str) -> None:
             "a marker is either detected (8 finite numbers) or not (all NaN)")
 
 
+#: extra arrays the pipeline writes, one value per camera: checked when present
+_PER_CAMERA = {"frame_offsets": "integer", "camera_frames": "integer", "frame_offsets_exact": "number",
+               "subframe_shift": "number"}
+MAX_FPS = 10_000.0
+_WHAT = "tensorhand detections file"
+
+
 def load_detections(path: str | os.PathLike) -> Detections:
-    """Read ``detections.npz``; errors name the file, the key and the expected shape."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: file not found")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except Exception as e:  # zipfile / pickle errors
-        raise InputError(f"{path}: not a readable .npz file ({e})") from e
+    """Read ``detections.npz``; errors name the file, the key and what was expected.
+
+    Never unpickles (a text file, a pickle or an archive holding Python
+    objects is "not a tensorhand detections file"). Checked: the required
+    keys, ``corners`` real floats (F, C, M, 4, 2) with F, C, M >= 1,
+    ``marker_ids`` unique non-negative integers (M,), ``camera_names``
+    unique non-empty strings (C,), ``fps`` one positive number, the
+    per-camera extras (``frame_offsets``, ...) of shape (C,), and every entry
+    either fully detected (8 numbers) or not at all (NaN). Corners far
+    outside the image or degenerate quads are data, not file errors: see
+    :func:`tensorhand.screen.screen_corners`.
+    """
+    data = read_npz(path, _WHAT)
+    src = str(path)
     missing = [k for k in _REQUIRED if k not in data]
     if missing:
-        raise InputError(f"{path}: missing key(s) {missing}; a detections file needs {list(_REQUIRED)}")
+        raise InputError(f"{src}: not a {_WHAT}: missing key(s) {missing}; a detections file needs "
+                         f"{list(_REQUIRED)}")
     corners = data.pop("corners")
     if not np.issubdtype(corners.dtype, np.floating):
-        raise InputError(f"{path}: key 'corners' must be float, got {corners.dtype}")
+        raise InputError(f"{src}: key 'corners' must be real floating-point pixel coordinates, got dtype "
+                         f"{corners.dtype}")
+    if corners.ndim != 5 or corners.shape[-2:] != (4, 2):
+        raise InputError(f"{src}: key 'corners' must have shape (F, C, M, 4, 2), got {corners.shape}")
+    F, C, M = corners.shape[:3]
+    if min(F, C, M) == 0:
+        raise InputError(f"{src}: key 'corners' is empty (F, C, M) = ({F}, {C}, {M}): no frames, cameras or "
+                         "markers to measure")
     fps = np.asarray(data.pop("fps"))
-    if fps.size != 1:
-        raise InputError(f"{path}: key 'fps' must be a scalar, got shape {fps.shape}")
+    if fps.size != 1 or not (np.issubdtype(fps.dtype, np.integer) or np.issubdtype(fps.dtype, np.floating)):
+        raise InputError(f"{src}: key 'fps' must be one number, got dtype {fps.dtype} shape {fps.shape}")
+    fps_v = float(fps.reshape(()))
+    if not (np.isfinite(fps_v) and 0 < fps_v <= MAX_FPS):
+        raise InputError(f"{src}: key 'fps' must be a positive frame rate (at most {MAX_FPS:g}), got {fps_v}")
     ids = data.pop("marker_ids")
     if not np.issubdtype(ids.dtype, np.integer):
-        raise InputError(f"{path}: key 'marker_ids' must be integers, got {ids.dtype}")
+        raise InputError(f"{src}: key 'marker_ids' must be integers, got dtype {ids.dtype}")
+    if ids.shape != (M,):
+        raise InputError(f"{src}: key 'marker_ids' must have shape (M,) = ({M},), got {ids.shape}")
+    if ids.size and (ids.min() < 0 or ids.max() > np.iinfo(np.int32).max):
+        raise InputError(f"{src}: key 'marker_ids' must be non-negative marker IDs, got values from "
+                         f"{ids.min()} to {ids.max()}")
     names = data.pop("camera_names")
+    if names.dtype.kind != "U" or names.ndim > 1:
+        raise InputError(f"{src}: key 'camera_names' must be strings of shape (C,), got dtype {names.dtype} "
+                         f"shape {names.shape}")
+    names_l = [str(n) for n in np.atleast_1d(names)]
+    if any(not n.strip() for n in names_l):
+        raise InputError(f"{src}: key 'camera_names' has an empty name: {names_l}")
+    for k, kind in _PER_CAMERA.items():
+        if k not in data:
+            continue
+        v = data[k]
+        ok_kind = np.issubdtype(v.dtype, np.integer) if kind == "integer" else \
+            (np.issubdtype(v.dtype, np.integer) or np.issubdtype(v.dtype, np.floating))
+        if not ok_kind or v.shape != (C,) or (kind == "number" and not np.isfinite(v).all()):
+            raise InputError(f"{src}: key {k!r} must be {C} finite {kind}s (one per camera), got dtype {v.dtype} "
+                             f"shape {v.shape}")
     det = Detections.__new__(Detections)
     det.corners = np.asarray(corners, dtype=np.float32)
-    det.marker_ids = ids.astype(np.int64).reshape(-1) if ids.ndim == 1 else ids
-    det.camera_names = [str(n) for n in np.atleast_1d(names)]
-    det.fps = float(fps.reshape(()))
+    det.marker_ids = ids.astype(np.int64)
+    det.camera_names = names_l
+    det.fps = fps_v
     det.extra = data
-    if det.marker_ids.ndim != 1:
-        raise InputError(f"{path}: key 'marker_ids' must have shape (M,), got {ids.shape}")
-    _validate(det, str(path))
+    _validate(det, src)
     return det
 
 

@@ -26,6 +26,7 @@ Other keys (``"residuals"``, ``"source"``, …) are kept verbatim.
 
 from __future__ import annotations
 
+import difflib
 import json
 import os
 from dataclasses import dataclass, field
@@ -37,6 +38,7 @@ import torch
 
 from ..errors import InputError
 from ._atomic import write_text_atomic
+from ._files import as_int, as_number, read_json, type_name
 
 __all__ = ["CameraModel", "Rig", "load_rig", "save_rig", "RigTensors"]
 
@@ -142,69 +144,135 @@ class Rig:
         )
 
 
+#: plausibility bounds of the checks below (the issue-10 cases: fx = 1e30, T = 1e30 are not a camera)
+FOCAL_RANGE = (0.05, 50.0)  #: fx, fy as a multiple of the image width
+MAX_TRANSLATION_MM = 100_000.0  #: |T_to_ref| of a hand rig: 100 m
+SIZE_FACTOR_RANGE = (0.25, 4.0)  #: a camera's marker_size_mm relative to the nominal one
+MAX_IMAGE_SIDE = 100_000
+MAX_DIST_COEFF = 1e4
+_TOP_KNOWN = ("reference_camera", "marker_size_mm", "cameras")
+_CAM_KNOWN = ("K", "dist", "width", "height", "R_to_ref", "T_to_ref", "marker_size_mm")
+
+
 def _array(obj: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """Nested JSON lists of finite numbers with exactly ``shape`` (booleans and strings refused)."""
+    if isinstance(obj, np.ndarray):
+        obj = obj.tolist()
+    if not isinstance(obj, (list, tuple)):
+        raise InputError(f"{where}: expected numbers of shape {shape}, got {type_name(obj)}")
     try:
-        a = np.asarray(obj, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: expected numbers of shape {shape}, got {obj!r}") from None
+        a = np.asarray(obj, dtype=object)
+    except (ValueError, TypeError, RecursionError):
+        raise InputError(f"{where}: expected numbers of shape {shape}, got ragged or nested lists") from None
     if a.shape != shape:
         raise InputError(f"{where}: expected shape {shape}, got {a.shape}")
-    if not np.isfinite(a).all():
-        raise InputError(f"{where}: contains non-finite values")
-    return a
+    for idx, v in np.ndenumerate(a):
+        as_number(v, f"{where}{list(idx)}")
+    return a.astype(np.float64)
+
+
+def _dist(obj: Any, where: str) -> np.ndarray:
+    if isinstance(obj, (list, tuple)) and len(obj) == 1 and isinstance(obj[0], (list, tuple)):
+        obj = obj[0]  # OpenCV's 1 x N
+    elif isinstance(obj, (list, tuple)) and obj and all(isinstance(x, (list, tuple)) and len(x) == 1 for x in obj):
+        obj = [x[0] for x in obj]  # N x 1
+    if not isinstance(obj, (list, tuple)):
+        raise InputError(f"{where}: expected a list of 0, 4, 5, 8, 12 or 14 OpenCV coefficients, got {type_name(obj)}")
+    if len(obj) not in _DIST_LENGTHS and len(obj) != 0:
+        raise InputError(f"{where}: expected 0, 4, 5, 8, 12 or 14 OpenCV coefficients, got {len(obj)}")
+    d = _array(list(obj), (len(obj),), where) if obj else np.zeros(5)
+    if np.abs(d).max(initial=0.0) > MAX_DIST_COEFF:
+        raise InputError(f"{where}: coefficient {d[np.abs(d).argmax()]!r} is implausibly large "
+                         f"(|coefficient| <= {MAX_DIST_COEFF:g} expected)")
+    return d
+
+
+def _typo(d: dict, known: Sequence[str], where: str) -> None:
+    """Extra keys are kept verbatim, but one that is a near miss of a known key is a typo, not an extra."""
+    for k in d:
+        if k in known:
+            continue
+        near = difflib.get_close_matches(str(k), known, n=1, cutoff=0.8)
+        if near:
+            raise InputError(f"{where}: unknown key {k!r} (did you mean {near[0]!r}?); known: {list(known)}")
+
+
+def _camera(name: str, c: Any, s0: float, where: str) -> CameraModel:
+    if not isinstance(c, dict):
+        raise InputError(f"{where}: must be an object with {list(_CAM_KNOWN[:4])}, got {type_name(c)}")
+    _typo(c, _CAM_KNOWN, where)
+    for k in ("K", "dist", "width", "height"):
+        if k not in c:
+            raise InputError(f"{where}: missing key {k!r}")
+    W = as_int(c["width"], f"{where}.width", low=1, high=MAX_IMAGE_SIDE)
+    H = as_int(c["height"], f"{where}.height", low=1, high=MAX_IMAGE_SIDE)
+    K = _array(c["K"], (3, 3), f"{where}.K")
+    if not (K[1, 0] == 0 and np.allclose(K[2], [0, 0, 1])):
+        raise InputError(f"{where}.K: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    lo, hi = FOCAL_RANGE
+    for key, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
+        if not lo * W <= f <= hi * W:
+            raise InputError(f"{where}.K: {key} = {f:g} px is implausible for an image {W} px wide "
+                             f"(expected {lo:g} to {hi:g} x width = {lo * W:g} to {hi * W:g} px)")
+    if abs(K[0, 1]) > 0.5 * K[0, 0]:
+        raise InputError(f"{where}.K: skew K[0][1] = {K[0, 1]:g} is implausible for fx = {K[0, 0]:g}")
+    for key, v, n in (("cx", K[0, 2], W), ("cy", K[1, 2], H)):
+        if not -0.5 * n <= v <= 1.5 * n:
+            raise InputError(f"{where}.K: principal point {key} = {v:g} px is far outside the {W}x{H} image "
+                             f"(expected {-0.5 * n:g} to {1.5 * n:g})")
+    dist = _dist(c["dist"], f"{where}.dist")
+    has_R, has_T = "R_to_ref" in c, "T_to_ref" in c
+    if has_R != has_T:
+        raise InputError(f"{where}: give both 'R_to_ref' and 'T_to_ref' or neither")
+    R = T = None
+    if has_R:
+        R = _array(c["R_to_ref"], (3, 3), f"{where}.R_to_ref")
+        if not np.allclose(R.T @ R, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
+            raise InputError(f"{where}.R_to_ref: not a rotation matrix (R^T R != I or det < 0)")
+        T = _array(c["T_to_ref"], (3,), f"{where}.T_to_ref")
+        if np.linalg.norm(T) > MAX_TRANSLATION_MM:
+            raise InputError(f"{where}.T_to_ref: |T| = {np.linalg.norm(T):g} mm is implausible for a camera rig "
+                             f"(at most {MAX_TRANSLATION_MM:g} mm = {MAX_TRANSLATION_MM / 1000:g} m; "
+                             "lengths are in mm)")
+    size = c.get("marker_size_mm")
+    if size is not None:
+        size = as_number(size, f"{where}.marker_size_mm", positive=True)
+        lo_s, hi_s = SIZE_FACTOR_RANGE
+        if not lo_s <= size / s0 <= hi_s:
+            raise InputError(f"{where}.marker_size_mm: {size:g} mm is implausible for the nominal marker size "
+                             f"{s0:g} mm (expected {lo_s:g} to {hi_s:g} times it)")
+    return CameraModel(
+        name=str(name), K=K, dist=dist, width=W, height=H, R_to_ref=R, T_to_ref=T, marker_size_mm=size,
+        extra={k: v for k, v in c.items() if k not in _CAM_KNOWN},
+    )
 
 
 def rig_from_dict(d: Any, source: str = "rig.json") -> Rig:
-    """Validate a parsed ``rig.json``; errors name the file and the key."""
+    """Validate a parsed ``rig.json``; errors name the file, the camera and the key.
+
+    Besides types and shapes, values are checked for plausibility: focal
+    lengths within ``FOCAL_RANGE`` x the image width, the principal point
+    within half an image of the image, rotations orthonormal, ``|T|`` at most
+    ``MAX_TRANSLATION_MM``, marker sizes positive numbers (``true`` is not a
+    size) and per-camera sizes within ``SIZE_FACTOR_RANGE`` of the nominal.
+    """
     if not isinstance(d, dict):
-        raise InputError(f"{source}: top level must be an object")
-    for k in ("reference_camera", "marker_size_mm", "cameras"):
+        raise InputError(f"{source}: top level must be an object, got {type_name(d)}")
+    _typo(d, _TOP_KNOWN, source)
+    for k in _TOP_KNOWN:
         if k not in d:
             raise InputError(f"{source}: missing key {k!r}")
     if not isinstance(d["cameras"], dict) or not d["cameras"]:
         raise InputError(f"{source}: key 'cameras' must be a non-empty object of camera name -> camera")
-    s0 = d["marker_size_mm"]
-    if not isinstance(s0, (int, float)) or not s0 > 0:
-        raise InputError(f"{source}: key 'marker_size_mm' must be a positive number, got {s0!r}")
-    cams: dict[str, CameraModel] = {}
-    for name, c in d["cameras"].items():
-        where = f"{source}: cameras.{name}"
-        if not isinstance(c, dict):
-            raise InputError(f"{where}: must be an object")
-        for k in ("K", "dist", "width", "height"):
-            if k not in c:
-                raise InputError(f"{where}: missing key {k!r}")
-        K = _array(c["K"], (3, 3), f"{where}.K")
-        if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
-            raise InputError(f"{where}.K: expected [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0")
-        dist_list = list(np.atleast_1d(np.asarray(c["dist"], dtype=np.float64)).reshape(-1))
-        if len(dist_list) not in _DIST_LENGTHS and len(dist_list) != 0:
-            raise InputError(f"{where}.dist: expected 0, 4, 5, 8, 12 or 14 OpenCV coefficients, got {len(dist_list)}")
-        dist = _array(dist_list or [0.0] * 5, (len(dist_list) or 5,), f"{where}.dist")
-        has_R, has_T = "R_to_ref" in c, "T_to_ref" in c
-        if has_R != has_T:
-            raise InputError(f"{where}: give both 'R_to_ref' and 'T_to_ref' or neither")
-        R = T = None
-        if has_R:
-            R = _array(c["R_to_ref"], (3, 3), f"{where}.R_to_ref")
-            if not np.allclose(R.T @ R, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
-                raise InputError(f"{where}.R_to_ref: not a rotation matrix (R^T R != I or det < 0)")
-            T = _array(c["T_to_ref"], (3,), f"{where}.T_to_ref")
-        size = c.get("marker_size_mm")
-        if size is not None and not (isinstance(size, (int, float)) and size > 0):
-            raise InputError(f"{where}.marker_size_mm: must be a positive number, got {size!r}")
-        known = {"K", "dist", "width", "height", "R_to_ref", "T_to_ref", "marker_size_mm"}
-        cams[str(name)] = CameraModel(
-            name=str(name), K=K, dist=dist, width=int(c["width"]), height=int(c["height"]),
-            R_to_ref=R, T_to_ref=T, marker_size_mm=None if size is None else float(size),
-            extra={k: v for k, v in c.items() if k not in known},
-        )
+    s0 = as_number(d["marker_size_mm"], f"{source}: key 'marker_size_mm'", positive=True)
+    if s0 > 1000:
+        raise InputError(f"{source}: key 'marker_size_mm': {s0:g} mm is implausible for a marker (lengths are in mm)")
+    cams = {str(name): _camera(str(name), c, s0, f"{source}: cameras.{name}") for name, c in d["cameras"].items()}
     ref = d["reference_camera"]
-    if ref not in cams:
+    if not isinstance(ref, str) or ref not in cams:
         raise InputError(f"{source}: reference_camera {ref!r} is not in 'cameras' ({sorted(cams)})")
-    known_top = {"reference_camera", "marker_size_mm", "cameras"}
-    return Rig(reference_camera=str(ref), marker_size_mm=float(s0), cameras=cams,
-               extra={k: v for k, v in d.items() if k not in known_top})
+    return Rig(reference_camera=ref, marker_size_mm=s0, cameras=cams,
+               extra={k: v for k, v in d.items() if k not in _TOP_KNOWN})
 
 
 def rig_to_dict(rig: Rig) -> dict[str, Any]:
@@ -226,14 +294,7 @@ def rig_to_dict(rig: Rig) -> dict[str, Any]:
 
 def load_rig(path: str | os.PathLike) -> Rig:
     """Read and validate ``rig.json``."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: file not found")
-    try:
-        d = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path}: not valid JSON ({e})") from e
-    return rig_from_dict(d, str(path))
+    return rig_from_dict(read_json(path, "rig file"), str(path))
 
 
 def save_rig(path: str | os.PathLike, rig: Rig) -> None:

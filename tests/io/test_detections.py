@@ -59,5 +59,88 @@ def test_missing_and_corrupt_files(tmp_path):
     with pytest.raises(InputError, match="file not found"):
         load_detections(tmp_path / "nope.npz")
     (tmp_path / "x.npz").write_bytes(b"not a zip")
-    with pytest.raises(InputError, match="not a readable"):
+    with pytest.raises(InputError, match="not a tensorhand detections file"):
         load_detections(tmp_path / "x.npz")
+
+
+def _arrays(**change):
+    d = _det()
+    a = {"corners": d.corners, "marker_ids": d.marker_ids, "camera_names": np.array(d.camera_names),
+         "fps": np.float64(30.0)}
+    a.update(change)
+    return {k: v for k, v in a.items() if v is not None}
+
+
+@pytest.mark.parametrize("change,words", [
+    (dict(corners=np.zeros((0, 2, 3, 4, 2), np.float32), marker_ids=np.array([5, 7, 9])), ["'corners'", "empty"]),
+    (dict(corners=np.zeros((4, 2, 3, 4, 2), np.int32)), ["'corners'", "int32"]),
+    (dict(corners=np.zeros((4, 2, 3, 4, 2), np.complex64)), ["'corners'", "complex64"]),
+    (dict(corners=np.zeros((4, 2, 3, 8), np.float32)), ["'corners'", "(F, C, M, 4, 2)"]),
+    (dict(marker_ids=np.array([5.0, 7.0, 9.0])), ["'marker_ids'", "integers", "float64"]),
+    (dict(marker_ids=np.array([True, False, True])), ["'marker_ids'", "bool"]),
+    (dict(marker_ids=np.array([5, 5, 9])), ["'marker_ids'", "duplicate"]),
+    (dict(marker_ids=np.array([5, -7, 9])), ["'marker_ids'", "non-negative"]),
+    (dict(marker_ids=np.array([5, 7, 2 ** 63 + 9], np.uint64)), ["'marker_ids'", "non-negative"]),
+    (dict(marker_ids=np.array([[5, 7, 9]])), ["'marker_ids'", "shape (M,)"]),
+    (dict(camera_names=np.array([1, 2])), ["'camera_names'", "strings"]),
+    (dict(camera_names=np.array([b"a", b"b"])), ["'camera_names'", "strings"]),
+    (dict(camera_names=np.array(["a", ""])), ["'camera_names'", "empty"]),
+    (dict(camera_names=np.array(["a", "a"])), ["'camera_names'", "duplicate"]),
+    (dict(fps=np.array("30")), ["'fps'", "one number"]),
+    (dict(fps=np.array(True)), ["'fps'", "one number"]),
+    (dict(fps=np.array([30.0, 30.0])), ["'fps'", "one number"]),
+    (dict(fps=np.float64(np.inf)), ["'fps'", "positive frame rate"]),
+    (dict(fps=np.float64(-30)), ["'fps'", "positive frame rate"]),
+    (dict(frame_offsets=np.array([0.5, 1.0])), ["'frame_offsets'", "integers", "one per camera"]),
+    (dict(frame_offsets=np.array([0, 1, 2])), ["'frame_offsets'", "2 finite integers"]),
+    (dict(subframe_shift=np.array([0.1, np.nan])), ["'subframe_shift'", "finite numbers"]),
+])
+def test_bad_arrays_name_file_and_key(tmp_path, change, words):
+    p = tmp_path / "det.npz"
+    np.savez(p, **_arrays(**change))
+    with pytest.raises(InputError) as e:
+        load_detections(p)
+    assert str(e.value).startswith(str(p)), str(e.value)
+    for w in words:
+        assert w in str(e.value), str(e.value)
+
+
+def test_extras_round_trip(tmp_path):
+    p = tmp_path / "det.npz"
+    np.savez(p, **_arrays(frame_offsets=np.array([0, 3]), subframe_shift=np.array([0.0, 0.25]),
+                          my_note=np.array("kept")))
+    d = load_detections(p)
+    assert d.extra["frame_offsets"].tolist() == [0, 3] and str(d.extra["my_note"]) == "kept"
+
+
+def _pickle_bytes():
+    import pickle
+    return pickle.dumps({"corners": [1, 2]})
+
+
+@pytest.mark.parametrize("write", [
+    lambda p: p.write_text("corners,marker_ids\n1,2\n"),  # a text file given as npz
+    lambda p: p.write_bytes(_pickle_bytes()),
+    lambda p: np.save(p.open("wb"), np.zeros(3)),  # a lone .npy
+    lambda p: np.savez(p, **_arrays(camera_names=np.array(["a", None], dtype=object))),  # object array
+    lambda p: p.write_bytes(b""),
+    lambda p: p.write_bytes(b"PK\x03\x04" + b"\x00" * 40),  # a truncated zip
+])
+def test_non_npz_files_never_suggest_allow_pickle(tmp_path, write):
+    p = tmp_path / "det.npz"
+    write(p)
+    with pytest.raises(InputError) as e:
+        load_detections(p)
+    msg = str(e.value)
+    assert "not a tensorhand detections file" in msg and str(p) in msg, msg
+    assert "allow_pickle" not in msg and "pickle=" not in msg, msg
+
+
+def test_a_zip_with_a_non_array_member_is_not_detections(tmp_path):
+    import zipfile
+    p = tmp_path / "det.npz"
+    np.savez(p, **_arrays())
+    with zipfile.ZipFile(p, "a") as z:
+        z.writestr("readme.txt", "hello")
+    with pytest.raises(InputError, match="not a tensorhand detections file.*'readme.txt'"):
+        load_detections(p)

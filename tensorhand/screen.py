@@ -1,0 +1,136 @@
+"""Screening raw marker corners for entries no detector could have produced (issue 10, item 3).
+
+A detections file can be well formed and still hold entries that are not a
+marker: coordinates of 1e30 or -5000 px, a quad with repeated corners, a
+bow tie. Such entries are data problems, not file errors: they are dropped
+(``keep`` False) and counted per camera and reason so that the run reports
+them instead of letting one of them shift a whole series (one corrupt entry
+at frame 0 moved the zero of 348 rows by up to 13.9 deg).
+
+Reasons, checked in this order (the first that applies is recorded):
+
+=============  =====================================================
+``nonfinite``  visible, but some coordinate is NaN or infinite
+``absurd``     a coordinate beyond ``max_abs_px`` in absolute value
+``outside``    a corner outside the image by more than ``margin_px``
+``degenerate`` area below ``min_area_px2`` or two corners closer than
+               ``min_side_px`` (repeated corners, a collapsed quad)
+``nonconvex``  the quad is not strictly convex (self-intersecting, or
+               a reflex corner): four corners of a planar square seen
+               by a pinhole camera always form a convex quad
+=============  =====================================================
+
+Convention: pixel coordinates as OpenCV (x right, y down, pixel centres at
+integers, so the image spans [-0.5, W - 0.5] x [-0.5, H - 0.5]); corners in
+ArUco order TL, TR, BR, BL. Either winding is accepted (only consistency of
+the turn direction is checked).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+
+from ._checks import check_shape
+
+__all__ = ["REASONS", "CornerScreen", "screen_corners", "screen_report"]
+
+#: reason codes of :attr:`CornerScreen.reason` (index = code; 0 = kept or not visible)
+REASONS = ("ok", "nonfinite", "absurd", "outside", "degenerate", "nonconvex")
+
+
+@dataclass(frozen=True)
+class CornerScreen:
+    """Result of :func:`screen_corners`.
+
+    Attributes:
+        keep: bool (F, C, M): visible and passed every check.
+        reason: int8 (F, C, M): index into :data:`REASONS` of the first failed check (0 where kept or not visible).
+        counts: int64 (C, R): per camera, how many visible entries failed with each reason (column 0: kept).
+    """
+
+    keep: torch.Tensor
+    reason: torch.Tensor
+    counts: torch.Tensor
+
+    @property
+    def dropped(self) -> torch.Tensor:
+        """int64 (C,): visible entries dropped per camera."""
+        return self.counts[:, 1:].sum(-1)
+
+
+def screen_corners(
+    corners: torch.Tensor,
+    visible: torch.Tensor,
+    width: torch.Tensor,
+    height: torch.Tensor,
+    margin_px: float = 32.0,
+    min_area_px2: float = 1.0,
+    min_side_px: float = 0.5,
+    max_abs_px: float = 1e6,
+) -> CornerScreen:
+    """Flag visible marker entries whose corners cannot come from a detector.
+
+    Args:
+        corners: (F, C, M, 4, 2) raw pixel corners (any float dtype; checked in float64).
+        visible: bool (F, C, M): entries that count as detected (e.g. :attr:`Detections.visible`,
+            or "any coordinate finite" to catch partially finite entries as ``nonfinite``).
+        width, height: (C,) image size of each camera (px).
+        margin_px: how far outside the image a corner may lie (refined or resampled corners
+            of a marker at the border can sit slightly outside).
+        min_area_px2: smallest accepted quad area (px²).
+        min_side_px: smallest accepted distance between two of the four corners (px).
+        max_abs_px: coordinates beyond this are ``absurd`` whatever the image size.
+
+    Returns:
+        :class:`CornerScreen` (keep mask, reason codes, per-camera counts).
+
+    Every entry is screened on its own, so a long session can be screened
+    chunk by chunk along F (the float64 copy costs 64 bytes per entry).
+    """
+    sz = check_shape(corners, "F C M 4 2", "corners")
+    check_shape(visible, "F C M", "visible", sz)
+    check_shape(width, "C", "width", sz)
+    check_shape(height, "C", "height", sz)
+    vis = visible.to(torch.bool)
+    p = corners.to(torch.float64)
+    W = width.to(device=p.device, dtype=torch.float64)[None, :, None, None]
+    H = height.to(device=p.device, dtype=torch.float64)[None, :, None, None]
+
+    finite = torch.isfinite(p).all(-1).all(-1)
+    q = torch.where(torch.isfinite(p), p, torch.zeros_like(p))  # NaN-free copy: checks below stay defined
+    absurd = (q.abs() > max_abs_px).any(-1).any(-1)
+    x, y = q[..., 0], q[..., 1]
+    outside = ((x < -0.5 - margin_px) | (x > W - 0.5 + margin_px)
+               | (y < -0.5 - margin_px) | (y > H - 0.5 + margin_px)).any(-1)
+    nxt = q.roll(-1, dims=-2)
+    area = 0.5 * (x * nxt[..., 1] - nxt[..., 0] * y).sum(-1).abs()
+    e = nxt - q  # edges k -> k+1
+    diag = q[..., 2:, :] - q[..., :2, :]  # 0 -> 2 and 1 -> 3
+    min_side = torch.cat([e, diag], -2).norm(dim=-1).amin(-1)  # the 6 corner distances
+    degenerate = (area < min_area_px2) | (min_side < min_side_px)
+    e2 = e.roll(-1, dims=-2)
+    turn = e[..., 0] * e2[..., 1] - e[..., 1] * e2[..., 0]  # (F, C, M, 4) z of edge_k x edge_k+1
+    convex = (turn > 0).all(-1) | (turn < 0).all(-1)
+
+    reason = torch.zeros(vis.shape, dtype=torch.int8, device=p.device)
+    for code, bad in reversed(list(enumerate((~finite, absurd, outside, degenerate, ~convex), start=1))):
+        reason = torch.where(vis & bad, torch.full_like(reason, code), reason)  # earlier checks win
+    keep = vis & (reason == 0)
+    onehot = torch.nn.functional.one_hot(reason.long(), len(REASONS)) * vis[..., None]
+    counts = onehot.sum((0, 2))
+    counts[:, 0] = keep.sum((0, 2))
+    return CornerScreen(keep=keep, reason=reason, counts=counts)
+
+
+def screen_report(screen: CornerScreen, camera_names: Sequence[str]) -> dict[str, dict[str, int]]:
+    """``{camera: {reason: count}}`` of the dropped entries (cameras with none dropped are left out)."""
+    c = screen.counts.cpu().tolist()
+    out = {}
+    for name, row in zip(camera_names, c):
+        d = {r: int(n) for r, n in zip(REASONS[1:], row[1:]) if n}
+        if d:
+            out[str(name)] = d
+    return out
