@@ -189,6 +189,9 @@ class EngineResult:
 def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str,
               cam_seen: Sequence[bool]) -> tuple[list[int], list[str]]:
     msgs: list[str] = []
+    if det.shape[0] == 0:
+        raise InputError(f"{source}: the detections hold no frames (shape {tuple(det.corners.shape)}); "
+                         "nothing to measure")
     unknown = [n for n in det.camera_names if n not in rig.cameras]
     if unknown:
         raise InputError(f"{source}: camera(s) {unknown} of the detections are not in the rig "
