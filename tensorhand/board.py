@@ -11,14 +11,16 @@ about x and moved to the marker centre: ``R_board_marker = diag(1, -1, -1)``.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 
 from .errors import InputError
 
-__all__ = ["BoardSpec", "aruco_dictionary", "R_BOARD_MARKER"]
+__all__ = ["BoardSpec", "aruco_dictionary", "load_board", "R_BOARD_MARKER"]
 
 #: Rotation of every board marker's frame in the board frame (SPEC §2 vs OpenCV board).
 R_BOARD_MARKER = np.diag([1.0, -1.0, -1.0])
@@ -98,12 +100,57 @@ class BoardSpec:
         return np.argwhere(adj).astype(np.int64)
 
     @classmethod
-    def from_dict(cls, d: dict, source: str = "board") -> "BoardSpec":
-        known = {f for f in cls.__dataclass_fields__}
-        bad = [k for k in d if k not in known]
-        if bad:
-            raise InputError(f"{source}: unknown board key(s) {bad}; known: {sorted(known)}")
+    def from_dict(cls, d: Any, source: str = "board") -> "BoardSpec":
+        """Validate a parsed board spec (JSON/YAML mapping); errors name ``source`` and the key.
+
+        Types are checked as JSON/YAML give them: ``squares_x: "8"``, ``square_mm: true`` or
+        ``legacy: 1`` are errors, not silently converted.
+        """
+        from .io._files import as_int, as_number, as_str, check_keys, type_name
+
+        if not isinstance(d, dict):
+            raise InputError(f"{source}: a board must be a mapping of {sorted(cls.__dataclass_fields__)}, "
+                             f"got {type_name(d)}")
+        check_keys(d, tuple(cls.__dataclass_fields__), source, what="board key")
+        kw: dict[str, Any] = {}
+        for k in ("squares_x", "squares_y"):
+            if k in d:
+                kw[k] = as_int(d[k], f"{source}: key {k!r}", low=2, high=1000)
+        for k in ("square_mm", "marker_mm"):
+            if k in d:
+                kw[k] = as_number(d[k], f"{source}: key {k!r}", positive=True, high=10_000.0)
+        if d.get("spacing_mm") is not None:
+            kw["spacing_mm"] = as_number(d["spacing_mm"], f"{source}: key 'spacing_mm'", positive=True,
+                                         high=20_000.0)
+        if "dictionary" in d:
+            kw["dictionary"] = as_str(d["dictionary"], f"{source}: key 'dictionary'")
+            try:
+                aruco_dictionary(kw["dictionary"])
+            except InputError as e:
+                raise InputError(f"{source}: key 'dictionary': {e}") from None
+        if "legacy" in d:
+            if not isinstance(d["legacy"], bool):
+                raise InputError(f"{source}: key 'legacy' must be true or false, got {type_name(d['legacy'])}")
+            kw["legacy"] = d["legacy"]
         try:
-            return cls(**d)
-        except TypeError as e:
-            raise InputError(f"{source}: {e}") from e
+            spec = cls(**kw)
+        except InputError as e:
+            raise InputError(f"{source}: {str(e).removeprefix('board: ')}") from None
+        n_markers = (spec.squares_x * spec.squares_y) // 2
+        try:
+            size = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, spec.dictionary)).bytesList.shape[0]
+        except Exception:  # pragma: no cover - an OpenCV without bytesList
+            size = None
+        if size is not None and n_markers > size:
+            raise InputError(f"{source}: a {spec.squares_x}x{spec.squares_y} board has {n_markers} markers but "
+                             f"dictionary {spec.dictionary} has only {size}")
+        return spec
+
+
+def load_board(path: "str | os.PathLike | None") -> BoardSpec:
+    """Read a board JSON file (``None``: the default board); errors name the file and the key."""
+    if path is None:
+        return BoardSpec()
+    from .io._files import read_json
+
+    return BoardSpec.from_dict(read_json(path, "board file"), str(path))

@@ -28,6 +28,7 @@ references from the next. The result does not depend on frame order.
 from __future__ import annotations
 
 import csv
+import io
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -293,26 +294,70 @@ class Override:
     u: int
 
 
-def load_overrides(path: str | os.PathLike) -> list[Override]:
-    """Read a manual-override CSV with header ``camera,marker,first_frame,last_frame,u``."""
+_OVERRIDE_HEADER = ("camera", "marker", "first_frame", "last_frame", "u")
+
+
+def load_overrides(
+    path: str | os.PathLike,
+    camera_names: Sequence[str] | None = None,
+    marker_ids: Sequence[int] | None = None,
+    n_frames: int | None = None,
+) -> list[Override]:
+    """Read a manual-override CSV with header ``camera,marker,first_frame,last_frame,u``.
+
+    Excel's CSV (a UTF-8 byte-order mark, CRLF line ends, blank lines,
+    spaces around values) is accepted. Errors name the file and the line
+    (``overrides.csv:3: ...``). Given the detections' ``camera_names``,
+    ``marker_ids`` and ``n_frames``, rows naming an unknown camera or marker or
+    starting beyond the session are errors at that line too.
+    """
+    from .io._files import read_text
+
     path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: override file not found")
-    need = ["camera", "marker", "first_frame", "last_frame", "u"]
+    text = read_text(path, "override file")
+    need = list(_OVERRIDE_HEADER)
+    rd = csv.reader(io.StringIO(text, newline=""))
     out = []
-    with path.open(newline="") as fh:
-        rd = csv.DictReader(fh)
-        if rd.fieldnames is None or [c.strip() for c in rd.fieldnames] != need:
-            raise InputError(f"{path}: header must be {','.join(need)}, got {rd.fieldnames}")
-        for line, row in enumerate(rd, start=2):
+    header = None
+    cams = None if camera_names is None else [str(c) for c in camera_names]
+    ids = None if marker_ids is None else {int(m) for m in marker_ids}
+    try:
+        for row in rd:
+            line = rd.line_num
+            cells = [c.strip() for c in row]
+            if not any(cells):
+                continue  # blank line (Excel writes ",,,," rows too)
+            if header is None:
+                header = cells
+                if header != need:
+                    delim = " (the file seems to use ';': save it as comma-separated CSV)" \
+                        if len(header) == 1 and ";" in header[0] else ""
+                    raise InputError(f"{path}:{line}: header must be {','.join(need)}, got {','.join(header)}{delim}")
+                continue
+            if len(cells) != len(need):
+                raise InputError(f"{path}:{line}: expected {len(need)} values ({','.join(need)}), got {len(cells)}: "
+                                 f"{','.join(cells)}")
             try:
-                o = Override(row["camera"].strip(), int(row["marker"]), int(row["first_frame"]),
-                             int(row["last_frame"]), int(row["u"]))
-            except (TypeError, ValueError):
-                raise InputError(f"{path}:{line}: expected camera,int,int,int,int; got {row}") from None
+                o = Override(cells[0], *(int(c) for c in cells[1:]))
+            except ValueError:
+                raise InputError(f"{path}:{line}: expected camera,int,int,int,int; got {','.join(cells)}") from None
+            if not o.camera:
+                raise InputError(f"{path}:{line}: empty camera name")
             if o.u not in (0, 1) or o.first_frame > o.last_frame or o.first_frame < 0:
-                raise InputError(f"{path}:{line}: need u in {{0, 1}} and 0 <= first_frame <= last_frame; got {row}")
+                raise InputError(f"{path}:{line}: need u in {{0, 1}} and 0 <= first_frame <= last_frame; "
+                                 f"got {','.join(cells)}")
+            if cams is not None and o.camera not in cams:
+                raise InputError(f"{path}:{line}: camera {o.camera!r} is not in the detections (cameras: {cams})")
+            if ids is not None and o.marker not in ids:
+                raise InputError(f"{path}:{line}: marker {o.marker} is not in the detections' marker_ids")
+            if n_frames is not None and o.first_frame >= n_frames:
+                raise InputError(f"{path}:{line}: first_frame {o.first_frame} is beyond the session's "
+                                 f"{n_frames} frames")
             out.append(o)
+    except csv.Error as e:
+        raise InputError(f"{path}:{rd.line_num}: not a readable CSV ({e})") from None
+    if header is None:
+        raise InputError(f"{path}: empty override file; the header must be {','.join(need)}")
     return out
 
 

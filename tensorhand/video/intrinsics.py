@@ -214,42 +214,106 @@ def save_intrinsics(path: str | os.PathLike, intr: Intrinsics, square_mm: float 
         fs.release()
 
 
+_DIST_LENGTHS = (4, 5, 8, 12, 14)
+
+
+def _fs_number(fs: "cv2.FileStorage", key: str, who: str, integer: bool, allow_nan: bool = False) -> float | None:
+    """A scalar node of an OpenCV file: ``None`` where absent; an error where it is not a number."""
+    node = fs.getNode(key)
+    if node.empty():
+        return None
+    if node.isInt() or node.isReal():
+        v = float(node.real())
+        if (not np.isfinite(v) and not (allow_nan and np.isnan(v))) or (integer and not v.is_integer()):
+            raise InputError(f"{who}: key {key!r} must be {'an integer' if integer else 'a finite number'}, got {v}")
+        return v
+    got = "null" if node.isNone() else "a string" if node.isString() else "a matrix or mapping" if node.isMap() \
+        else "a list" if node.isSeq() else "no value"
+    raise InputError(f"{who}: key {key!r} must be {'an integer' if integer else 'a number'}, got {got}")
+
+
+def _fs_matrix(fs: "cv2.FileStorage", names: Sequence[str], who: str) -> np.ndarray | None:
+    """The first present of ``names`` as a float64 array (an ``!!opencv-matrix`` or a list of numbers)."""
+    for n in names:
+        node = fs.getNode(n)
+        if node.empty():
+            continue
+        if node.isMap():
+            try:
+                m = node.mat()
+            except cv2.error:
+                m = None
+            if m is None:
+                raise InputError(f"{who}: key {n!r} is a malformed OpenCV matrix (rows x cols must match the "
+                                 "count of numbers in data, dt one of u, c, w, s, i, f, d)")
+            return np.asarray(m, np.float64)
+        if node.isSeq():
+            vals = []
+            for i in range(node.size()):
+                e = node.at(i)
+                if not (e.isInt() or e.isReal()):
+                    raise InputError(f"{who}: key {n!r}: element {i} is not a number")
+                vals.append(float(e.real()))
+            return np.asarray(vals, np.float64)
+        got = "null" if node.isNone() else "a string" if node.isString() else "a number"
+        raise InputError(f"{who}: key {n!r} must be an OpenCV matrix (!!opencv-matrix) or a list of numbers, got {got}")
+    return None
+
+
 def load_intrinsics(path: str | os.PathLike, camera: str | None = None) -> Intrinsics:
     """Read OpenCV-style intrinsics YAML/XML (``camera_matrix`` and ``distortion_coefficients`` required;
-    ``image_width``/``image_height`` optional)."""
+    ``image_width``/``image_height`` optional, 0 where absent).
+
+    Values are checked: K a finite [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with
+    fx, fy > 0 (and, where the image size is given, fx and fy within 0.05 to
+    50 image widths), 4/5/8/12/14 finite distortion coefficients, positive
+    integer image sizes. A string, ``null`` or a list where a number belongs
+    is an ``InputError`` naming the file and the key (OpenCV would read a
+    string's "value" as 1.8e308).
+    """
     who = f"camera {camera!r} ({path})" if camera else str(path)
     p = Path(path)
     if not p.exists():
         raise InputError(f"{who}: intrinsics file not found")
+    if p.is_dir():
+        raise InputError(f"{who}: is a folder; expected an intrinsics file")
     try:
         fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-    except cv2.error as e:
-        raise InputError(f"{who}: not a readable OpenCV YAML/XML file ({e})") from e
+    except Exception:  # cv2.error, or SystemError wrapping it for unparsable text
+        raise InputError(f"{who}: not a readable OpenCV YAML/XML file (syntax error)") from None
     try:
         if not fs.isOpened():
             raise InputError(f"{who}: not a readable OpenCV YAML/XML file")
-
-        def mat(*names):
-            for n in names:
-                node = fs.getNode(n)
-                if not node.empty():
-                    m = node.mat()
-                    if m is not None:
-                        return np.asarray(m, np.float64)
-            return None
-
-        K = mat("camera_matrix", "cameraMatrix", "K")
-        dist = mat("distortion_coefficients", "dist_coeffs", "distCoeffs", "D")
-        if K is None or K.shape != (3, 3):
-            raise InputError(f"{who}: key 'camera_matrix' (3x3) missing or malformed")
+        K = _fs_matrix(fs, ("camera_matrix", "cameraMatrix", "K"), who)
+        dist = _fs_matrix(fs, ("distortion_coefficients", "dist_coeffs", "distCoeffs", "D"), who)
+        if K is None:
+            raise InputError(f"{who}: key 'camera_matrix' (3x3) missing")
+        if K.size == 9:
+            K = K.reshape(3, 3)
+        if K.shape != (3, 3) or not np.isfinite(K).all():
+            raise InputError(f"{who}: key 'camera_matrix' must be 3x3 finite numbers, got shape {K.shape}")
         if dist is None:
             raise InputError(f"{who}: key 'distortion_coefficients' missing")
-        w, h = fs.getNode("image_width"), fs.getNode("image_height")
-        rms = fs.getNode("rms")
-        nv = fs.getNode("n_views")
-        return Intrinsics(K=K, dist=dist.reshape(-1), width=int(w.real()) if not w.empty() else 0,
-                          height=int(h.real()) if not h.empty() else 0,
-                          rms=float(rms.real()) if not rms.empty() else float("nan"),
-                          n_views=int(nv.real()) if not nv.empty() else 0)
+        dist = dist.reshape(-1)
+        if dist.size not in _DIST_LENGTHS or not np.isfinite(dist).all():
+            raise InputError(f"{who}: key 'distortion_coefficients' must be 4, 5, 8, 12 or 14 finite numbers, "
+                             f"got {dist.size}")
+        w = _fs_number(fs, "image_width", who, integer=True)
+        h = _fs_number(fs, "image_height", who, integer=True)
+        for key, v in (("image_width", w), ("image_height", h)):
+            if v is not None and not 1 <= v <= 100_000:
+                raise InputError(f"{who}: key {key!r} must be a positive image size in px, got {v:g}")
+        if not (K[1, 0] == 0 and np.allclose(K[2], [0, 0, 1]) and K[0, 0] > 0 and K[1, 1] > 0):
+            raise InputError(f"{who}: key 'camera_matrix' must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with "
+                             f"fx, fy > 0, got {K.tolist()}")
+        if w is not None:
+            for key, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
+                if not 0.05 * w <= f <= 50 * w:
+                    raise InputError(f"{who}: camera_matrix {key} = {f:g} px is implausible for an image {w:g} px "
+                                     f"wide (expected 0.05 to 50 x width)")
+        rms = _fs_number(fs, "rms", who, integer=False, allow_nan=True)  # NaN: unknown
+        nv = _fs_number(fs, "n_views", who, integer=True)
+        return Intrinsics(K=K, dist=dist, width=int(w or 0), height=int(h or 0),
+                          rms=float("nan") if rms is None else rms, n_views=int(nv or 0))
     finally:
         fs.release()

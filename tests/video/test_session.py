@@ -28,12 +28,62 @@ def test_valid_session_paths_relative_to_yaml(tmp_path):
 
 def test_explicit_offsets():
     d = _base()
-    d["sync"] = {"offsets": {"cam0": 3}}
+    d["sync"] = {"offsets": {"cam0": 3, "cam1": 0}}
     s = session_from_dict(d, "x.yaml")
     assert s.sync == "offsets" and s.offsets["hand"] == {"cam0": 3, "cam1": 0} == s.offsets["board"]
-    d["sync"] = {"offsets": {"hand": {"cam0": 3}, "board": {"cam1": -2}}}
+    # only cam0 has a board video: the board map needs only cam0
+    d["sync"] = {"offsets": {"hand": {"cam0": 3, "cam1": 0}, "board": {"cam0": -2}}}
     s = session_from_dict(d, "x.yaml")
-    assert s.offsets["board"] == {"cam0": 0, "cam1": -2}
+    assert s.offsets["hand"] == {"cam0": 3, "cam1": 0} and s.offsets["board"] == {"cam0": -2}
+
+
+@pytest.mark.parametrize("sync, words", [
+    ({"offsets": {"cam0": 3}}, ["sync.offsets", "cam1"]),  # used to give cam1 a silent 0
+    ({"offsets": {"hand": {"cam0": 3}, "board": {"cam0": 0}}}, ["sync.offsets.hand", "cam1"]),
+    ({"offsets": {"hand": {"cam0": 3, "cam1": 0}, "board": {"cam1": 0}}}, ["sync.offsets.board", "cam0"]),
+    ({"offsets": {"hand": {"cam0": 3, "cam1": 0}}}, ["sync.offsets", "'board' missing"]),
+    ({"offsets": {"board": {"cam0": 3}}}, ["sync.offsets", "'hand' missing"]),
+    ({"offsets": {"cam0": "3", "cam1": 0}}, ["sync.offsets.cam0", "integer", "string"]),
+    ({"offsets": {"cam0": True, "cam1": 0}}, ["sync.offsets.cam0", "boolean"]),
+    ({"ofsets": {"cam0": 0, "cam1": 0}}, ["sync", "'ofsets'", "did you mean 'offsets'"]),
+])
+def test_incomplete_or_bad_offsets_are_errors(sync, words):
+    d = _base()
+    d["sync"] = sync
+    with pytest.raises(InputError) as e:
+        session_from_dict(d, "x.yaml")
+    for w in words:
+        assert w in str(e.value), str(e.value)
+
+
+@pytest.mark.parametrize("change, words", [
+    (lambda d: d.update(fps="30"), ["x.yaml", "'fps'", "number", "string"]),
+    (lambda d: d.update(fps=True), ["'fps'", "boolean"]),
+    (lambda d: d.update(fps=float("inf")), ["'fps'", "finite"]),
+    (lambda d: d.update(fps=None), ["'fps'", "null"]),
+    (lambda d: d.update(marker_size_mm="9"), ["'marker_size_mm'", "string"]),
+    (lambda d: d.update(marker_size_mm=-9), ["'marker_size_mm'", "positive"]),
+    (lambda d: d.update(sync_min_confidence="high"), ["'sync_min_confidence'", "string"]),
+    (lambda d: d.update(dictionary=50), ["'dictionary'", "string"]),
+    (lambda d: d.update(layout=None), ["'layout'"]),
+    (lambda d: d["checkerboard"].update(square_mm="20"), ["checkerboard", "'square_mm'", "string"]),
+    (lambda d: d["checkerboard"].update(inner=[12.5, 9]), ["checkerboard.inner"]),
+    (lambda d: d["checkerboard"].update(inner=[True, 9]), ["checkerboard.inner"]),
+    (lambda d: d["checkerboard"].update(squre_mm=20), ["checkerboard", "squre_mm", "did you mean 'square_mm'"]),
+    (lambda d: d.update(board={"squares_x": "8"}), ["board", "'squares_x'", "integer"]),
+    (lambda d: d.update(board={"square_mm": True}), ["board", "'square_mm'", "boolean"]),
+    (lambda d: d.update(board={"legacy": "yes"}), ["board", "'legacy'", "true or false"]),
+    (lambda d: d.update(board={"squares_x": 30, "squares_y": 40}), ["board", "600 markers", "DICT_4X4_50"]),
+    (lambda d: d.update(fsp=30), ["unknown", "'fsp'", "did you mean 'fps'"]),
+    (lambda d: d["cameras"]["cam0"].update(hand_video=5), ["cameras.cam0.hand_video", "file path"]),
+])
+def test_numbers_must_be_numbers(change, words):
+    d = _base()
+    change(d)
+    with pytest.raises(InputError) as e:
+        session_from_dict(d, "x.yaml")
+    for w in words:
+        assert w in str(e.value), str(e.value)
 
 
 @pytest.mark.parametrize("change, words", [
