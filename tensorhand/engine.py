@@ -36,6 +36,7 @@ from .layout import DOFS, HandLayout, LayoutIndices
 from .rest import (REST_MIN_CAMERAS, REST_WINDOW, RestReference, rest_reference, rest_relative_rotations,
                    zero_series)
 from .pose import PackedPoses, PoseSolutions, _one_thread, corners_visible, solve_visible_poses
+from .screen import REASONS, screen_corners
 from .selection import (
     STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_PREDICTED, STAGE_TIME, Override, across_cameras_from_normals,
     apply_overrides, select_along_time, select_from_predicted, selection_report,
@@ -115,6 +116,7 @@ class SessionTensors:
         decided_by: int8 (F, C, M) stage codes (:mod:`tensorhand.selection`).
         R_cam, T_cam: (C, 3, 3), (C, 3) extrinsics; registered: bool (C,).
         size_factor: (C,) s_j / s0.
+        screened: what :func:`screen_detections` dropped (``dropped_per_camera``, ``reasons``).
         fused: the fused segment poses of every frame, (F, S) :class:`tensorhand.fused.FusedPoses`, when
             :func:`select_from_fused` fitted them (the fused method then reuses them; they belong to this
             ``choice``: replace it and set ``fused=None``).
@@ -143,6 +145,7 @@ class SessionTensors:
     marker_size_mm: float = float("nan")
     undistort_iters: int = 20
     fused: FU.FusedPoses | None = None
+    screened: dict[str, Any] = field(default_factory=dict)
     _dense: PoseSolutions | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
@@ -189,9 +192,6 @@ class EngineResult:
 def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str,
               cam_seen: Sequence[bool]) -> tuple[list[int], list[str]]:
     msgs: list[str] = []
-    if det.shape[0] == 0:
-        raise InputError(f"{source}: the detections hold no frames (shape {tuple(det.corners.shape)}); "
-                         "nothing to measure")
     unknown = [n for n in det.camera_names if n not in rig.cameras]
     if unknown:
         raise InputError(f"{source}: camera(s) {unknown} of the detections are not in the rig "
@@ -217,12 +217,65 @@ def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str,
     return slots, msgs
 
 
+#: frames per block of the corner screening (bounds its float64 temporaries: ~120 B per entry)
+SCREEN_CHUNK_FRAMES = 2048
+
+
+def screen_detections(det: Detections, rig: Rig, source: str = "detections") \
+        -> tuple[Detections, dict[str, Any], list[str]]:
+    """Drop the entries no detector could have produced (:func:`tensorhand.screen.screen_corners`), counted.
+
+    An entry with some but not all coordinates finite, coordinates of absurd size, corners far outside its
+    camera's image, or a degenerate or non-convex quad is set to "not detected" (NaN): it then acts exactly as
+    a missed detection, instead of entering poses, selection and zero references (one such entry at frame 0
+    once shifted a whole series' zero by 13.9°). Every drop is counted per camera and reason, never silent.
+
+    Returns:
+        ``(detections, screened, messages)``: ``det`` itself when nothing is dropped, else a copy with those
+        entries NaN; ``screened`` = ``{"dropped_per_camera": {camera: n}, "reasons": {camera: {reason: n}}}``;
+        one message per camera with drops.
+    """
+    C = det.shape[1]
+    cams = [rig.cameras.get(n) for n in det.camera_names]
+    size = torch.tensor([[c.width, c.height] if c is not None else [float("inf")] * 2 for c in cams],
+                        dtype=torch.float64)
+    corners = torch.from_numpy(det.corners)
+    drop = torch.zeros(det.shape, dtype=torch.bool)
+    counts = torch.zeros((C, len(REASONS)), dtype=torch.int64)
+    for f0 in range(0, det.shape[0], SCREEN_CHUNK_FRAMES):  # blocks of frames: bounded temporaries
+        c = corners[f0:f0 + SCREEN_CHUNK_FRAMES]
+        # any coordinate finite: a partly finite entry is reported, not lost (counted as 0·x + 1 finite per value:
+        # cheaper than isfinite().any() over the two small trailing axes)
+        n_fin = torch.nan_to_num(c.reshape(*c.shape[:3], 8) * 0 + 1, nan=0.0).sum(-1)
+        vis = n_fin > 0
+        sc = screen_corners(c, vis, size[:, 0], size[:, 1])
+        drop[f0:f0 + SCREEN_CHUNK_FRAMES] = vis & ~sc.keep
+        counts += sc.counts
+    per_cam = counts[:, 1:].sum(-1).tolist()
+    screened = {"dropped_per_camera": {n: int(k) for n, k in zip(det.camera_names, per_cam)},
+                "reasons": {n: {r: int(k) for r, k in zip(REASONS[1:], row[1:]) if k}
+                            for n, row in zip(det.camera_names, counts.tolist()) if sum(row[1:])}}
+    msgs = [f"{source}: camera {n!r}: {k} detection entr{'y' if k == 1 else 'ies'} dropped as impossible "
+            f"({', '.join(f'{v} {r}' for r, v in screened['reasons'][n].items())}; see tensorhand.screen)"
+            for n, k in screened["dropped_per_camera"].items() if k]
+    if not any(per_cam):
+        return det, screened, msgs
+    clean = det.corners.copy()
+    clean[drop.numpy()] = np.nan
+    return replace(det, corners=clean), screened, msgs
+
+
 def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOptions | None = None,
             source: str = "detections") -> tuple[SessionTensors, list[str]]:
     """Poses and solution selection for a whole session (SPEC §4.2, §4.5)."""
     opt = options or EngineOptions()
+    if det.shape[0] == 0:
+        raise InputError(f"{source}: the detections hold no frames (shape {tuple(det.corners.shape)}); "
+                         "nothing to measure")
+    det, screened, screen_msgs = screen_detections(det, rig, source)
     vis_all = corners_visible(torch.from_numpy(det.corners))  # (F, C, M) over all detected IDs, on the CPU
     slots, msgs = _validate(det, rig, layout, source, vis_all.any(2).any(0).tolist())
+    msgs = screen_msgs + msgs
     for m in msgs:
         warnings.warn(m, stacklevel=3)
     dev = torch.device(opt.device)
@@ -267,6 +320,7 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
         R_cam=rt.R, T_cam=rt.T, registered=rt.has_extrinsics, size_factor=rt.size_factor,
         marker_ids=list(layout.marker_ids), camera_names=list(det.camera_names), fps=det.fps, alg2_iterations=it,
         K=rt.K, dist=rt.dist, marker_size_mm=rt.marker_size_mm, undistort_iters=opt.undistort_iters,
+        screened=screened,
     )
     return st, msgs
 
@@ -768,6 +822,7 @@ def run_engine(
                       **({"window": REST_WINDOW, "min_cameras": REST_MIN_CAMERAS} if opt.zero == "rest" else {})}
     if rest:
         report["rest"] = _rest_report(rest, layout)
+    report["screened"] = st.screened
     report["warnings"] = msgs
     df = angles_table(ang, ncam, layout, opt, det.fps)
     return EngineResult(df, report, ang, ncam, zeros, st, layout, msgs, rest)

@@ -74,7 +74,8 @@ def screen_corners(
     """Flag visible marker entries whose corners cannot come from a detector.
 
     Args:
-        corners: (F, C, M, 4, 2) raw pixel corners (any float dtype; checked in float64).
+        corners: (F, C, M, 4, 2) raw pixel corners (checked in their own dtype if float32 or float64: float32
+            resolves 10⁻³ px at 5K image scale, far finer than these thresholds).
         visible: bool (F, C, M): entries that count as detected (e.g. :attr:`Detections.visible`,
             or "any coordinate finite" to catch partially finite entries as ``nonfinite``).
         width, height: (C,) image size of each camera (px).
@@ -88,16 +89,20 @@ def screen_corners(
         :class:`CornerScreen` (keep mask, reason codes, per-camera counts).
 
     Every entry is screened on its own, so a long session can be screened
-    chunk by chunk along F (the float64 copy costs 64 bytes per entry).
+    chunk by chunk along F.
     """
     sz = check_shape(corners, "F C M 4 2", "corners")
     check_shape(visible, "F C M", "visible", sz)
     check_shape(width, "C", "width", sz)
     check_shape(height, "C", "height", sz)
     vis = visible.to(torch.bool)
-    p = corners.to(torch.float64)
-    W = width.to(device=p.device, dtype=torch.float64)[None, :, None, None]
-    H = height.to(device=p.device, dtype=torch.float64)[None, :, None, None]
+    C = sz["C"]
+    # only the visible entries are screened (packed: on a real session well under half of the table)
+    cam = torch.arange(C, device=corners.device)[None, :, None].expand(vis.shape)[vis]  # (N,) camera of each
+    p = corners[vis]  # (N, 4, 2)
+    p = p if p.dtype in (torch.float32, torch.float64) else p.to(torch.float64)
+    W = width.to(device=p.device, dtype=p.dtype)[cam][:, None]
+    H = height.to(device=p.device, dtype=p.dtype)[cam][:, None]
 
     finite = torch.isfinite(p).all(-1).all(-1)
     q = torch.where(torch.isfinite(p), p, torch.zeros_like(p))  # NaN-free copy: checks below stay defined
@@ -109,19 +114,19 @@ def screen_corners(
     area = 0.5 * (x * nxt[..., 1] - nxt[..., 0] * y).sum(-1).abs()
     e = nxt - q  # edges k -> k+1
     diag = q[..., 2:, :] - q[..., :2, :]  # 0 -> 2 and 1 -> 3
-    min_side = torch.cat([e, diag], -2).norm(dim=-1).amin(-1)  # the 6 corner distances
-    degenerate = (area < min_area_px2) | (min_side < min_side_px)
+    min_side2 = torch.minimum((e * e).sum(-1).amin(-1), (diag * diag).sum(-1).amin(-1))  # the 6 distances²
+    degenerate = (area < min_area_px2) | (min_side2 < min_side_px * min_side_px)
     e2 = e.roll(-1, dims=-2)
-    turn = e[..., 0] * e2[..., 1] - e[..., 1] * e2[..., 0]  # (F, C, M, 4) z of edge_k x edge_k+1
+    turn = e[..., 0] * e2[..., 1] - e[..., 1] * e2[..., 0]  # (N, 4) z of edge_k x edge_k+1
     convex = (turn > 0).all(-1) | (turn < 0).all(-1)
 
+    code = torch.zeros(p.shape[0], dtype=torch.int8, device=p.device)
+    for k, bad in reversed(list(enumerate((~finite, absurd, outside, degenerate, ~convex), start=1))):
+        code = torch.where(bad, torch.full_like(code, k), code)  # earlier checks win
     reason = torch.zeros(vis.shape, dtype=torch.int8, device=p.device)
-    for code, bad in reversed(list(enumerate((~finite, absurd, outside, degenerate, ~convex), start=1))):
-        reason = torch.where(vis & bad, torch.full_like(reason, code), reason)  # earlier checks win
+    reason[vis] = code
     keep = vis & (reason == 0)
-    onehot = torch.nn.functional.one_hot(reason.long(), len(REASONS)) * vis[..., None]
-    counts = onehot.sum((0, 2))
-    counts[:, 0] = keep.sum((0, 2))
+    counts = torch.bincount(cam * len(REASONS) + code.long(), minlength=C * len(REASONS)).reshape(C, len(REASONS))
     return CornerScreen(keep=keep, reason=reason, counts=counts)
 
 
