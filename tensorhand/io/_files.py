@@ -21,7 +21,6 @@ import difflib
 import json
 import math
 import os
-import zipfile
 from pathlib import Path
 from typing import Any, Collection, Iterable
 
@@ -109,8 +108,9 @@ def read_yaml(path: str | os.PathLike, what: str = "YAML file") -> Any:
 
     p = Path(path)
     text = read_text(p, what)
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's parser where built in: same results, faster
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=loader)  # noqa: S506 - a SafeLoader
     except yaml.MarkedYAMLError as e:
         mark = f" (line {e.problem_mark.line + 1}, column {e.problem_mark.column + 1})" if e.problem_mark else ""
         raise InputError(f"{p}: not valid YAML{mark}: {e.problem or e.context or 'syntax error'}") from None
@@ -151,8 +151,10 @@ def read_npz(path: str | os.PathLike, what: str = "tensorhand .npz file") -> dic
                 out[k] = v
     except InputError:
         raise
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError, KeyError,
-            NotImplementedError, RuntimeError) as e:  # truncated / corrupt archives, unsupported compression
+    except MemoryError:
+        raise InputError(f"{p}: not a usable {what}: an array in it is too large for this machine's memory") \
+            from None
+    except Exception as e:  # noqa: BLE001 - untrusted bytes: zipfile, zlib, bz2, lzma and NumPy header errors alike
         raise InputError(f"{p}: not a {what} (corrupt or truncated archive: {type(e).__name__})") from None
     return out
 
