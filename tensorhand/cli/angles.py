@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from pathlib import Path
 
@@ -21,37 +22,132 @@ PAPER_VARIANTS = {"pos": "paper", "orient_x": "paper", "orient_mat": "mean"}
 PAPER_ZERO = "first"
 
 
-def parse_zero(text: str):
+def _arg_error(msg: str) -> argparse.ArgumentTypeError:
+    return argparse.ArgumentTypeError(msg)
+
+
+def int_at_least(low: int, what: str = "a whole number"):
+    """argparse ``type=``: an integer ≥ ``low`` (the parser reports anything else and exits with 2)."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise _arg_error(f"expected {what} ≥ {low}, got {text!r}") from None
+        if v < low:
+            raise _arg_error(f"expected {what} ≥ {low}, got {v}")
+        return v
+    parse.__name__ = f"int>={low}"
+    return parse
+
+
+def float_in(low: float, high: float, low_open: bool = False, what: str = "a number"):
+    """argparse ``type=``: a finite float in [low, high] (``(low, high]`` with ``low_open``)."""
+    interval = f"{'(' if low_open else '['}{low:g}, {high:g}]"
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise _arg_error(f"expected {what} in {interval}, got {text!r}") from None
+        if not math.isfinite(v) or v < low or v > high or (low_open and v == low):
+            raise _arg_error(f"expected {what} in {interval}, got {text}")
+        return v
+    parse.__name__ = f"float in {interval}"
+    return parse
+
+
+def parse_zero(text: str | tuple[int, int]) -> str | tuple[int, int]:
+    """``rest`` | ``first`` | ``absolute`` | ``F0:F1`` (a frame window, inclusive, 0 ≤ F0 ≤ F1).
+
+    Raises ``argparse.ArgumentTypeError`` (as the parser's ``type=``); whether
+    the window lies within the session is checked once its length is known
+    (:func:`tensorhand.problems.check_zero_window`).
+    """
+    if isinstance(text, tuple):
+        return text
     if text in ("rest", "first", "absolute"):
         return text
     try:
         a, b = (int(x) for x in text.split(":"))
     except ValueError:
-        raise InputError(f"--zero: expected 'rest', 'first', 'absolute' or F0:F1 (a frame window), "
-                         f"got {text!r}") from None
+        raise _arg_error(f"expected 'rest', 'first', 'absolute' or F0:F1 (a frame window), got {text!r}") from None
+    if not 0 <= a <= b:
+        raise _arg_error(f"the window F0:F1 needs 0 ≤ F0 ≤ F1 (first and last frame, inclusive), got {text!r}")
     return (a, b)
 
 
-def parse_variants(items: list[str]) -> dict[str, str]:
-    out = {}
-    for it in items:
-        if "=" not in it:
-            raise InputError(f"--variant: expected METHOD=VARIANT (e.g. pos=projected), got {it!r}")
-        k, v = it.split("=", 1)
-        out[k.strip()] = v.strip()
-    return out
+def parse_methods(text: str | tuple[str, ...]) -> tuple[str, ...]:
+    """Comma-separated subset of the engine's methods (at least one, no unknown name)."""
+    if isinstance(text, tuple):
+        return text
+    ms = tuple(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
+    if not ms:
+        raise _arg_error(f"expected at least one of {','.join(METHODS)}, got {text!r}")
+    bad = [m for m in ms if m not in METHODS]
+    if bad:
+        raise _arg_error(f"unknown method {bad[0]!r}; methods are {','.join(METHODS)}")
+    return ms
+
+
+def _variants_allowed() -> dict[str, tuple[str, ...]]:
+    from .. import angles as A
+    from ..engine import FUSED_VARIANTS
+
+    return {"pos": A.VECTOR_VARIANTS, "orient_x": A.VECTOR_VARIANTS, "orient_mat": A.ORIENT_MAT_VARIANTS,
+            "fused": FUSED_VARIANTS}
+
+
+def parse_variant(text: str | tuple[str, str]) -> tuple[str, str]:
+    """``METHOD=VARIANT`` with a known method and one of its variants."""
+    if isinstance(text, tuple):
+        return text
+    if "=" not in text:
+        raise _arg_error(f"expected METHOD=VARIANT (e.g. pos=projected), got {text!r}")
+    k, v = (x.strip() for x in text.split("=", 1))
+    allowed = _variants_allowed()
+    if k not in allowed:
+        raise _arg_error(f"unknown method {k!r} in {text!r}; methods are {','.join(METHODS)}")
+    if v not in allowed[k]:
+        raise _arg_error(f"unknown variant {v!r} of {k}; its variants are {','.join(allowed[k])}")
+    return (k, v)
+
+
+def parse_variants(items: list) -> dict[str, str]:
+    return dict(parse_variant(it) for it in items)
+
+
+def parse_device(text: str) -> str:
+    """A torch device this machine has: ``cpu``, ``cuda``, ``cuda:N``, ``mps``."""
+    import torch
+
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, ValueError):
+        raise _arg_error(f"expected a torch device (cpu, cuda, cuda:N), got {text!r}") from None
+    if dev.type == "cpu":
+        return text
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise _arg_error(f"{text}: CUDA is not available in this torch build/machine; use cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise _arg_error(f"{text}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+        return text
+    if dev.type == "mps" and getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
+        return text
+    raise _arg_error(f"device {text!r} is not available here; use cpu" +
+                     (" or cuda" if torch.cuda.is_available() else ""))
 
 
 def add_engine_options(p: argparse.ArgumentParser, layout: bool = True, chunks: bool = True) -> None:
     """The engine's options, shared by ``angles`` and ``process`` (which has its own layout and chunks)."""
     if layout:
         p.add_argument("--layout", default="right_hand", help="bundled layout name or YAML path (default right_hand)")
-    p.add_argument("--methods", default=None,
+    p.add_argument("--methods", default=None, type=parse_methods,
                    help=f"comma-separated subset of {','.join(METHODS)} (default: all; with --paper: "
                         f"{','.join(PAPER_METHODS)})")
-    p.add_argument("--variant", action="append", default=[], metavar="METHOD=VARIANT",
+    p.add_argument("--variant", action="append", default=[], metavar="METHOD=VARIANT", type=parse_variant,
                    help="pos/orient_x: paper|projected; orient_mat: mean|rotavg|median (repeatable)")
-    p.add_argument("--zero", default=None,
+    p.add_argument("--zero", default=None, type=parse_zero,
                    help="resting pose: rest (default: median over the first well-measured frames of each series), "
                         "first (the paper: the first measured frame; default with --paper), absolute, or F0:F1")
     p.add_argument("--paper", action="store_true",
@@ -60,15 +156,21 @@ def add_engine_options(p: argparse.ArgumentParser, layout: bool = True, chunks: 
                             "; with process also OpenCV sub-pixel corners, the closed-form rig (no bundle "
                             "adjustment) and whole-frame sync offsets" if not layout else ""))
     p.add_argument("--overrides", type=Path, help="manual-override CSV: camera,marker,first_frame,last_frame,u")
-    p.add_argument("--delta", type=int, default=15, help="Algorithm 2 half window in frames (default 15)")
-    p.add_argument("--device", default="cpu", help="torch device: cpu (default), cuda, cuda:1, …")
+    p.add_argument("--delta", type=int_at_least(1), default=15,
+                   help="Algorithm 2 half window in frames (default 15)")
+    p.add_argument("--device", default="cpu", type=parse_device, help="torch device: cpu (default), cuda, cuda:1, …")
     if chunks:
-        p.add_argument("--chunk-frames", type=int, default=2048, help="frames per chunk (memory bound)")
+        p.add_argument("--chunk-frames", type=int_at_least(1), default=2048,
+                       help="frames per chunk (memory bound)")
     p.add_argument("--compile", action="store_true",
                    help="fuse the pose, Algorithm 1 and angle kernels with torch.compile (long sessions; one-off "
                         "compile of ~30-60 s, cached)")
-    p.add_argument("--threads", type=int, default=0,
+    p.add_argument("--threads", type=int_at_least(0), default=0,
                    help="torch CPU threads (default: torch's, = cores); 1 is faster on a busy shared machine")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="write the outputs even when the result is mostly unusable (no camera beyond the reference "
+                        "registered, a method more than half NaN); default: exit with 2 and keep the previous "
+                        "outputs")
 
 
 def engine_options(args: argparse.Namespace, progress: bool = True, chunks: bool = True) -> EngineOptions:
@@ -82,9 +184,12 @@ def engine_options(args: argparse.Namespace, progress: bool = True, chunks: bool
     if args.methods is None:
         methods = PAPER_METHODS if paper else tuple(METHODS)
     else:
-        methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+        methods = parse_methods(args.methods)
     variants = {**(PAPER_VARIANTS if paper else {}), **parse_variants(args.variant)}
-    zero = parse_zero(args.zero if args.zero is not None else (PAPER_ZERO if paper else "rest"))
+    try:
+        zero = parse_zero(args.zero if args.zero is not None else (PAPER_ZERO if paper else "rest"))
+    except argparse.ArgumentTypeError as e:
+        raise InputError(f"--zero: {e}") from None
     extra = {"chunk_frames": args.chunk_frames} if chunks else {}
     return EngineOptions(
         methods=methods, variants=variants, zero=zero, fused_selection=not paper,
@@ -93,25 +198,43 @@ def engine_options(args: argparse.Namespace, progress: bool = True, chunks: bool
     )
 
 
-def _device_check(device: str) -> None:
-    import torch
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError(f"--device {device}: CUDA is not available in this torch build/machine")
-
-
 def run(args: argparse.Namespace) -> int:
-    _device_check(args.device)
+    from ..io.outputs import ANGLES_FILES, output_dir
+    from ..problems import OutcomeError, Problems, check_angles, check_detections, check_registration, \
+        check_zero_window
+    from . import print_problems
+
+    eopt = engine_options(args)
     det = load_detections(args.detections)
     rig = load_rig(args.rig)
     layout = load_layout(args.layout)
+    src = str(args.detections)
+    fatal = check_detections(det, layout.marker_ids, src)
+    if fatal:  # nothing the engine could measure: fail before it runs (and before --out is touched)
+        raise OutcomeError(fatal, allow_partial_helps=False)
+    check_zero_window(eopt.zero, det.shape[0], src)
+    problems = Problems()
     t0 = time.perf_counter()
-    res = run_engine(det, rig, layout, engine_options(args), source=str(args.detections))
-    paths = write_outputs(args.out, res, csv=not args.no_csv)
-    rep = res.selection_report
+    with output_dir(args.out, f"tensorhand angles {src}", ANGLES_FILES) as oset:
+        for note in oset.notes:
+            problems.add("output", None, note)
+        with problems.capture("engine", det.camera_names):
+            res = run_engine(det, rig, layout, eopt, source=src)
+        rep = res.selection_report
+        outcome = check_registration(rig, det.camera_names,
+                                     hint=f"{args.rig} has extrinsics for no other camera (tensorhand "
+                                          f"intercalibrate adds them; --methods orient_mat needs none)")
+        outcome += check_angles(res.angles, undecided_fraction=rep.get("undecided_fraction"))
+        problems.extend(outcome)
+        if outcome and not args.allow_partial:
+            raise OutcomeError(outcome, problems.items)
+        write_outputs(oset.staging, res, csv=not args.no_csv)
+        paths = oset.commit()
     d = rep["decided"]
     print(f"{det.shape[0]} frames, {len(det.camera_names)} cameras, {rep['n_visible']} visible entries: "
           f"{d['across_cameras']} by Algorithm 1, {d['along_time']} by Algorithm 2, {d['override']} overridden, "
           f"{d['undecided']} undecided ({100 * rep['undecided_fraction']:.2f} %) in {time.perf_counter() - t0:.1f} s")
+    print_problems("angles", problems.items)
     for p in paths:
         print(f"wrote {p}")
     return 0

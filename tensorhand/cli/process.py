@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from .angles import add_engine_options
+from .angles import add_engine_options, float_in, int_at_least
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,15 +17,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "Rerunning after an interruption continues the detection where it stopped.")
     p.add_argument("session", type=Path, help="session.yaml")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--jobs", type=int, default=None, help="detection processes (default: CPU count)")
-    p.add_argument("--chunk-frames", type=int, default=64, help="frames per resumable detection chunk (default 64)")
+    p.add_argument("--jobs", type=int_at_least(1), default=None, help="detection processes (default: CPU count)")
+    p.add_argument("--chunk-frames", type=int_at_least(1), default=64,
+                   help="frames per resumable detection chunk (default 64)")
     p.add_argument("--allow-low-sync-confidence", action="store_true",
                    help="accept audio offsets whose correlation peak is weak")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--detect-downscale", type=float, default=1.0,
+    p.add_argument("--detect-downscale", type=float_in(1.0, 64.0), default=1.0,
                    help="detect on frames shrunk by this factor, refine corners at full resolution "
                         "(2 is several times faster on 5K video; default 1 = off)")
-    p.add_argument("--subpix-window", type=float, default=0.3,
+    p.add_argument("--subpix-window", type=float_in(0.0, 1.0, low_open=True), default=0.3,
                    help="sub-pixel window as a fraction of a marker cell (OpenCV's default 0.3)")
     p.add_argument("--corner-refinement", choices=("edges", "subpix", "contour", "apriltag", "none"),
                    default=None, help="marker corners: 'edges' (default: fitted edge lines, unbiased on small "
@@ -40,13 +41,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "corners in time to the reference camera's frame times)")
     add_engine_options(p, layout=False, chunks=False)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.add_argument("--stop-after-chunks", type=int, default=None, help=argparse.SUPPRESS)  # test hook
+    p.add_argument("--stop-after-chunks", type=int_at_least(1), default=None, help=argparse.SUPPRESS)  # test hook
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from ..video.detect import DetectorSettings
     from ..video.process import ProcessOptions, process_session
+    from . import print_problems
     from .angles import engine_options
 
     eopt = engine_options(args, progress=not args.quiet, chunks=False)
@@ -59,12 +61,15 @@ def run(args: argparse.Namespace) -> int:
                          detector=DetectorSettings(downscale=args.detect_downscale,
                                                    relative_window=args.subpix_window,
                                                    corner_refinement=corners),
-                         refine=args.refine, subframe=args.subframe)
+                         refine=args.refine, subframe=args.subframe, allow_partial=args.allow_partial)
     rep = process_session(args.session, args.out, opt)
-    print(f"tensorhand process: {rep['n_frames']} frames, cameras {rep['cameras']}, offsets {json.dumps(rep['offsets'])}")
-    for p in rep["problems"]:
-        print(f"  problem [{p['stage']}]: {p['message']}")
+    print(f"tensorhand process: {rep['n_frames']} frames, cameras {rep['cameras']}, "
+          f"offsets {json.dumps(rep['offsets'])}")
+    print_problems("process", rep["problems"])
+    if rep.get("partial"):
+        print("tensorhand process: wrote a partial result (--allow-partial): see the errors above")
     print(f"tensorhand process: rig from the board: {rep.get('rig_used') or 'none'}")
-    print(f"tensorhand process: wrote {args.out} (angles.parquet, angles.csv, rig.json, rig_closed_form.json, "
-          f"board.json, board_report.json, detections.npz, selection.json, plots/, process_report.json)")
+    entries = sorted({Path(f).relative_to(args.out).parts[0] + ("/" if len(Path(f).relative_to(args.out).parts) > 1
+                                                                    else "") for f in rep.get("files", [])})
+    print(f"tensorhand process: wrote {args.out} ({', '.join(entries)})")
     return 0

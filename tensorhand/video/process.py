@@ -27,16 +27,33 @@ Bad input for one camera (missing or unreadable video, no audio, wrong frame
 rate, board never seen, corrupt frames) is reported with the camera and the
 file, and the camera is left out of what it cannot take part in; the run only
 stops when nothing sensible is left (e.g. the reference camera's hand video).
+
+Outcome checks (:mod:`tensorhand.problems`) run before anything is written:
+no marker of the layout detected at all (always fatal: nothing to write), no
+camera beyond the reference registered by the board stage, or a method with
+more than half its values NaN make the run fail with :class:`OutcomeError`
+unless ``allow_partial``. Every final file above goes through one
+:func:`~tensorhand.io.outputs.output_dir` output set (staged, then committed as
+a unit; a lock refuses a second run on the same ``DIR``), so a failed, crashed
+or full-disk run leaves the previous run's files as they were. The resumable
+detection work folder ``DIR/work/`` and the intrinsics cache ``DIR/intrinsics/``
+are outside the set and written as before.
+
+Problems are collected as data (:class:`~tensorhand.problems.Problems`: stage,
+camera, file, message) and returned in the report; nothing is printed twice,
+and library-internal warnings are only counted
+(``suppressed_library_warnings``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import os
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +61,11 @@ import numpy as np
 
 from ..errors import InputError
 from ..io import CameraModel, Rig, save_detections, save_rig
-from ..io.outputs import write_json
+from ..io.outputs import PROCESS_FILES, OutputSet, describe_os_error, output_dir, write_json
+from ..problems import (
+    MAX_NAN_FRACTION, OutcomeError, Problems, check_angles, check_detections, check_registration,
+    check_zero_window, is_own_warning,
+)
 from .detect import DetectorSettings, assemble_detections, detect_cameras
 from .intrinsics import Intrinsics, calibrate_from_video, load_intrinsics, save_intrinsics
 from .media import probe_video
@@ -52,7 +73,7 @@ from .session import Session, load_session
 from .subframe import DEFAULT_MIN_SHIFT, resample_to_reference_times, subframe_shifts
 from .sync import DEFAULT_MIN_CONFIDENCE, audio_offsets
 
-__all__ = ["ProcessOptions", "process_session", "refine_board_rig", "refinement_regressions"]
+__all__ = ["ProcessOptions", "process_session", "refine_board_rig", "refinement_regressions", "OutcomeError"]
 
 
 @dataclass
@@ -75,6 +96,11 @@ class ProcessOptions:
         subframe: interpolate each camera's corners in time by its sub-frame offset
             remainder (False: rounded offsets only, as in the paper).
         subframe_min_shift: remainders (frames) below which a camera keeps its frames.
+        allow_partial: write the outputs even when an outcome check fails (no camera
+            beyond the reference registered, a method mostly NaN); the failures are
+            in the report's problems with ``fatal: true``.
+        max_nan_fraction: the largest fraction of NaN (joint, dof, frame) values a
+            method may have before the outcome check fails.
     """
 
     jobs: int | None = None
@@ -90,15 +116,21 @@ class ProcessOptions:
     refine_max_steps: int = 60
     subframe: bool = True
     subframe_min_shift: float = DEFAULT_MIN_SHIFT
+    allow_partial: bool = False
+    max_nan_fraction: float = MAX_NAN_FRACTION
+
+    def validate(self) -> None:
+        """InputError naming the option for values no run can use."""
+        for name, ok, want in (("jobs", self.jobs is None or self.jobs >= 1, "a positive number of processes"),
+                               ("chunk_frames", self.chunk_frames >= 1, "a positive number of frames"),
+                               ("refine_max_steps", self.refine_max_steps >= 1, "a positive number of steps"),
+                               ("max_nan_fraction", 0 <= self.max_nan_fraction <= 1, "a fraction in [0, 1]"),
+                               ("fps_tolerance", self.fps_tolerance >= 0, "a non-negative fraction")):
+            if not ok:
+                raise InputError(f"process option {name}: expected {want}, got {getattr(self, name)!r}")
 
 
-@dataclass
-class _Problems:
-    items: list[dict] = field(default_factory=list)
-
-    def add(self, stage: str, camera: str | None, message: str) -> None:
-        self.items.append({"stage": stage, "camera": camera, "message": message})
-        warnings.warn(message, stacklevel=3)
+_Problems = Problems
 
 
 def _log(progress: bool, msg: str) -> None:
@@ -119,14 +151,14 @@ def _check_videos(sess: Session, kind: str, problems: _Problems, tol: float) -> 
         try:
             info = probe_video(p, n)
         except InputError as e:
-            problems.add(kind, n, str(e))
+            problems.add(kind, n, str(e), p)
             continue
         if abs(info.fps - sess.fps) > tol * sess.fps:
             problems.add(kind, n, f"camera {n!r} ({p}): frame rate {info.fps:.3f} fps differs from the session's "
-                                  f"{sess.fps:g} fps (set 'fps' in {sess.source} or re-encode); camera left out")
+                                  f"{sess.fps:g} fps (set 'fps' in {sess.source} or re-encode); camera left out", p)
             continue
         if info.n_frames <= 0:
-            problems.add(kind, n, f"camera {n!r} ({p}): the video holds no frames; camera left out")
+            problems.add(kind, n, f"camera {n!r} ({p}): the video holds no frames; camera left out", p)
             continue
         ok[n] = p
     return ok
@@ -184,7 +216,7 @@ def _sync(sess: Session, kind: str, videos: dict[str, Path], problems: _Problems
         except InputError as e:
             if n == ref:
                 raise
-            problems.add(f"sync-{kind}", n, f"{e}; camera left out of the {kind} stage")
+            problems.add(f"sync-{kind}", n, f"{e}; camera left out of the {kind} stage", usable[n])
             usable.pop(n)
     offsets: dict[str, int] = {}
     report: dict[str, Any] = {"method": "audio", "min_confidence": thr, "cameras": {}}
@@ -195,7 +227,7 @@ def _sync(sess: Session, kind: str, videos: dict[str, Path], problems: _Problems
             r = audio_offsets({ref: usable[ref], n: usable[n]}, ref, sess.fps, min_confidence=thr,
                               allow_low_confidence=opt.allow_low_sync_confidence)
         except InputError as e:
-            problems.add(f"sync-{kind}", n, f"{e}; camera left out of the {kind} stage")
+            problems.add(f"sync-{kind}", n, f"{e}; camera left out of the {kind} stage", usable[n])
             continue
         offsets[n] = r.offsets[n]
         report["cameras"][n] = {"offset_frames": r.offsets[n], "offset_exact_frames": r.offsets_exact[n],
@@ -238,7 +270,7 @@ def _detect(kind: str, videos: dict[str, Path], offsets: dict[str, int], ids, di
                          opt.jobs, opt.progress, opt.max_new_chunks, desc=f"detect {kind}")
     for n, (_, msgs) in res.items():
         for m in msgs:
-            problems.add(f"detect-{kind}", n, m)
+            problems.add(f"detect-{kind}", n, m, videos[n])
     ref = sess.reference_camera if sess.reference_camera in res else None
     det = assemble_detections({n: r[0] for n, r in res.items()}, names, ids, sess.fps, offsets,
                               reference_camera=ref)
@@ -349,6 +381,8 @@ def refine_board_rig(det_b, rig_cf: Rig, board, max_steps: int = 60) -> tuple[Ri
         return rig_cf, {"accepted": False, "error": str(e)}, [(None, f"{e}; the closed-form rig is kept")]
     report = dict(res.report)
     for w in caught:
+        if not is_own_warning(w):  # library-internal text (JAX, numpy) is not a message for the user
+            continue
         msg = str(w.message)
         found.append((next((n for n in det_b.camera_names if f"'{n}'" in msg), None), msg))
     worse = refinement_regressions(report)
@@ -378,49 +412,89 @@ def _plots(out: Path, result, det, truth=None) -> list[str]:
     return [str(p) for p in paths]
 
 
+def _board_hint(sess: Session, cams: list[str], board_videos: dict[str, Path]) -> str:
+    """The likely cause when the board stage registered no camera beyond the reference."""
+    given = {n: sess.cameras[n].board_video for n in cams if sess.cameras[n].board_video is not None}
+    if not given:
+        return (f"no board video is given for {', '.join(map(repr, cams))} in {sess.source}; without one "
+                "only orient_mat can be measured (--methods orient_mat)")
+    b = sess.board
+    return (f"the board stage failed for every other camera: check the board's dictionary ({b.dictionary}), its "
+            f"squares, square and marker sizes and legacy pattern ({b.legacy}) in {sess.source} against the "
+            f"printed board, and that the board videos ({', '.join(str(v) for v in given.values())}) show it; "
+            "see the board problems above")
+
+
 def process_session(session_yaml: str | os.PathLike, out_dir: str | os.PathLike,
                     options: ProcessOptions | None = None) -> dict[str, Any]:
     """Run the whole front end and the engine on ``session.yaml`` (see the module doc).
 
     Returns:
         The process report (also written to ``DIR/process_report.json``).
+
+    Raises:
+        InputError: bad input (session, videos, options), an unwritable or locked ``DIR``, a full disk.
+        OutcomeError: an outcome check failed (without ``allow_partial``); ``DIR`` keeps its previous files.
     """
-    from ..engine import EngineOptions, run_engine
-    from ..intercalib import calibrate_rig_from_board
-    from ..io.outputs import write_outputs
     from ..layout import load_layout
 
     opt = options or ProcessOptions()
+    opt.validate()
     sess = load_session(session_yaml)
+    layout = load_layout(sess.layout)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    problems = _Problems()
+    with output_dir(out, f"tensorhand process {sess.source}", PROCESS_FILES) as oset:
+        problems = Problems()
+        for note in oset.notes:
+            problems.add("output", None, note)
+        try:
+            with problems.capture("other", sess.camera_names):
+                return _process(sess, layout, out, oset, opt, problems)
+        except OSError as e:
+            if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM):
+                raise InputError(f"{describe_os_error(e, f'the outputs into {out}')}; "
+                                 "the previous outputs there are unchanged") from None
+            raise
+
+
+def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOptions, problems: Problems) \
+        -> dict[str, Any]:
+    from ..engine import EngineOptions, run_engine
+    from ..intercalib import calibrate_rig_from_board
+    from ..io.outputs import write_outputs
+
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    layout = load_layout(sess.layout)
     ref = sess.reference_camera
+    eopt = opt.engine or EngineOptions(progress=opt.progress)
+    stage = oset.path  # every final file is written into the staging folder, committed at the end
 
     # 1. videos and intrinsics
     hand_videos = _check_videos(sess, "hand", problems, opt.fps_tolerance)
     board_videos = _check_videos(sess, "board", problems, opt.fps_tolerance)
     if ref not in hand_videos:
         raise InputError(f"{sess.source}: the reference camera {ref!r} has no usable hand video "
-                         f"({sess.cameras[ref].hand_video}); see the messages above")
+                         f"({sess.cameras[ref].hand_video}); "
+                         + ("; ".join(p.message for p in problems.items if p.camera == ref) or "see the problems"))
     intr = _intrinsics(sess, out, [n for n in sess.camera_names if n in hand_videos or n in board_videos],
                        problems, opt.progress)
     if ref not in intr:
-        raise InputError(f"{sess.source}: no intrinsics for the reference camera {ref!r}")
+        raise InputError(f"{sess.source}: no intrinsics for the reference camera {ref!r}; "
+                         + ("; ".join(p.message for p in problems.items if p.camera == ref) or "see the problems"))
     sizes: dict[str, tuple[int, int]] = {}
+    ref_frames = None
     for kind, vids in (("hand", hand_videos), ("board", board_videos)):
         for n in list(vids):
             if n not in intr:
                 vids.pop(n)
                 continue
             info = probe_video(vids[n], n)
+            if kind == "hand" and n == ref:
+                ref_frames = info.n_frames
             i = intr[n]
             if i.width and i.height and (i.width, i.height) != (info.width, info.height):
                 problems.add("intrinsics", n, f"camera {n!r}: intrinsics are for {i.width}x{i.height} but "
-                                              f"{vids[n]} is {info.width}x{info.height}; camera left out")
+                                              f"{vids[n]} is {info.width}x{info.height}; camera left out", vids[n])
                 vids.pop(n)
                 continue
             sizes.setdefault(n, (info.width, info.height))
@@ -433,7 +507,10 @@ def process_session(session_yaml: str | os.PathLike, out_dir: str | os.PathLike,
     off_h, rep_h = _sync(sess, "hand", hand_videos, problems, opt)
     off_b, rep_b = (_sync(sess, "board", board_videos, problems, opt) if ref in board_videos
                     else ({}, {"method": sess.sync, "skipped": "reference camera has no usable board video"}))
-    write_json(out / "sync.json", {"hand": rep_h, "board": rep_b, "offsets": {"hand": off_h, "board": off_b}})
+    if ref_frames is not None and ref in off_h:  # the session length, before the detection spends time on it
+        check_zero_window(eopt.zero, ref_frames - off_h[ref], f"the reference camera's hand video "
+                                                              f"{hand_videos[ref]}")
+    write_json(stage("sync.json"), {"hand": rep_h, "board": rep_b, "offsets": {"hand": off_h, "board": off_b}})
     timings["sync_s"] = time.perf_counter() - t1
     _log(opt.progress, f"offsets hand {off_h}, board {off_b}")
 
@@ -445,10 +522,19 @@ def process_session(session_yaml: str | os.PathLike, out_dir: str | os.PathLike,
         det_b = _detect("board", board_videos, off_b, sess.board.marker_ids, sess.board.dictionary, sess, out, opt,
                         problems)
         subframe["board"] = _subframe(det_b, rep_b, opt)
-        save_detections(out / "board_detections.npz", det_b)
+        save_detections(stage("board_detections.npz"), det_b)
     det_h = _detect("hand", hand_videos, off_h, layout.marker_ids, sess.dictionary, sess, out, opt, problems)
+    fatal = check_detections(
+        det_h, layout.marker_ids, "the hand videos",
+        hint=f"check `dictionary` in {sess.source} (now {sess.dictionary}: the hand markers must be printed from "
+             f"it) and that the markers' IDs are the layout's ({sess.layout}, IDs {min(layout.marker_ids)}–"
+             f"{max(layout.marker_ids)})")
+    if fatal:  # nothing to measure, so nothing to write, --allow-partial or not
+        problems.extend(fatal)
+        raise OutcomeError(fatal, problems.items, allow_partial_helps=False)
+    check_zero_window(eopt.zero, det_h.shape[0], "the hand videos")
     subframe["hand"] = _subframe(det_h, rep_h, opt)
-    save_detections(out / "detections.npz", det_h)
+    save_detections(stage("detections.npz"), det_h)
     timings["detection_s"] = time.perf_counter() - t2
 
     # 4. board stage
@@ -456,24 +542,21 @@ def process_session(session_yaml: str | os.PathLike, out_dir: str | os.PathLike,
     board_report: dict[str, Any] = {}
     rig = rig0
     if det_b is not None:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
+        bfiles = {n: str(sess.cameras[n].board_video) for n in det_b.camera_names}
+        with problems.capture("board", det_b.camera_names, bfiles, file_label="board video"):
             rig, board_report = calibrate_rig_from_board(det_b, rig0, sess.board)
-        for w in caught:
-            msg = str(w.message)
-            cam = next((n for n in det_b.camera_names if f"'{n}'" in msg), None)
-            problems.add("board", cam, f"{msg} (board video {sess.cameras[cam].board_video})" if cam else msg)
-        save_rig(out / "rig_closed_form.json", rig)
-        write_json(out / "board.json", dataclasses.asdict(sess.board))
+        save_rig(stage("rig_closed_form.json"), rig)
+        write_json(stage("board.json"), dataclasses.asdict(sess.board))
         timings["board_closed_form_s"] = time.perf_counter() - t3
         board_report["rig_used"] = "closed_form"
         if opt.refine:
             _log(opt.progress, "board bundle adjustment")
             _jax_compilation_cache(out / "work" / "jax_cache")
-            rig, board_report["bundle_adjustment"], found = refine_board_rig(det_b, rig, sess.board,
-                                                                            max_steps=opt.refine_max_steps)
+            with problems.capture("board-refine", det_b.camera_names, bfiles):
+                rig, board_report["bundle_adjustment"], found = refine_board_rig(det_b, rig, sess.board,
+                                                                                max_steps=opt.refine_max_steps)
             for cam, msg in found:
-                problems.add("board-refine", cam, msg)
+                problems.add("board-refine", cam, msg, bfiles.get(cam) if cam else None)
             if board_report["bundle_adjustment"].get("accepted"):
                 board_report["rig_used"] = "bundle_adjustment"
                 rig.extra.pop("bundle_adjustment", None)     # the report lives in board_report.json
@@ -482,37 +565,44 @@ def process_session(session_yaml: str | os.PathLike, out_dir: str | os.PathLike,
         problems.add("board", None, "no usable board videos: no marker-size factors and no extrinsics; only "
                                     "orient_mat angles are meaningful")
     hand_cams = list(det_h.camera_names)
-    save_rig(out / "rig.json", rig)
-    write_json(out / "board_report.json", board_report)
+    outcome = check_registration(rig, hand_cams, hint=_board_hint(sess, [n for n in hand_cams if n != ref],
+                                                                  board_videos))
+    save_rig(stage("rig.json"), rig)
+    write_json(stage("board_report.json"), board_report)
     timings["board_stage_s"] = time.perf_counter() - t3
 
     # 5. engine
     t4 = time.perf_counter()
-    eopt = opt.engine or EngineOptions(progress=opt.progress)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
+    with problems.capture("engine", hand_cams):
         result = run_engine(det_h, Rig(rig.reference_camera, rig.marker_size_mm,
                                        {n: rig.cameras[n] for n in hand_cams}, rig.extra), layout, eopt,
                             source=str(out / "detections.npz"))
-    for w in caught:
-        problems.add("engine", None, str(w.message))
-    files = [str(p) for p in write_outputs(out, result)]
+    outcome += check_angles(result.angles, opt.max_nan_fraction,
+                            result.selection_report.get("undecided_fraction"))
+    problems.extend(outcome)
+    if outcome and not opt.allow_partial:
+        raise OutcomeError(outcome, problems.items)
+    write_outputs(stage("angles.parquet").parent, result)
     timings["engine_s"] = time.perf_counter() - t4
 
     # 6. plots and report
     if opt.plots:
         t5 = time.perf_counter()
-        files += _plots(out, result, det_h)
+        _plots(stage("plots").parent, result, det_h)
         timings["plots_s"] = time.perf_counter() - t5
     timings["total_s"] = time.perf_counter() - t0
     vis = det_h.visible
+    files = sorted(str(out / p.relative_to(oset.staging)) for p in oset.staging.rglob("*") if p.is_file()) + \
+        [str(out / "process_report.json")]
     report = {
         "session": str(sess.source), "out": str(out), "cameras": det_h.camera_names,
         "reference_camera": ref, "n_frames": int(det_h.shape[0]),
         "offsets": {"hand": off_h, "board": off_b}, "subframe": subframe,
         "rig_used": board_report.get("rig_used"),
         "detected_entries_per_camera": {n: int(vis[:, j].sum()) for j, n in enumerate(det_h.camera_names)},
-        "problems": problems.items, "timings": timings, "files": files,
+        "problems": problems.as_dicts(), "suppressed_library_warnings": problems.suppressed,
+        "partial": bool(outcome), "timings": timings, "files": files,
     }
-    write_json(out / "process_report.json", report)
+    write_json(stage("process_report.json"), report)
+    oset.commit()
     return report

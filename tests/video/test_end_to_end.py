@@ -163,7 +163,8 @@ def test_bad_input_named_and_rest_computed(processed, rendered, tmp_path, capsys
     res = tmp_path / "out"
     shutil.copytree(out / "work", res / "work")  # unchanged videos resume from the finished chunks
     shutil.copytree(out / "intrinsics", res / "intrinsics")
-    assert main(["process", str(yml), "--out", str(res), "--jobs", "1", "--quiet", "--no-plots", "--no-refine"]) == 0
+    assert main(["process", str(yml), "--out", str(res), "--jobs", "1", "--quiet", "--no-plots", "--no-refine",
+                 "--allow-partial"]) == 0  # only the reference is registered: an outcome check fails
     rep = json.loads((res / "process_report.json").read_text())
     msgs = " | ".join(p["message"] for p in rep["problems"])
     assert "'cam2'" in msgs and "missing_cam2.mp4" in msgs and "not found" in msgs
