@@ -35,7 +35,8 @@ import numpy as np
 
 from .errors import InputError, TensorhandError
 
-__all__ = ["Problem", "Problems", "OutcomeError", "check_detections", "check_registration", "check_angles",
+__all__ = ["Problem", "Problems", "OutcomeError", "check_detections", "check_cameras_left", "check_registration",
+           "check_angles",
            "check_zero_window", "is_own_warning", "MAX_NAN_FRACTION"]
 
 #: Default for :func:`check_angles`: a method with more NaN (joint, dof, frame) values than this fails the run.
@@ -197,6 +198,25 @@ def check_detections(det, layout_ids: Sequence[int], source: str, hint: str | No
         return [Problem("outcome", f"{source}: no marker of the layout was detected in any frame of any camera "
                                    f"({', '.join(det.camera_names)}); {why}", file=source, fatal=True)]
     return []
+
+
+def check_cameras_left(used: Sequence[str], configured: Sequence[str], reference: str,
+                       problems: Sequence[Problem] = ()) -> list[Problem]:
+    """Fatal problem when only the reference camera is left of several (the others' videos, intrinsics or
+    sync failed), quoting what left each one out.
+
+    Args:
+        used: the cameras of the hand detections.
+        configured: the cameras the session lists with a hand video.
+        reference: the reference camera.
+        problems: the run's problems so far (their messages about the cameras left out are quoted).
+    """
+    if list(used) != [reference] or len(configured) < 2:
+        return []
+    why = [p.message for p in problems if p.camera is not None and p.camera != reference]
+    return [Problem("outcome", f"only the reference camera {reference!r} is left of the cameras "
+                               f"{', '.join(map(repr, configured))}: no second view to select solutions or register "
+                               f"markers" + (f" ({'; '.join(why)})" if why else ""), fatal=True)]
 
 
 def check_registration(rig, cameras: Sequence[str], hint: str | None = None) -> list[Problem]:

@@ -63,8 +63,8 @@ from ..errors import InputError
 from ..io import CameraModel, Rig, save_detections, save_rig
 from ..io.outputs import PROCESS_FILES, OutputSet, describe_os_error, output_dir, write_json
 from ..problems import (
-    MAX_NAN_FRACTION, OutcomeError, Problems, check_angles, check_detections, check_registration,
-    check_zero_window, is_own_warning,
+    MAX_NAN_FRACTION, OutcomeError, Problems, check_angles, check_cameras_left, check_detections,
+    check_registration, check_zero_window, is_own_warning,
 )
 from .detect import DetectorSettings, assemble_detections, detect_cameras
 from .intrinsics import Intrinsics, calibrate_from_video, load_intrinsics, save_intrinsics
@@ -230,6 +230,10 @@ def _sync(sess: Session, kind: str, videos: dict[str, Path], problems: _Problems
             problems.add(f"sync-{kind}", n, f"{e}; camera left out of the {kind} stage", usable[n])
             continue
         offsets[n] = r.offsets[n]
+        if not r.confidence[n] >= thr:  # accepted only because the user asked for it: say so
+            problems.add(f"sync-{kind}", n, f"camera {n!r} ({usable[n]}): audio offset {r.offsets[n]} frames "
+                                            f"accepted at confidence {r.confidence[n]:.2f}, below the threshold "
+                                            f"{thr:g} (--allow-low-sync-confidence); check the offset", usable[n])
         report["cameras"][n] = {"offset_frames": r.offsets[n], "offset_exact_frames": r.offsets_exact[n],
                                 "lag_s": r.lags_s[n], "confidence": r.confidence[n]}
     offsets[ref] = 0
@@ -565,7 +569,9 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
         problems.add("board", None, "no usable board videos: no marker-size factors and no extrinsics; only "
                                     "orient_mat angles are meaningful")
     hand_cams = list(det_h.camera_names)
-    outcome = check_registration(rig, hand_cams, hint=_board_hint(sess, [n for n in hand_cams if n != ref],
+    outcome = check_cameras_left(hand_cams, [n for n in sess.camera_names if sess.cameras[n].hand_video is not None],
+                                 ref, problems.items)
+    outcome += check_registration(rig, hand_cams, hint=_board_hint(sess, [n for n in hand_cams if n != ref],
                                                                   board_videos))
     save_rig(stage("rig.json"), rig)
     write_json(stage("board_report.json"), board_report)
