@@ -1,7 +1,7 @@
 """Property-based tests of every loader (issue 10, item 9).
 
 For ``load_detections``, ``load_rig``, ``load_layout``, ``load_session``,
-``load_overrides`` and ``load_intrinsics``: random bytes, and valid files with
+``load_overrides``, ``load_intrinsics`` and ``load_board``: random bytes, and valid files with
 a few fields mutated to random JSON/YAML values (wrong types, NaN, huge,
 negative, missing keys, extra keys), either load into objects that satisfy
 the invariants the rest of tensorhand relies on, or raise ``InputError`` —
@@ -25,6 +25,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from tensorhand.board import load_board
 from tensorhand.errors import InputError
 from tensorhand.io import Detections, load_detections, load_rig, save_detections
 from tensorhand.layout import DOFS, LAYOUT_DIR, load_layout
@@ -167,6 +168,22 @@ def test_rig_mutations(workdir, data):
     rig = _load_or_input_error(load_rig, p)
     if rig is not None:
         _check_rig(rig)
+
+
+# ---------------------------------------------------------------- board JSON
+
+@FUZZ
+@given(st.data())
+def test_board_mutations(workdir, data):
+    doc = _mutate(data, {"squares_x": 8, "squares_y": 10, "square_mm": 12.0, "marker_mm": 9.0,
+                         "dictionary": "DICT_4X4_50", "legacy": False, "spacing_mm": 24.0})
+    p = workdir / "board_m.json"
+    p.write_text(json.dumps(doc))
+    b = _load_or_input_error(load_board, p)
+    if b is not None:
+        ids = b.marker_ids  # OpenCV builds it
+        assert len(ids) == (b.squares_x * b.squares_y) // 2 and 0 < b.marker_mm < b.square_mm
+        assert b.true_spacing_mm > 0 and math.isfinite(b.true_spacing_mm)
 
 
 # ---------------------------------------------------------------- layout YAML
@@ -407,7 +424,7 @@ def test_intrinsics_token_mutations(workdir, data):
 
 # ---------------------------------------------------------------- random bytes / text for every loader
 
-LOADERS = [("rig.json", load_rig, ()), ("layout.yaml", load_layout, ()), ("session.yaml", load_session, ()),
+LOADERS = [("board.json", load_board, ()), ("rig.json", load_rig, ()), ("layout.yaml", load_layout, ()), ("session.yaml", load_session, ()),
            ("det.npz", load_detections, ()), ("o.csv", load_overrides, ()), ("intr.yaml", load_intrinsics, ("c",))]
 
 

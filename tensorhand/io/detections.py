@@ -98,7 +98,7 @@ def _validate(det: Detections, source: str) -> None:
     if partial.any():
         f, j, m = np.argwhere(partial)[0]
         raise InputError(
-            f"{source}: key 'corners' has entries with some but not all coordinates NaN "
+            f"{source}: key 'corners' has entries with some but not all coordinates finite "
             f"(first at frame {f}, camera {det.camera_names[j]!r}, marker {det.marker_ids[m]}); "
             "a marker is either detected (8 finite numbers) or not (all NaN)")
 

@@ -21,7 +21,15 @@ Convention: extrinsics map camera coordinates into the reference camera's,
 ``P_ref = R_to_ref @ p_cam - T_to_ref`` (SPEC Eq. 2). The reference camera
 has ``R = I, T = 0``. ``marker_size_mm`` of a camera is the effective marker
 size s_j found for it; positions seen by camera j are scaled by s_j / s0.
-Other keys (``"residuals"``, ``"source"``, …) are kept verbatim.
+Other keys (``"residuals"``, ``"source"``, …) are kept verbatim, except one
+that is a near miss of a known key (``T_to_rf``): that is a typo and an error.
+
+Checked on load (:func:`rig_from_dict`): types (``true`` or ``"9"`` is not a
+number), finiteness, and plausibility: focal lengths within
+:data:`FOCAL_RANGE` x the image width, the principal point within half an
+image of the image, rotations orthonormal, ``|T_to_ref|`` at most
+:data:`MAX_TRANSLATION_MM`, per-camera marker sizes within
+:data:`SIZE_FACTOR_RANGE` of the nominal size.
 """
 
 from __future__ import annotations
