@@ -168,14 +168,17 @@ class Problems:
         entry[5] = len(caught)
 
 
-def check_detections(det, layout_ids: Sequence[int], source: str, hint: str | None = None) -> list[Problem]:
+def check_detections(det, layout_ids: Sequence[int], source: str, hint: str | None = None,
+                     screened: dict | None = None) -> list[Problem]:
     """Fatal problems of a session's detections: nothing the engine could measure.
 
     Args:
-        det: :class:`~tensorhand.io.Detections`, corners (F, C, M, 4, 2).
+        det: :class:`~tensorhand.io.Detections`, corners (F, C, M, 4, 2) (screened, when ``screened`` is given).
         layout_ids: the layout's marker IDs.
         source: what to call the detections in messages (a file or "the hand videos").
         hint: the likely cause to add when no marker was detected (e.g. the session's dictionary).
+        screened: what :func:`tensorhand.engine.screen_detections` dropped (``dropped_per_camera``), quoted
+            when that left nothing.
 
     Returns:
         Empty, or one fatal :class:`Problem` (stage ``outcome``).
@@ -192,6 +195,12 @@ def check_detections(det, layout_ids: Sequence[int], source: str, hint: str | No
                                    f"(layout IDs {_ids(lay)}); wrong layout or wrong marker IDs", file=source,
                         fatal=True)]
     vis = det.visible[:, :, in_layout]
+    dropped = sum((screened or {}).get("dropped_per_camera", {}).values())
+    if not vis.any() and dropped:
+        return [Problem("outcome", f"{source}: every detected corner is impossible: all {dropped} entries were "
+                                   "dropped (absurd values, corners far outside the image or degenerate quads; "
+                                   "see tensorhand.screen), so no marker of the layout is left", file=source,
+                        fatal=True)]
     if not vis.any():
         why = hint or ("every corner is NaN or was dropped as implausible; check the dictionary the markers "
                        "were detected with and the layout")

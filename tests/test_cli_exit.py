@@ -106,10 +106,12 @@ def test_detections_that_measure_nothing_fail_and_keep_the_previous_outputs(sim,
     }
     for name, (change, msg) in cases.items():
         det = _npz(sim / "detections.npz", tmp_path / f"{name}.npz", **change)
-        rc, _, err = _run(capsys, _angles(sim, out, "--allow-partial", det=det))
+        rc, _, err = _run(capsys, _angles(sim, out, det=det))
         assert rc == 2 and msg in err and f"{name}.npz" in err, (name, err)
-        assert "--allow-partial writes" not in err  # nothing to write, even with it
+        assert ("--allow-partial writes" in err) == (name == "all_nan")  # IDs of another layout: nothing to write
         assert _digest(out) == before, name
+    rc, _, err = _run(capsys, _angles(sim, out, "--allow-partial", det=tmp_path / "wrong_ids.npz"))
+    assert rc == 2 and _digest(out) == before
 
 
 def test_unregistered_rig_fails_unless_allow_partial_and_warnings_print_once(sim, tmp_path, capsys):

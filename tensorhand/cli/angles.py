@@ -7,7 +7,9 @@ import math
 import time
 from pathlib import Path
 
-from ..engine import METHODS, EngineOptions, run_engine
+import numpy as np
+
+from ..engine import METHODS, EngineOptions, run_engine, screen_detections
 from ..errors import InputError
 from ..io import load_detections, load_rig
 from ..io.outputs import write_outputs
@@ -173,8 +175,12 @@ def add_engine_options(p: argparse.ArgumentParser, layout: bool = True, chunks: 
                         "outputs")
 
 
-def engine_options(args: argparse.Namespace, progress: bool = True, chunks: bool = True) -> EngineOptions:
-    """EngineOptions from the options :func:`add_engine_options` added (same ``chunks``)."""
+def engine_options(args: argparse.Namespace, progress: bool = True, chunks: bool = True, det=None) -> EngineOptions:
+    """EngineOptions from the options :func:`add_engine_options` added (same ``chunks``).
+
+    With the session's detections ``det``, the override file's cameras, markers and frames are checked
+    against them (errors name the file and line).
+    """
     if getattr(args, "threads", 0):
         import torch
         if args.threads < 0:
@@ -193,9 +199,15 @@ def engine_options(args: argparse.Namespace, progress: bool = True, chunks: bool
     extra = {"chunk_frames": args.chunk_frames} if chunks else {}
     return EngineOptions(
         methods=methods, variants=variants, zero=zero, fused_selection=not paper,
-        overrides=load_overrides(args.overrides) if args.overrides else (), delta=args.delta,
+        overrides=_overrides(args.overrides, det) if args.overrides else (), delta=args.delta,
         device=args.device, progress=progress, compile=args.compile, **extra,
     )
+
+
+def _overrides(path: Path, det=None):
+    if det is None:
+        return load_overrides(path)
+    return load_overrides(path, det.camera_names, det.marker_ids.tolist(), det.shape[0])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -204,16 +216,21 @@ def run(args: argparse.Namespace) -> int:
         check_zero_window
     from . import print_problems
 
-    eopt = engine_options(args)
     det = load_detections(args.detections)
+    eopt = engine_options(args, det=det)
     rig = load_rig(args.rig)
     layout = load_layout(args.layout)
     src = str(args.detections)
-    fatal = check_detections(det, layout.marker_ids, src)
-    if fatal:  # nothing the engine could measure: fail before it runs (and before --out is touched)
-        raise OutcomeError(fatal, allow_partial_helps=False)
-    check_zero_window(eopt.zero, det.shape[0], src)
     problems = Problems()
+    # nothing the engine could measure: fail before it runs (and before --out is touched); the screening is
+    # repeated by the engine, which reports its counts
+    det_s, screened, _ = screen_detections(det, rig, src) if det.shape[0] else (det, None, [])
+    fatal = check_detections(det_s, layout.marker_ids, src, screened=screened)
+    helps = bool(np.isin(det.marker_ids, layout.marker_ids).any())  # else the engine refuses the file anyway
+    if fatal and not (args.allow_partial and helps):
+        raise OutcomeError(fatal, allow_partial_helps=helps)
+    problems.extend(fatal)
+    check_zero_window(eopt.zero, det.shape[0], src)
     t0 = time.perf_counter()
     with output_dir(args.out, f"tensorhand angles {src}", ANGLES_FILES) as oset:
         for note in oset.notes:
@@ -224,7 +241,7 @@ def run(args: argparse.Namespace) -> int:
         outcome = check_registration(rig, det.camera_names,
                                      hint=f"{args.rig} has extrinsics for no other camera (tensorhand "
                                           f"intercalibrate adds them; --methods orient_mat needs none)")
-        outcome += check_angles(res.angles, undecided_fraction=rep.get("undecided_fraction"))
+        outcome += check_angles(res.angles, undecided_fraction=rep.get("undecided_fraction")) if not fatal else []
         problems.extend(outcome)
         if outcome and not args.allow_partial:
             raise OutcomeError(outcome, problems.items)

@@ -61,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
                          detector=DetectorSettings(downscale=args.detect_downscale,
                                                    relative_window=args.subpix_window,
                                                    corner_refinement=corners),
-                         refine=args.refine, subframe=args.subframe, allow_partial=args.allow_partial)
+                         refine=args.refine, subframe=args.subframe, allow_partial=args.allow_partial,
+                         overrides_file=args.overrides)
     rep = process_session(args.session, args.out, opt)
     print(f"tensorhand process: {rep['n_frames']} frames, cameras {rep['cameras']}, "
           f"offsets {json.dumps(rep['offsets'])}")

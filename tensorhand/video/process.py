@@ -101,6 +101,9 @@ class ProcessOptions:
             in the report's problems with ``fatal: true``.
         max_nan_fraction: the largest fraction of NaN (joint, dof, frame) values a
             method may have before the outcome check fails.
+        overrides_file: the manual-override CSV ``engine.overrides`` was read from: read
+            again once the detections are known, so that its cameras, markers and
+            frames are checked against them (errors name the file and line).
     """
 
     jobs: int | None = None
@@ -118,6 +121,7 @@ class ProcessOptions:
     subframe_min_shift: float = DEFAULT_MIN_SHIFT
     allow_partial: bool = False
     max_nan_fraction: float = MAX_NAN_FRACTION
+    overrides_file: str | os.PathLike | None = None
 
     def validate(self) -> None:
         """InputError naming the option for values no run can use."""
@@ -533,10 +537,15 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
         hint=f"check `dictionary` in {sess.source} (now {sess.dictionary}: the hand markers must be printed from "
              f"it) and that the markers' IDs are the layout's ({sess.layout}, IDs {min(layout.marker_ids)}–"
              f"{max(layout.marker_ids)})")
-    if fatal:  # nothing to measure, so nothing to write, --allow-partial or not
-        problems.extend(fatal)
-        raise OutcomeError(fatal, problems.items, allow_partial_helps=False)
+    problems.extend(fatal)
+    if fatal and not opt.allow_partial:  # nothing to measure: fail before the board stage and the engine
+        raise OutcomeError(fatal, problems.items)
     check_zero_window(eopt.zero, det_h.shape[0], "the hand videos")
+    if opt.overrides_file is not None:
+        from ..selection import load_overrides
+
+        eopt = dataclasses.replace(eopt, overrides=load_overrides(
+            opt.overrides_file, det_h.camera_names, det_h.marker_ids.tolist(), det_h.shape[0]))
     subframe["hand"] = _subframe(det_h, rep_h, opt)
     save_detections(stage("detections.npz"), det_h)
     timings["detection_s"] = time.perf_counter() - t2
@@ -583,9 +592,11 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
         result = run_engine(det_h, Rig(rig.reference_camera, rig.marker_size_mm,
                                        {n: rig.cameras[n] for n in hand_cams}, rig.extra), layout, eopt,
                             source=str(out / "detections.npz"))
-    outcome += check_angles(result.angles, opt.max_nan_fraction,
-                            result.selection_report.get("undecided_fraction"))
+    if not fatal:  # (with nothing detected, every method is NaN: said once already)
+        outcome += check_angles(result.angles, opt.max_nan_fraction,
+                                result.selection_report.get("undecided_fraction"))
     problems.extend(outcome)
+    outcome += fatal
     if outcome and not opt.allow_partial:
         raise OutcomeError(outcome, problems.items)
     write_outputs(stage("angles.parquet").parent, result)

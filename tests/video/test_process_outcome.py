@@ -89,10 +89,10 @@ def test_wrong_hand_dictionary_fails_and_keeps_the_previous_set(good, rendered, 
     out = _copy(good, tmp_path)
     before = _digest(out)
     yml = _session(rendered, good[0], dictionary="DICT_5X5_50")
-    assert main(["process", str(yml), "--out", str(out), *FLAGS, "--allow-partial"]) == 2
+    assert main(["process", str(yml), "--out", str(out), *FLAGS]) == 2
     err = capsys.readouterr().err
     assert "no marker of the layout was detected" in err and "dictionary" in err and "DICT_5X5_50" in err
-    assert "Traceback" not in err and "--allow-partial writes" not in err  # nothing to write at all
+    assert "Traceback" not in err and "--allow-partial writes" in err
     assert _digest(out) == before  # detections.npz of the good run included
     assert not (out / STAGING).exists() and not (out / LOCK).exists()
 
