@@ -47,7 +47,19 @@ __all__ = [
     "select_board_solutions",
     "calibrate_rig_from_board",
     "board_registration_residuals",
+    "board_distance_spread",
+    "BOARD_MAX_DISTANCE_SPREAD",
+    "BOARD_FACTOR_RANGE",
 ]
+
+#: Median relative deviation of the distances between adjacent board markers (each camera's
+#: distances over their median) above which board detections are refused as not showing the
+#: board. Rendered and simulated board videos: ≤ 0.044 pooled over the cameras; hand detections
+#: fed as a board (whose marker IDs 0..39 are the default board's): ≥ 0.27.
+BOARD_MAX_DISTANCE_SPREAD = 0.12
+
+#: Plausible range of a camera's marker size factor (apparent / true side, SPEC §4.3).
+BOARD_FACTOR_RANGE = (0.5, 2.0)
 
 
 def marker_size_factors(
@@ -349,6 +361,36 @@ def select_board_solutions(R: torch.Tensor, visible: torch.Tensor) -> torch.Tens
     return torch.where(visible & (score[..., 1] > score[..., 0]), 1, 0)
 
 
+def board_distance_spread(
+    t: torch.Tensor, visible: torch.Tensor, pairs: torch.Tensor, spacing_mm: float,
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """How well the detections fit a rigid board: the spread of adjacent-marker distances.
+
+    Args:
+        t: float (F, C, M, 3) marker positions in each camera (mm).
+        visible: bool (F, C, M).
+        pairs: int (P, 2) indices of horizontally adjacent board markers (into M).
+        spacing_mm: their true centre distance.
+
+    Returns:
+        ``(ratio, spread, n)``: float (C,) each camera's median distance / spacing (NaN
+        without a pair seen), the median of |distance / its camera's median − 1| over
+        every pair seen in every view (a board: a few per cent; NaN when none), and the
+        number of pair observations.
+    """
+    P = pairs.reshape(-1, 2).to(t.device)
+    a, b = P[:, 0], P[:, 1]
+    d = (t[:, :, a] - t[:, :, b]).norm(dim=-1)                         # (F, C, P)
+    v = visible[:, :, a] & visible[:, :, b]
+    r = torch.where(v, d / spacing_mm, torch.full_like(d, float("nan")))
+    C = t.shape[1]
+    ratio = torch.nanmedian(r.transpose(0, 1).reshape(C, -1), dim=1).values if r.numel() else \
+        torch.full((C,), float("nan"), dtype=t.dtype, device=t.device)
+    dev = (r / ratio[None, :, None] - 1.0).abs()
+    spread = torch.nanmedian(dev.reshape(-1)) if dev.numel() else torch.tensor(float("nan"))
+    return ratio, spread, int(v.sum())
+
+
 def calibrate_rig_from_board(
     det: Detections,
     rig: Rig,
@@ -357,6 +399,8 @@ def calibrate_rig_from_board(
     estimate_sizes: bool = True,
     min_shared: int = 12,
     device: str | torch.device = "cpu",
+    source: str | None = None,
+    videos: dict[str, str] | None = None,
 ) -> tuple[Rig, dict[str, Any]]:
     """Marker size per camera and extrinsics from a board session (SPEC §4.3–§4.4).
 
@@ -366,19 +410,38 @@ def calibrate_rig_from_board(
         board: the board's geometry and the true marker spacing.
         estimate_sizes: find s_j per camera (else use the rig's).
         min_shared: minimum shared observations for a camera-graph edge.
+        source: the detections' file, named in messages.
+        videos: camera → board video, named in messages.
 
     Returns:
         The new rig (``marker_size_mm`` and extrinsics per camera filled in,
         cameras that could not be registered left without extrinsics) and a
         report: per-camera factor, residuals (n, mean ± SD mm and deg), path,
         and warnings.
+
+    Raises:
+        InputError: detections that are not of this board: too few of its marker IDs,
+            no camera that saw it, distances between adjacent markers that do not fit a
+            rigid board (:data:`BOARD_MAX_DISTANCE_SPREAD`; e.g. hand detections, whose IDs
+            0..39 are the default board's), or an implausible size factor.
     """
+    where = f"board detections ({source})" if source else "board detections"
+    spec = (f"board spec: {board.squares_x}x{board.squares_y} squares of {board.square_mm:g} mm, "
+            f"{board.marker_mm:g} mm markers, {board.dictionary}{', legacy pattern' if board.legacy else ''}")
+
+    def cam(name: str) -> str:
+        v = (videos or {}).get(name)
+        return f"camera {name!r} ({v})" if v else f"camera {name!r}"
+
     ids = board.marker_ids
     slot = {int(m): i for i, m in enumerate(det.marker_ids)}
     keep = [slot[int(m)] for m in ids if int(m) in slot]
     if len(keep) < 3:
-        raise InputError(f"board detections: only {len(keep)} of the board's marker IDs are in the detections' "
-                         f"marker_ids; is this the right board ({board.dictionary}, {board.squares_x}x{board.squares_y})?")
+        have = np.asarray(det.marker_ids).reshape(-1)
+        held = f"marker IDs {int(have.min())}..{int(have.max())} ({have.size})" if have.size else "no marker IDs"
+        raise InputError(f"{where}: hold {held}; only {len(keep)} of the board's IDs {int(ids.min())}.."
+                         f"{int(ids.max())} ({len(ids)}) among them; are these the board video's detections, and is "
+                         f"the {spec} right?")
     board_idx = {int(m): i for i, m in enumerate(ids)}
     kept_ids = det.marker_ids[keep]
     # adjacency in terms of slots of the kept markers
@@ -396,15 +459,39 @@ def calibrate_rig_from_board(
     warn: list[str] = []
     C = len(det.camera_names)
     n_vis = sol.visible.sum((0, 2)).cpu()
+    causes = (f"likely causes: the board's dictionary ({board.dictionary}) or squares ({board.squares_x}x"
+              f"{board.squares_y}) differ from the printed board's, a board printed with OpenCV < 4.6 needs "
+              "legacy: true, or the board was out of view")
+    if int(n_vis.sum()) == 0:
+        raise InputError(f"{where}: no camera saw the board in any of {det.shape[0]} frames ({causes}; {spec})")
     for j in range(C):
         if n_vis[j] == 0:
-            warn.append(f"camera {det.camera_names[j]!r} never saw the board: no size factor, no extrinsics")
+            warn.append(f"{cam(det.camera_names[j])} never saw the board: no size factor, no extrinsics "
+                        f"({causes})")
+    pairs_t = torch.as_tensor(pairs, dtype=torch.long).reshape(-1, 2)
+    ratio, spread, n_obs = board_distance_spread(t, sol.visible, pairs_t, board.true_spacing_mm)
+    if n_obs >= 20 and float(spread) > BOARD_MAX_DISTANCE_SPREAD:
+        have = np.asarray(det.marker_ids).reshape(-1)
+        raise InputError(
+            f"{where}: the detections do not fit the board's geometry: the distances between adjacent board "
+            f"markers vary by a median {100 * float(spread):.0f} % over {n_obs} observations (a board gives a few "
+            f"per cent; refused above {100 * BOARD_MAX_DISTANCE_SPREAD:.0f} %). Are these hand detections (they "
+            f"hold marker IDs {int(have.min())}..{int(have.max())}; the board's are {int(ids.min())}.."
+            f"{int(ids.max())}), or is the {spec} wrong?")
     if estimate_sizes:
-        factor, n_pairs = marker_size_factors(t, sol.visible, torch.as_tensor(pairs, dtype=torch.long).reshape(-1, 2),
-                                              board.true_spacing_mm)
+        factor, n_pairs = marker_size_factors(t, sol.visible, pairs_t, board.true_spacing_mm)
+        lo, hi = BOARD_FACTOR_RANGE
+        bad = [j for j in range(C) if torch.isfinite(factor[j]) and not lo <= float(factor[j]) <= hi]
+        if bad:
+            j = bad[0]
+            raise InputError(
+                f"{where}: {cam(det.camera_names[j])}: marker size factor {float(factor[j]):.2f} (its markers look "
+                f"{float(factor[j]) * board.marker_mm:.2f} mm for {board.marker_mm:g} mm) is implausible (expected "
+                f"{lo:g}-{hi:g}); check the {spec} and spacing_mm ({board.true_spacing_mm:g} mm), and the rig's "
+                "intrinsics")
         for j in range(C):
             if n_vis[j] > 0 and not torch.isfinite(factor[j]):
-                warn.append(f"camera {det.camera_names[j]!r} saw no pair of adjacent board markers: size factor "
+                warn.append(f"{cam(det.camera_names[j])} saw no pair of adjacent board markers: size factor "
                             "left at the rig's value")
         factor = torch.where(torch.isfinite(factor), factor, rt.size_factor)
     else:
@@ -420,7 +507,7 @@ def calibrate_rig_from_board(
         c = rig.cameras[name]
         okj = bool(ic.ok[j])
         if not okj and n_vis[j] > 0:
-            warn.append(f"camera {name!r} shares too few board views with any registered camera "
+            warn.append(f"{cam(name)} shares too few board views with any registered camera "
                         f"(needs {min_shared}): left without extrinsics")
         cams[name] = CameraModel(
             name=name, K=c.K, dist=c.dist, width=c.width, height=c.height,

@@ -136,3 +136,93 @@ def test_board_registration_residuals_measure_the_extrinsics():
                          @ c.R_to_ref, c.T_to_ref + np.array([2.0, 0.0, 0.0]), c.marker_size_mm)
     res_bad = board_registration_residuals(det, Rig(rig.reference_camera, rig.marker_size_mm, bad), board)
     assert abs(res_bad[0]["mean_deg"] - 0.5) < 0.01 and res_bad[0]["mean_mm"] > 1.0
+
+
+# ---- input checks at calibrate_rig_from_board's boundary (issue 10)
+
+
+@pytest.fixture(scope="module")
+def sim_pair():
+    from tensorhand.synth import SimConfig, simulate_board_session, simulate_session
+
+    cfg = SimConfig(n_frames=60, n_cameras=3, seed=1)  # every camera sees the board
+    return simulate_session(cfg), simulate_board_session(cfg, n_frames=60)
+
+
+def test_hand_detections_fed_as_a_board_are_refused(sim_pair):
+    """The hand's marker IDs 0..39 are the default board's: only the geometry tells them apart."""
+    from tensorhand.errors import InputError
+    from tensorhand.intercalib import BOARD_MAX_DISTANCE_SPREAD, calibrate_rig_from_board
+
+    hand, board = sim_pair
+    assert set(hand.detections.marker_ids.tolist()) <= set(board.board.marker_ids.tolist())
+    with pytest.raises(InputError, match=r"hand\.npz.*do not fit the board's geometry.*marker IDs 0\.\.39"):
+        calibrate_rig_from_board(hand.detections, board.rig, board.board, source="hand.npz")
+    # the board itself passes, its adjacent-marker distances within a few per cent
+    new, rep = calibrate_rig_from_board(board.detections, board.rig, board.board)
+    assert all(c["registered"] for c in rep["cameras"].values())
+    for n, c in rep["cameras"].items():  # sizes vs the simulator's truth (no size error simulated: the nominal)
+        assert c["marker_size_mm"] == pytest.approx(board.rig.marker_size_mm, rel=0.03)
+    assert BOARD_MAX_DISTANCE_SPREAD < 0.2
+
+
+def test_board_distance_spread_separates_board_from_hand(sim_pair):
+    from tensorhand.intercalib import board_distance_spread, select_board_solutions
+    from tensorhand.pose import solve_marker_poses
+
+    hand, board = sim_pair
+    b = board.board
+    pairs = torch.as_tensor(b.adjacent_pairs())
+    out = []
+    for det in (board.detections, hand.detections):
+        rt = board.rig.tensors(det.camera_names)
+        ids = [int(m) for m in b.marker_ids]
+        cols = [list(det.marker_ids).index(m) if m in det.marker_ids else None for m in ids]
+        corners = np.full(det.corners.shape[:2] + (len(ids), 4, 2), np.nan)
+        for k, c in enumerate(cols):
+            if c is not None:
+                corners[:, :, k] = det.corners[:, :, c]
+        sol = solve_marker_poses(torch.as_tensor(corners), rt.K, rt.dist, b.marker_mm)
+        u = select_board_solutions(sol.R, sol.visible)
+        t = torch.take_along_dim(sol.t, u[..., None, None], dim=3)[..., 0, :]
+        ratio, spread, n = board_distance_spread(t, sol.visible, pairs, b.true_spacing_mm)
+        out.append((float(spread), n))
+    (sb, nb), (sh, nh) = out
+    assert nb > 100 and nh > 100
+    assert sb < 0.05 < 0.2 < sh
+
+
+def test_board_id_mismatch_names_both_id_ranges(sim_pair):
+    from tensorhand.errors import InputError
+    from tensorhand.intercalib import calibrate_rig_from_board
+    from tensorhand.io.detections import Detections
+
+    _, board = sim_pair
+    d = board.detections
+    other = Detections(corners=d.corners, marker_ids=d.marker_ids + 100, camera_names=d.camera_names, fps=d.fps)
+    with pytest.raises(InputError, match=r"b\.npz.*marker IDs 100\.\.139.*board's IDs 0\.\.39"):
+        calibrate_rig_from_board(other, board.rig, board.board, source="b.npz")
+
+
+def test_board_never_seen_hints_at_the_dictionary(sim_pair):
+    import warnings
+
+    from tensorhand.errors import InputError
+    from tensorhand.intercalib import calibrate_rig_from_board
+    from tensorhand.io.detections import Detections
+
+    _, board = sim_pair
+    d = board.detections
+    c = d.corners.copy()
+    c[:, 2] = np.nan  # cam2 sees nothing (e.g. its video shows another board)
+    part = Detections(corners=c, marker_ids=d.marker_ids, camera_names=d.camera_names, fps=d.fps)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        _, rep = calibrate_rig_from_board(part, board.rig, board.board, videos={"cam2": "v/cam2_board.mp4"})
+    msg = [str(x.message) for x in w if "never saw" in str(x.message)]
+    assert len(msg) == 1 and "v/cam2_board.mp4" in msg[0] and "dictionary (DICT_4X4_50)" in msg[0]
+    assert "legacy" in msg[0] and not rep["cameras"]["cam2"]["registered"]
+    none = Detections(corners=np.full_like(c, np.nan), marker_ids=d.marker_ids, camera_names=d.camera_names,
+                      fps=d.fps)
+    with pytest.raises(InputError, match=r"no camera saw the board.*dictionary"):
+        calibrate_rig_from_board(none, board.rig, board.board)

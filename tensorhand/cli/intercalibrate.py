@@ -11,6 +11,7 @@ from ..board import BoardSpec
 from ..errors import InputError
 from ..intercalib import calibrate_rig_from_board
 from ..io import load_detections, load_rig, save_rig
+from .calibrate_intrinsics import check_output, device_type, int_range
 
 
 def load_board(path: Path | None) -> BoardSpec:
@@ -20,16 +21,17 @@ def load_board(path: Path | None) -> BoardSpec:
         raise InputError(f"{path}: board file not found")
     try:
         d = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: not valid JSON ({e})") from e
     return BoardSpec.from_dict(d, str(path))
 
 
-def format_table(report: dict) -> str:
+def format_table(report: dict, reference: str | None = None) -> str:
     rows = ["camera   size factor  s_j (mm)   n        mean±SD (mm)      mean±SD (deg)   path"]
     for name, c in report["cameras"].items():
         r = c["residuals"] or {}
-        label = "  (reference)  " if c["path"] == [name] else "       —       "
+        is_ref = name == reference if reference is not None else c["path"] == [name]
+        label = "  (reference)  " if is_ref else "       —       "
         mm = f"{r.get('mean_mm', float('nan')):6.2f}±{r.get('sd_mm', float('nan')):5.2f}" if r else label
         dg = f"{r.get('mean_deg', float('nan')):6.2f}±{r.get('sd_deg', float('nan')):5.2f}" if r else ""
         rows.append(f"{name:8s} {c['size_factor']:11.4f} {c['marker_size_mm']:9.3f} {r.get('n', 0):6d}   {mm:16s}  "
@@ -38,17 +40,32 @@ def format_table(report: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output(args.out, "--out")
     det = load_detections(args.board_detections)
     rig = load_rig(args.rig)
     board = load_board(args.board)
+    missing = [n for n in det.camera_names if n not in rig.cameras]
+    if missing:
+        raise InputError(f"{args.board_detections}: camera {missing[0]!r} is not in {args.rig} "
+                         f"(its cameras: {', '.join(rig.cameras)})")
+    if rig.reference_camera not in det.camera_names:
+        raise InputError(f"{args.board_detections}: holds no detections of the reference camera "
+                         f"{rig.reference_camera!r} of {args.rig} (cameras: {', '.join(det.camera_names)})")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         new, report = calibrate_rig_from_board(det, rig, board, estimate_sizes=not args.keep_sizes,
-                                               min_shared=args.min_shared, device=args.device)
+                                               min_shared=args.min_shared, device=args.device,
+                                               source=str(args.board_detections))
     for w in caught:
         print(f"warning: {w.message}")
+    others = [n for n, c in report["cameras"].items() if n != rig.reference_camera]
+    registered = [n for n in others if report["cameras"][n]["registered"]]
+    if others and not registered and not args.allow_partial:
+        raise InputError(f"{args.board_detections}: no camera besides the reference {rig.reference_camera!r} could "
+                         f"be registered ({len(others)} tried; see the warnings above); nothing written to "
+                         f"{args.out} (--allow-partial writes the rig anyway)")
     save_rig(args.out, new)
-    print(format_table(report))
+    print(format_table(report, rig.reference_camera))
     print(f"wrote {args.out}")
     return 0
 
@@ -61,6 +78,9 @@ def register(sub) -> None:
     p.add_argument("--board", type=Path, help="board.json (BoardSpec fields); default: 8x10, 12/9 mm, DICT_4X4_50")
     p.add_argument("--out", type=Path, required=True, help="rig.json to write")
     p.add_argument("--keep-sizes", action="store_true", help="do not estimate per-camera marker sizes")
-    p.add_argument("--min-shared", type=int, default=12, help="minimum shared observations per camera pair")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--min-shared", type=int_range(1), default=12,
+                   help="minimum shared observations per camera pair")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="write the rig even when no camera besides the reference could be registered")
+    p.add_argument("--device", default="cpu", type=device_type)
     p.set_defaults(func=run)
