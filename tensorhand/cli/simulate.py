@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-from ..errors import InputError
+from .calibrate_intrinsics import check_output, float_range, int_range
 
 
 def run(args: argparse.Namespace) -> int:
@@ -15,10 +15,7 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "video", False):  # real video files (tensorhand.video.rendered)
         from .render import run_from_simulate
         return run_from_simulate(args)
-    if args.frames < 1 or args.cameras < 1 or args.board_frames < 1:
-        raise InputError("--frames, --cameras and --board-frames must be >= 1")
-    if args.noise < 0:
-        raise InputError(f"--noise must be >= 0, got {args.noise}")
+    check_output(args.out, "out", folder=True)
     cfg = SimConfig(n_frames=args.frames, n_cameras=args.cameras, handedness=args.hand, seed=args.seed,
                     pixel_noise_px=args.noise, intrinsics_error_rel=args.intrinsics_error)
     t0 = time.perf_counter()
@@ -49,15 +46,15 @@ def register(sub) -> None:
                     "truth_angles.parquet, sim_config.json and, unless --no-board, board_detections.npz, "
                     "board.json, board_truth.npz.")
     p.add_argument("out", type=Path, help="output directory")
-    p.add_argument("--frames", type=int, default=300, help="hand frames (default 300 = 10 s at 30 fps)")
-    p.add_argument("--cameras", type=int, default=5, help="number of cameras (default 5)")
+    p.add_argument("--frames", type=int_range(1), default=300, help="hand frames (default 300 = 10 s at 30 fps)")
+    p.add_argument("--cameras", type=int_range(1, 64), default=5, help="number of cameras (default 5)")
     p.add_argument("--hand", choices=("right", "left"), default="right", help="handedness (default right)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--noise", type=float, default=0.3, help="corner noise SD in px (default 0.3)")
-    p.add_argument("--intrinsics-error", type=float, default=0.0,
-                   help="relative focal error of the rig given to the engine (default 0)")
+    p.add_argument("--seed", type=int_range(0), default=0, help="random seed (default 0)")
+    p.add_argument("--noise", type=float_range(0, 100), default=0.3, help="corner noise SD in px (default 0.3)")
+    p.add_argument("--intrinsics-error", type=float_range(0, 0.2), default=0.0,
+                   help="relative SD of a focal-length error in the rig given to the engine, 0-0.2 (default 0)")
     p.add_argument("--no-board", action="store_true", help="do not simulate the ChArUco board video")
-    p.add_argument("--board-frames", type=int, default=300, help="board video frames (default 300)")
+    p.add_argument("--board-frames", type=int_range(1), default=300, help="board video frames (default 300)")
     p.add_argument("--video", action="store_true",
                    help="render real MP4 videos (hand, board, checkerboard, audio) plus session.yaml instead of "
                         "detections; same as `tensorhand render-session` (more options there)")
