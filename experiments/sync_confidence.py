@@ -201,13 +201,15 @@ def main() -> None:
 
     def line(c: str, k: str) -> str:
         s = stats[c][k]
-        return f"| {c} | {s['n']} | {s['min']:.2f} | {s['p10']:.2f} | {s['median']:.2f} | {s['p90']:.2f} | {s['max']:.2f} |"
+        return (f"| {c} | {s['n']} | {s['min']:.2f} | {s['p10']:.2f} | {s['median']:.2f} | {s['p90']:.2f} "
+                f"| {s['max']:.2f} |")
 
     md = [
         "# Audio sync confidence: peak ratio vs peak-to-sidelobe ratio",
         "",
         f"`.venv/bin/python experiments/sync_confidence.py --seeds {args.seeds}` at {head} "
-        f"(renders {t_render:.0f} s, total {time.time() - t0:.0f} s on the 2-core VM). Pair classes and settings: "
+        f"({'renders cached' if t_render < 1 else f'renders {t_render:.0f} s'}, total {time.time() - t0:.0f} s on the "
+        "2-core VM). Pair classes and settings: "
         "the script's docstring. Correlation as in `audio_offsets`: GCC-PHAT at 8 kHz, lags within ±60 s, "
         "guard band ±10 ms.",
         "",
