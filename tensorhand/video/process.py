@@ -556,8 +556,13 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
     rig = rig0
     if det_b is not None:
         bfiles = {n: str(sess.cameras[n].board_video) for n in det_b.camera_names}
-        with problems.capture("board", det_b.camera_names, bfiles, file_label="board video"):
-            rig, board_report = calibrate_rig_from_board(det_b, rig0, sess.board)
+        try:
+            with problems.capture("board", det_b.camera_names, bfiles, file_label="board video"):
+                rig, board_report = calibrate_rig_from_board(det_b, rig0, sess.board)
+        except InputError as e:  # e.g. no camera saw the board at all: the outcome check below decides
+            problems.add("board", None, f"{e}; no camera registered")
+            det_b, rig, board_report = None, rig0, {"error": str(e), "rig_used": None}
+    if det_b is not None:
         save_rig(stage("rig_closed_form.json"), rig)
         write_json(stage("board.json"), dataclasses.asdict(sess.board))
         timings["board_closed_form_s"] = time.perf_counter() - t3
@@ -574,7 +579,7 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
                 board_report["rig_used"] = "bundle_adjustment"
                 rig.extra.pop("bundle_adjustment", None)     # the report lives in board_report.json
             timings["board_refine_s"] = time.perf_counter() - t3 - timings["board_closed_form_s"]
-    else:
+    elif not board_report:
         problems.add("board", None, "no usable board videos: no marker-size factors and no extrinsics; only "
                                     "orient_mat angles are meaningful")
     hand_cams = list(det_h.camera_names)

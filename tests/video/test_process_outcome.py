@@ -107,7 +107,9 @@ def test_wrong_board_dictionary_fails_unless_allow_partial(good, rendered, tmp_p
     assert "cam0_board.mp4" in cap.err and "--allow-partial" in cap.err
     assert _digest(out) == before
     # each problem printed once, no Python warning text
-    assert cap.out.count("'cam2' never saw the board") == 1 and "UserWarning" not in cap.out + cap.err
+    board = [ln for ln in cap.out.splitlines() if "[board]" in ln]
+    assert board and len(set(board)) == len(board), cap.out
+    assert "UserWarning" not in cap.out + cap.err
     assert main(["process", str(yml), "--out", str(out), *FLAGS, "--no-plots", "--allow-partial"]) == 0
     rep = json.loads((out / "process_report.json").read_text())
     assert rep["partial"] and any(p["fatal"] and "no camera beyond the reference" in p["message"]
