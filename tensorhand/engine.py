@@ -373,27 +373,31 @@ def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOption
     parts: dict[str, list[torch.Tensor]] = {m: [] for m in options.methods}
     nparts: dict[str, list[torch.Tensor]] = {m: [] for m in options.methods}
     step = max(1, options.chunk_frames)
+    out, ncam, zeros, rest = {}, {}, {}, {}
+    # fused first: with zero="rest" its resting rotation also zeroes orient_mat (as a rotation, in the kernel)
+    J_ref = None
+    if "fused" in options.methods:
+        ang, ncam["fused"], J_fused = fused_angles(st, idx, options)
+        if options.zero == "rest":  # relative rotation to rest (tensorhand.rest)
+            out["fused"], rest["fused"] = rest_relative_rotations(J_fused, ncam["fused"], float(idx.handedness_sign))
+            zeros["fused"] = rest["fused"].first
+            J_ref = rest["fused"].rotation
+        else:
+            out["fused"], zeros["fused"], info = zero_series(ang, ncam["fused"], options.zero)
+            if info is not None:
+                rest["fused"] = info
     kernel_opt = replace(options, methods=tuple(m for m in options.methods if m != "fused"))
     for f0 in range(0, F, step):  # chunks bound the memory of the per-camera tensors
         sl = slice(f0, min(F, f0 + step))
         if not kernel_opt.methods:
             break
-        for method, (ang, n) in _chunk_angles(st, st.packed.slots(sl.start, sl.stop), sl, idx, kernel_opt).items():
+        for method, (ang, n) in _chunk_angles(st, st.packed.slots(sl.start, sl.stop), sl, idx, kernel_opt,
+                                              J_ref).items():
             parts[method].append(ang)
             nparts[method].append(n)
-    J_fused = None
-    if "fused" in options.methods:
-        ang, n, J_fused = fused_angles(st, idx, options)
-        parts["fused"].append(ang)
-        nparts["fused"].append(n)
-    out, ncam, zeros, rest = {}, {}, {}, {}
-    # fused first: with zero="rest" its resting rotation also zeroes orient_mat (below)
-    for method in sorted(options.methods, key=lambda m: m != "fused"):
+    for method in kernel_opt.methods:
         ncam[method] = torch.cat(nparts[method])
-        if method == "fused" and options.zero == "rest":  # relative rotation to rest (tensorhand.rest)
-            out[method], info = rest_relative_rotations(J_fused, ncam[method], float(idx.handedness_sign))
-            zeros[method] = info.first
-        elif method == "orient_mat" and options.zero == "rest" and "fused" in rest:
+        if method == "orient_mat" and J_ref is not None:
             out[method], zeros[method], info = _zero_on_fused_rest(torch.cat(parts[method]), ncam[method],
                                                                   rest["fused"])
         else:
@@ -411,20 +415,22 @@ def _zero_on_fused_rest(angles: torch.Tensor, n_cameras: torch.Tensor,
     orient-mat measures a joint only in frames where one camera sees both proximal markers; a joint can lack
     such frames while the subject holds still, and its own resting window then falls in the movement (a
     −50° bias on a whole DIP series of a rendered session). Both methods measure the same rotation
-    ``R_prxᵀ R_dis``, and the fused fit sees almost every joint at rest, so the fused resting rotation's angles
-    are the reference (Euler difference, as the paper's zero); series the fused fit has no rest for keep their
-    own window (:func:`tensorhand.rest.rest_reference`).
+    ``R_prxᵀ R_dis``, and the fused fit sees almost every joint at rest, so the fused resting rotation
+    ``J_rest`` is the reference: the angle kernel has already turned each camera's ``J`` into
+    ``J_restᵀ J`` (:func:`_angles_block`, ``J_ref``), the rotation relative to rest — as the fused method
+    reports, and free of the Euler-difference error at joints that rest far from the identity
+    (:func:`tensorhand.rest.rest_relative_rotations`). Joints the fused fit has no rest for (``angles`` then
+    absolute) keep their own window and the paper's Euler difference (:func:`tensorhand.rest.rest_reference`).
     """
     _, own = rest_reference(angles, n_cameras[..., None])
-    have = torch.isfinite(fused_rest.value_deg)
-    ref = torch.where(have, fused_rest.value_deg, own.value_deg)
+    have = torch.isfinite(fused_rest.rotation).all(-1).all(-1)[:, None].expand_as(own.value_deg)  # (J, 3)
     pick = lambda a, b: torch.where(have, a, b)  # noqa: E731
-    info = RestReference(value_deg=ref, first=pick(fused_rest.first, own.first), last=pick(fused_rest.last, own.last),
-                         n_frames=pick(fused_rest.n_frames, own.n_frames),
+    info = RestReference(value_deg=pick(fused_rest.value_deg, own.value_deg), first=pick(fused_rest.first, own.first),
+                         last=pick(fused_rest.last, own.last), n_frames=pick(fused_rest.n_frames, own.n_frames),
                          min_cameras=pick(fused_rest.min_cameras, own.min_cameras),
                          spread_deg=pick(fused_rest.spread_deg, own.spread_deg),
                          used=torch.where(have[None], fused_rest.used, own.used))
-    return angles - ref[None], info.first, info
+    return angles - torch.where(have, torch.zeros_like(own.value_deg), own.value_deg)[None], info.first, info
 
 
 def _selected_block(st: SessionTensors, f0: int, f1: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -674,7 +680,7 @@ def _angles_block(Rpk: torch.Tensor, tpk: torch.Tensor, slot: torch.Tensor, choi
                   vis: torch.Tensor, reg: torch.Tensor, size_factor: torch.Tensor, R_cam: torch.Tensor,
                   T_cam: torch.Tensor, sp: torch.Tensor, sd: torch.Tensor, jp: torch.Tensor, jd: torch.Tensor,
                   hand_x: int, hand_plane: int, handedness_sign: float,
-                  methods: tuple[tuple[str, str], ...]) -> dict[str, tuple]:
+                  methods: tuple[tuple[str, str], ...], J_ref: torch.Tensor) -> dict[str, tuple]:
     """Absolute angles of the requested methods for a chunk of frames; pure tensor maths (fuses under compile).
 
     Args:
@@ -685,7 +691,10 @@ def _angles_block(Rpk: torch.Tensor, tpk: torch.Tensor, slot: torch.Tensor, choi
         sp, sd: (S,) marker slots of the segments' proximal / distal markers (orientations use the proximal);
         jp, jd: (J,) segment indices of each joint's proximal and distal segments;
         hand_x, hand_plane: segments of CS_hand; handedness_sign: ±1;
-        methods: ``(method, variant)`` pairs.
+        methods: ``(method, variant)`` pairs;
+        J_ref: (J, 3, 3) orient-mat's reference rotations: each camera's joint rotation ``J`` becomes
+            ``J_refᵀ J`` before its angles are taken (identity: absolute angles; the fused resting rotation:
+            angles relative to rest, :func:`_zero_on_fused_rest`).
 
     Returns:
         per method: (angles (f, J, 3) degrees, n_cameras (f, J)).
@@ -724,7 +733,7 @@ def _angles_block(Rpk: torch.Tensor, tpk: torch.Tensor, slot: torch.Tensor, choi
                            vector_ncam(n))
         else:
             Rn = torch.where(decp[..., None, None], Rp, torch.full_like(Rp, float("nan")))
-            J = A.relative_rotations(Rn[:, :, jp], Rn[:, :, jd])
+            J = A.relative_rotations(J_ref, A.relative_rotations(Rn[:, :, jp], Rn[:, :, jd]))
             out[method] = A.combine_orient_mat(J, decp[:, :, jp] & decp[:, :, jd], handedness_sign, variant)
     return out
 
@@ -733,9 +742,12 @@ _ANGLES_KERNEL = CompiledOrEager(_angles_block, "the angle kernel")
 
 
 def _chunk_angles(st: SessionTensors, slot: torch.Tensor, sl: slice, idx: LayoutIndices,
-                  options: EngineOptions) -> dict:
-    """Absolute angles (f, J, 3) and n_cameras (f, J) of each method for the frames ``sl`` (slot: their rows)."""
+                  options: EngineOptions, J_ref: torch.Tensor | None = None) -> dict:
+    """Angles (f, J, 3) and n_cameras (f, J) of each method for the frames ``sl`` (slot: their rows); absolute,
+    except orient-mat's relative to ``J_ref`` (J, 3, 3) where given and finite (see :func:`_angles_block`)."""
     dev = st.choice.device
+    eye = torch.eye(3, dtype=torch.float64, device=dev).expand(len(idx.joint_prox), 3, 3)
+    J_ref = eye if J_ref is None else torch.where(torch.isfinite(J_ref).all(-1).all(-1)[:, None, None], J_ref, eye)
     sp = torch.as_tensor(idx.seg_prox, device=dev)
     sd = torch.as_tensor(idx.seg_dist, device=dev)
     jp, jd = torch.as_tensor(idx.joint_prox, device=dev), torch.as_tensor(idx.joint_dist, device=dev)
@@ -744,7 +756,7 @@ def _chunk_angles(st: SessionTensors, slot: torch.Tensor, sl: slice, idx: Layout
     return (_ANGLES_KERNEL if options.compile else _angles_block)(
         Rpk, tpk, slot.clamp(min=0), st.choice[sl], st.visible[sl], st.registered, st.size_factor,
         st.R_cam, st.T_cam, sp, sd, jp, jd, int(idx.hand_x), int(idx.hand_plane), float(idx.handedness_sign),
-        methods)
+        methods, J_ref.to(st.packed.R.dtype))
 
 
 def angles_table(
@@ -820,6 +832,9 @@ def run_engine(
     }
     report["zero"] = {"mode": opt.zero if isinstance(opt.zero, str) else list(opt.zero),
                       **({"window": REST_WINDOW, "min_cameras": REST_MIN_CAMERAS} if opt.zero == "rest" else {})}
+    if opt.zero == "rest" and {"fused", "orient_mat"} <= set(opt.methods):
+        # orient_mat: yzx(J_restᵀ J) per camera, J_rest the fused resting rotation (_zero_on_fused_rest)
+        report["zero"]["orient_mat"] = "rotation relative to the fused resting rotation"
     if rest:
         report["rest"] = _rest_report(rest, layout)
     report["screened"] = st.screened

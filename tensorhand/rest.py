@@ -51,6 +51,8 @@ class RestReference:
         spread_deg: (S,) median absolute deviation of the window's values from the reference (deg):
             small when the subject held still and the measurement agreed with itself.
         used: bool (F, S) the frames that entered the median.
+        rotation: (J, 3, 3) the resting rotation ``J_rest`` itself where the reference is a rotation
+            (:func:`rest_relative_rotations`; NaN where never measured), else None.
     """
 
     value_deg: torch.Tensor
@@ -60,6 +62,7 @@ class RestReference:
     min_cameras: torch.Tensor
     spread_deg: torch.Tensor
     used: torch.Tensor
+    rotation: torch.Tensor | None = None
 
 
 def rest_reference(
@@ -202,4 +205,5 @@ def rest_relative_rotations(
     J_rest = torch.where(used.any(0)[:, None, None], J_rest, torch.full_like(J_rest, float("nan")))
     rel = torch.rad2deg(yzx_angles(J_rest.transpose(-1, -2)[None] @ J)) * flip
     info.value_deg = torch.rad2deg(yzx_angles(J_rest)) * flip
+    info.rotation = J_rest
     return rel, info

@@ -307,7 +307,9 @@ def evaluate_process_output(out_dir: str | Path, render_dir: str | Path, head_on
     for (m, v), est in arrays.items():
         key = marker_truth_key(m, v, truth.keys())
         mt = relative_truth(_pad3(truth[key]))
-        if m == "fused":  # fused reports the rotation relative to rest: its truth is the true one (frame 0)
+        sel = json.loads((out / "selection.json").read_text()) if (out / "selection.json").exists() else {}
+        om_rel = m == "orient_mat" and "orient_mat" in sel.get("zero", {})  # zeroed as a rotation (engine)
+        if m == "fused" or om_rel:  # the rotation relative to rest: its truth is the true one (frame 0)
             from ..evaluate import rest_relative_truth
             from ..layout import load_layout
 
