@@ -148,3 +148,33 @@ def test_unusable_out_is_a_clear_input_error(tmp_path):
     with pytest.raises(InputError, match="cannot create the output folder"):
         with output_dir(f / "sub", "test", MANAGES):
             pass
+
+
+def test_leftovers_of_a_killed_run_are_removed_by_the_next(tmp_path):
+    """SIGKILL runs no cleanup: its staging folder (before the journal) is dropped by the next run."""
+    out = tmp_path / "out"
+    old = _old_set(out)
+    (out / STAGING).mkdir()
+    (out / STAGING / "a.txt").write_text("half-written")
+    with output_dir(out, "test", MANAGES) as oset:
+        assert any("removed the unfinished output files" in n for n in oset.notes), oset.notes
+        assert not (oset.staging / "a.txt").exists()
+    assert _tree(out) == old
+
+
+def test_read_only_out_is_a_clear_input_error(tmp_path, monkeypatch):
+    import errno
+
+    out = tmp_path / "out"
+    out.mkdir()
+    real = os.open
+
+    def read_only(path, *a, **k):
+        if str(path).endswith(LOCK):
+            raise OSError(errno.EROFS, "Read-only file system", str(path))
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(outputs.os, "open", read_only)
+    with pytest.raises(InputError, match=r"--out .*out: cannot write into the output folder \(Read-only file system\)"):
+        with output_dir(out, "test", MANAGES):
+            pass
