@@ -532,7 +532,8 @@ def calibrate_rig_from_board(
     new = Rig(reference_camera=rig.reference_camera, marker_size_mm=rig.marker_size_mm, cameras=cams,
               extra=dict(rig.extra))
     report = {"cameras": report_cams, "warnings": warn, "n_frames": int(det.shape[0]),
-              "true_spacing_mm": board.true_spacing_mm, "n_shared": ic.n_shared.cpu().tolist()}
+              "true_spacing_mm": board.true_spacing_mm, "n_shared": ic.n_shared.cpu().tolist(),
+              "distance_spread": float(spread), "distance_pair_observations": n_obs}
     new.extra["intercalibration"] = {k: {kk: vv for kk, vv in v.items() if kk in ("size_factor", "residuals", "path")}
                                      for k, v in report_cams.items()}
     return new, report

@@ -161,6 +161,7 @@ def test_hand_detections_fed_as_a_board_are_refused(sim_pair):
     # the board itself passes, its adjacent-marker distances within a few per cent
     new, rep = calibrate_rig_from_board(board.detections, board.rig, board.board)
     assert all(c["registered"] for c in rep["cameras"].values())
+    assert rep["distance_spread"] < 0.05 and rep["distance_pair_observations"] > 100
     for n, c in rep["cameras"].items():  # sizes vs the simulator's truth (no size error simulated: the nominal)
         assert c["marker_size_mm"] == pytest.approx(board.rig.marker_size_mm, rel=0.03)
     assert BOARD_MAX_DISTANCE_SPREAD < 0.2
