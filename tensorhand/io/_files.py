@@ -78,8 +78,8 @@ def read_text(path: str | os.PathLike, what: str = "file") -> str:
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        raise InputError(f"{p}: not a {what} (not UTF-8 text: byte {e.start} is {data[e.start:e.start + 1]!r})") \
-            from None
+        raise InputError(f"{p}: not a {what} (not UTF-8 text: byte {e.start} is {data[e.start:e.start + 1]!r}; "
+                         "save it as UTF-8)") from None
 
 
 def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
