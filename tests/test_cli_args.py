@@ -45,6 +45,7 @@ CASES = [
     # render-session
     (["render-session", "{tmp}/r", "--cameras", "0"], "argument --cameras"),
     (["render-session", "{tmp}/r", "--frames", "0"], "argument --frames"),
+    (["render-session", "{tmp}/r", "--frames", "5000000"], "argument --frames"),
     (["render-session", "{tmp}/r", "--board-frames", "-3"], "argument --board-frames"),
     (["render-session", "{tmp}/r", "--checker-frames", "0"], "argument --checker-frames"),
     (["render-session", "{tmp}/r", "--size", "100000x100000"], "argument --size"),
@@ -58,6 +59,7 @@ CASES = [
     # simulate
     (["simulate", "{tmp}/s", "--frames", "0"], "argument --frames"),
     (["simulate", "{tmp}/s", "--cameras", "0"], "argument --cameras"),
+    (["simulate", "{tmp}/s", "--frames", "1000000000"], "argument --frames: expected a whole number in [1, 1000000]"),
     (["simulate", "{tmp}/s", "--noise", "nan"], "argument --noise"),
     (["simulate", "{tmp}/s", "--noise", "-1"], "argument --noise"),
     (["simulate", "{tmp}/s", "--intrinsics-error", "-2"], "argument --intrinsics-error"),
@@ -74,6 +76,7 @@ CASES = [
     (["calibrate-intrinsics", "{tmp}/v.mp4", "--out", "{tmp}/c.yaml"], "v.mp4: video file not found"),
     # demo
     (["demo", "--frames", "0"], "argument --frames"),
+    (["demo", "--frames", "1e9"], "argument --frames"),
     (["demo", "--cameras", "0"], "argument --cameras"),
     (["demo", "--noise", "nan"], "argument --noise"),
     (["demo", "--board-frames", "0"], "argument --board-frames"),

@@ -23,9 +23,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "fractional audio offsets, 300 hand / 200 board / 60 checkerboard frames, every camera "
                         "calibrated from its checkerboard video); the options below override the preset")
     p.add_argument("--cameras", type=int_range(1, 64), default=None, help="number of cameras (small: 3)")
-    p.add_argument("--frames", type=int_range(1), default=None, help="hand video frames (small: 75)")
-    p.add_argument("--board-frames", type=int_range(1), default=None, help="board video frames (small: 60)")
-    p.add_argument("--checker-frames", type=int_range(1), default=None, help="checkerboard video frames (small: 30)")
+    p.add_argument("--frames", type=int_range(1, 100_000), default=None, help="hand video frames (small: 75)")
+    p.add_argument("--board-frames", type=int_range(1, 100_000), default=None, help="board video frames (small: 60)")
+    p.add_argument("--checker-frames", type=int_range(1, 100_000), default=None,
+                   help="checkerboard video frames (small: 30)")
     p.add_argument("--size", default=None, type=pair_type(16, 8192), help="image size WxH (small: 960x540)")
     p.add_argument("--focal-px", type=float_range(0, 1e6, low_open=True), default=None,
                    help="focal length in px (default scales with width)")

@@ -46,7 +46,8 @@ def register(sub) -> None:
                     "truth_angles.parquet, sim_config.json and, unless --no-board, board_detections.npz, "
                     "board.json, board_truth.npz.")
     p.add_argument("out", type=Path, help="output directory")
-    p.add_argument("--frames", type=int_range(1), default=300, help="hand frames (default 300 = 10 s at 30 fps)")
+    p.add_argument("--frames", type=int_range(1, 1_000_000), default=300,
+                   help="hand frames (default 300 = 10 s at 30 fps)")
     p.add_argument("--cameras", type=int_range(1, 64), default=5, help="number of cameras (default 5)")
     p.add_argument("--hand", choices=("right", "left"), default="right", help="handedness (default right)")
     p.add_argument("--seed", type=int_range(0), default=0, help="random seed (default 0)")
@@ -54,7 +55,7 @@ def register(sub) -> None:
     p.add_argument("--intrinsics-error", type=float_range(0, 0.2), default=0.0,
                    help="relative SD of a focal-length error in the rig given to the engine, 0-0.2 (default 0)")
     p.add_argument("--no-board", action="store_true", help="do not simulate the ChArUco board video")
-    p.add_argument("--board-frames", type=int_range(1), default=300, help="board video frames (default 300)")
+    p.add_argument("--board-frames", type=int_range(1, 1_000_000), default=300, help="board video frames (default 300)")
     p.add_argument("--video", action="store_true",
                    help="render real MP4 videos (hand, board, checkerboard, audio) plus session.yaml instead of "
                         "detections; same as `tensorhand render-session` (more options there)")
