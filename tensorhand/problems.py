@@ -265,16 +265,19 @@ def check_angles(angles, max_nan_fraction: float = MAX_NAN_FRACTION, undecided_f
             for (m, v), f in nan.items() if f > max_nan_fraction]
 
 
-def check_zero_window(zero, n_frames: int, source: str) -> None:
+def check_zero_window(zero, n_frames: int, source: str, approx: bool = False) -> None:
     """InputError unless a ``--zero F0:F1`` window lies in the session's frames ``0..n_frames-1`` (inclusive).
 
-    Other zero modes (``rest``, ``first``, ``absolute``) pass.
+    Other zero modes (``rest``, ``first``, ``absolute``) pass. ``approx``: ``n_frames``
+    is an estimate (a container's frame count, before decoding): only windows
+    clearly beyond it (by more than 2 % + 2 frames) are refused.
     """
     if isinstance(zero, (tuple, list)):
         f0, f1 = int(zero[0]), int(zero[1])
-        if not 0 <= f0 <= f1 < n_frames:
+        end = int(n_frames * 1.02) + 2 if approx else n_frames
+        if not 0 <= f0 <= f1 < end:
             raise InputError(f"--zero {f0}:{f1}: the window must lie within the session's frames "
-                             f"0..{n_frames - 1} ({source} holds {n_frames} frames)")
+                             f"0..{n_frames - 1} ({source} holds {'about ' if approx else ''}{n_frames} frames)")
 
 
 def _ids(ids: np.ndarray, n: int = 8) -> str:

@@ -66,3 +66,6 @@ def test_check_zero_window():
     check_zero_window("rest", 0, "d")
     with pytest.raises(InputError, match=r"--zero 5:10: .*0\.\.9"):
         check_zero_window((5, 10), 10, "d")
+    check_zero_window((5, 10), 10, "d", approx=True)  # a container's estimate: the detection checks exactly
+    with pytest.raises(InputError, match="about 10 frames"):
+        check_zero_window((5, 20), 10, "d", approx=True)

@@ -517,7 +517,7 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
                     else ({}, {"method": sess.sync, "skipped": "reference camera has no usable board video"}))
     if ref_frames is not None and ref in off_h:  # the session length, before the detection spends time on it
         check_zero_window(eopt.zero, ref_frames - off_h[ref], f"the reference camera's hand video "
-                                                              f"{hand_videos[ref]}")
+                                                              f"{hand_videos[ref]}", approx=True)
     write_json(stage("sync.json"), {"hand": rep_h, "board": rep_b, "offsets": {"hand": off_h, "board": off_b}})
     timings["sync_s"] = time.perf_counter() - t1
     _log(opt.progress, f"offsets hand {off_h}, board {off_b}")
