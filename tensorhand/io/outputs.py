@@ -272,8 +272,10 @@ class OutputLock:
         return info if isinstance(info, dict) else {}
 
     def acquire(self) -> None:
-        import fcntl
-
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX: an exclusive create and the pid instead
+            return self._acquire_excl()
         for _ in range(10):
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
@@ -304,13 +306,38 @@ class OutputLock:
             alive = isinstance(old.get("pid"), int) and old["pid"] != os.getpid() and _pid_alive(old["pid"])
             self.note = (f"took over the lock of an earlier run that ended without releasing it "
                          f"({self._describe(old)}{', pid reused by another process' if alive else ''})")
-        info = {"pid": os.getpid(), "host": host,
-                "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                "command": self.command}
+        info = self._info()
         os.ftruncate(fd, 0)
         os.lseek(fd, 0, os.SEEK_SET)
         os.write(fd, (json.dumps(info) + "\n").encode())
         self.fd = fd
+
+    def _info(self) -> dict:
+        return {"pid": os.getpid(), "host": socket.gethostname(),
+                "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                "command": self.command}
+
+    def _acquire_excl(self) -> None:
+        for _ in range(10):
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+            except FileExistsError:
+                fd = os.open(self.path, os.O_RDONLY)
+                old = self._read(fd)
+                os.close(fd)
+                pid = old.get("pid")
+                if old.get("host") == socket.gethostname() and isinstance(pid, int) and not _pid_alive(pid):
+                    self.note = ("took over the lock of an earlier run that is no longer running "
+                                 f"({self._describe(old)})")
+                    self.path.unlink(missing_ok=True)
+                    continue
+                raise InputError(f"--out {self.out}: another tensorhand run is writing into this folder "
+                                 f"({self._describe(old)}); wait for it to finish or choose another --out "
+                                 f"(if it is gone, delete {self.path})") from None
+            os.write(fd, (json.dumps(self._info()) + "\n").encode())
+            self.fd = fd
+            return
+        raise InputError(f"--out {self.out}: could not take the lock file {self.path}")
 
     def release(self) -> None:
         if self.fd is None:

@@ -178,3 +178,22 @@ def test_read_only_out_is_a_clear_input_error(tmp_path, monkeypatch):
     with pytest.raises(InputError, match=r"--out .*out: cannot write into the output folder \(Read-only file system\)"):
         with output_dir(out, "test", MANAGES):
             pass
+
+
+def test_lock_without_flock(tmp_path):
+    """The fallback where fcntl is missing: an exclusive create, the pid decides whether a lock is stale."""
+    out = tmp_path / "out"
+    out.mkdir()
+    a = OutputLock(out, "first")
+    a._acquire_excl()
+    with pytest.raises(InputError, match=rf"another tensorhand run .*pid {os.getpid()}.*first"):
+        OutputLock(out, "second")._acquire_excl()
+    a.release()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (out / LOCK).write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname(), "started": "x"}))
+    b = OutputLock(out, "third")
+    b._acquire_excl()
+    assert "took over" in b.note and json.loads((out / LOCK).read_text())["command"] == "third"
+    b.release()
+    assert not (out / LOCK).exists()
