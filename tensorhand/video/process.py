@@ -134,15 +134,13 @@ class ProcessOptions:
                 raise InputError(f"process option {name}: expected {want}, got {getattr(self, name)!r}")
 
 
-_Problems = Problems
-
 
 def _log(progress: bool, msg: str) -> None:
     if progress:
         print(f"tensorhand process: {msg}", flush=True)
 
 
-def _check_videos(sess: Session, kind: str, problems: _Problems, tol: float) -> dict[str, Path]:
+def _check_videos(sess: Session, kind: str, problems: Problems, tol: float) -> dict[str, Path]:
     """camera → video path of the cameras whose ``kind`` video is usable."""
     ok: dict[str, Path] = {}
     for n, c in sess.cameras.items():
@@ -168,7 +166,7 @@ def _check_videos(sess: Session, kind: str, problems: _Problems, tol: float) -> 
     return ok
 
 
-def _intrinsics(sess: Session, out: Path, names: list[str], problems: _Problems, progress: bool) \
+def _intrinsics(sess: Session, out: Path, names: list[str], problems: Problems, progress: bool) \
         -> dict[str, Intrinsics]:
     res: dict[str, Intrinsics] = {}
     for n in names:
@@ -197,7 +195,7 @@ def _intrinsics(sess: Session, out: Path, names: list[str], problems: _Problems,
     return res
 
 
-def _sync(sess: Session, kind: str, videos: dict[str, Path], problems: _Problems, opt: ProcessOptions) \
+def _sync(sess: Session, kind: str, videos: dict[str, Path], problems: Problems, opt: ProcessOptions) \
         -> tuple[dict[str, int], dict]:
     """Offsets of the usable cameras (those failing audio sync are dropped)."""
     if sess.sync == "none":
@@ -269,7 +267,7 @@ def _subframe(det, report: dict, opt: ProcessOptions) -> dict[str, Any]:
 
 
 def _detect(kind: str, videos: dict[str, Path], offsets: dict[str, int], ids, dictionary: str, sess: Session,
-            out: Path, opt: ProcessOptions, problems: _Problems):
+            out: Path, opt: ProcessOptions, problems: Problems):
     settings = opt.detector or DetectorSettings()
     settings = DetectorSettings(dictionary, settings.corner_refinement, settings.subpix_window,
                                 settings.min_marker_perimeter_rate, settings.downscale, settings.relative_window)
@@ -456,12 +454,16 @@ def process_session(session_yaml: str | os.PathLike, out_dir: str | os.PathLike,
         for note in oset.notes:
             problems.add("output", None, note)
         try:
-            with problems.capture("other", sess.camera_names):
+            with problems.capture("process", sess.camera_names):
                 return _process(sess, layout, out, oset, opt, problems)
-        except OSError as e:
-            if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM):
+        except OSError as e:  # the machine's, not the code's: full disk, read-only or forbidden files
+            inside = e.filename is not None and Path(os.path.abspath(e.filename)).is_relative_to(out.absolute())
+            if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS) or (inside and e.errno in (errno.EACCES,
+                                                                                             errno.EPERM)):
                 raise InputError(f"{describe_os_error(e, f'the outputs into {out}')}; "
                                  "the previous outputs there are unchanged") from None
+            if e.errno in (errno.EACCES, errno.EPERM):
+                raise InputError(f"{e.filename or out}: permission denied") from None
             raise
 
 
