@@ -170,9 +170,9 @@ def add_engine_options(p: argparse.ArgumentParser, layout: bool = True, chunks: 
     p.add_argument("--threads", type=int_at_least(0), default=0,
                    help="torch CPU threads (default: torch's, = cores); 1 is faster on a busy shared machine")
     p.add_argument("--allow-partial", action="store_true",
-                   help="write the outputs even when the result is mostly unusable (no camera beyond the reference "
-                        "registered, a method more than half NaN); default: exit with 2 and keep the previous "
-                        "outputs")
+                   help="write the outputs even when the result is mostly unusable (no marker detected, no camera "
+                        "beyond the reference registered, a method more than half NaN); default: exit with 2 and "
+                        "keep the previous outputs")
 
 
 def engine_options(args: argparse.Namespace, progress: bool = True, chunks: bool = True, det=None) -> EngineOptions:

@@ -77,7 +77,7 @@ from ..errors import InputError
 from ._atomic import atomic_path, write_text_atomic
 
 __all__ = ["write_angles", "write_json", "write_outputs", "OutputSet", "output_dir", "recover", "OutputLock",
-           "ANGLES_FILES", "PROCESS_FILES"]
+           "describe_os_error", "ANGLES_FILES", "PROCESS_FILES"]
 
 #: The entries ``tensorhand angles`` writes (its output set).
 ANGLES_FILES = ("angles.parquet", "angles.csv", "selection.json")
