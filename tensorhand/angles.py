@@ -1,14 +1,17 @@
 """Joint angles by the three methods of SPEC §4.6, batched over frames.
 
 * :func:`pos_angles` — segment vectors from mean marker positions in the
-  reference frame;
+  reference frame (:func:`mean_marker_positions`);
 * :func:`orient_x_angles` — segment vectors from the proximal markers'
-  x-axes in the reference frame;
+  x-axes in the reference frame (:func:`mean_x_axes`);
 * :func:`orient_mat_angles` — per camera, the relative rotation of the two
   segments' proximal markers, decomposed as YZX Euler angles, then combined
   over cameras.
 
-All three return degrees in the reported convention.
+All three return degrees in the reported convention. These are the angle
+stage of the engine (its compiled chunk kernel calls them with the layout as
+:class:`AngleIndices`); a :class:`tensorhand.layout.LayoutIndices` is accepted
+too and converted.
 
 Convention (SPEC §2, §4.6): flexion positive (the distal segment bends
 toward the palm), radial deviation positive (toward the thumb side), for both
@@ -23,12 +26,17 @@ that z stays dorsal.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from ._checks import check_shape
 from .layout import LayoutIndices
 
 __all__ = [
+    "AngleIndices",
+    "mean_marker_positions",
+    "mean_x_axes",
     "yzx_angles",
     "signed_vector_angle",
     "hand_frame",
@@ -47,6 +55,78 @@ __all__ = [
 
 VECTOR_VARIANTS = ("paper", "projected")
 ORIENT_MAT_VARIANTS = ("mean", "rotavg", "median")
+
+
+class AngleIndices(NamedTuple):
+    """A hand layout as the angle functions use it: index tensors on the data's device.
+
+    A NamedTuple of tensors and Python numbers, so that it passes through ``torch.compile`` (the engine's
+    chunk kernel builds one); :meth:`of` converts a :class:`tensorhand.layout.LayoutIndices`.
+
+    Attributes:
+        seg_prox, seg_dist: long (S,) marker slots (indices into M) of each segment's proximal / distal marker.
+        joint_prox, joint_dist: long (J,) segment indices of each joint's proximal / distal segment.
+        hand_x, hand_plane: the segments that define CS_hand (MC3, MC4).
+        handedness_sign: +1 right hand, −1 left.
+    """
+
+    seg_prox: torch.Tensor
+    seg_dist: torch.Tensor
+    joint_prox: torch.Tensor
+    joint_dist: torch.Tensor
+    hand_x: int
+    hand_plane: int
+    handedness_sign: float
+
+    @staticmethod
+    def of(idx: "LayoutIndices | AngleIndices", device: torch.device | str | None = None) -> "AngleIndices":
+        """``idx`` as :class:`AngleIndices` on ``device`` (an :class:`AngleIndices` is returned as is)."""
+        if isinstance(idx, AngleIndices):
+            return idx
+        t = lambda a: torch.as_tensor(a, dtype=torch.long, device=device)  # noqa: E731
+        return AngleIndices(t(idx.seg_prox), t(idx.seg_dist), t(idx.joint_prox), t(idx.joint_dist),
+                            int(idx.hand_x), int(idx.hand_plane), float(idx.handedness_sign))
+
+
+def mean_marker_positions(t_cam: torch.Tensor, valid: torch.Tensor, R_cam: torch.Tensor,
+                          T_cam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """pos's marker positions: each camera's marker centre mapped into the RCS, averaged over cameras.
+
+    Convention: camera j → RCS as ``P_ref = R_j p_j − T_j`` (SPEC §4.4, Eq. 2); ``t_cam`` already scaled by
+    each camera's size factor (SPEC §4.3).
+
+    Args:
+        t_cam: (F, C, M, 3) selected marker centres in each camera's frame, mm (any values where not valid).
+        valid: bool (F, C, M) visible in a registered camera.
+        R_cam, T_cam: (C, 3, 3), (C, 3) camera → RCS.
+
+    Returns:
+        P̄ (F, M, 3) mm (NaN where no camera counts), n_cameras (F, M).
+    """
+    s = check_shape(t_cam, "F C M 3", "t_cam")
+    check_shape(valid, "F C M", "valid", s)
+    P = torch.einsum("cij,fcmj->fcmi", R_cam, t_cam) - T_cam[None, :, None, :]
+    n = valid.sum(1)
+    return torch.where(valid[..., None], P, torch.zeros_like(P)).sum(1) / n[..., None], n
+
+
+def mean_x_axes(R_seg: torch.Tensor, valid: torch.Tensor, R_cam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """orient-x's axes: each segment's proximal-marker x-axis in the RCS, averaged over cameras, normalised.
+
+    Args:
+        R_seg: (F, C, S, 3, 3) selected marker → camera rotations of each segment's proximal marker.
+        valid: bool (F, C, S) visible and decided in a registered camera.
+        R_cam: (C, 3, 3) camera → RCS rotations.
+
+    Returns:
+        OX̄ (F, S, 3) unit (NaN where no camera counts), n_cameras (F, S).
+    """
+    s = check_shape(R_seg, "F C S 3 3", "R_seg")
+    check_shape(valid, "F C S", "valid", s)
+    X = torch.einsum("cij,fcsj->fcsi", R_cam, R_seg[..., :, 0])
+    n = valid.sum(1)
+    Xm = torch.where(valid[..., None], X, torch.zeros_like(X)).sum(1) / n[..., None]
+    return Xm / torch.linalg.norm(Xm, dim=-1, keepdim=True), n
 
 
 def _unit(v: torch.Tensor) -> torch.Tensor:
@@ -140,7 +220,8 @@ def segment_vector_angles(
     return torch.rad2deg(torch.stack([flex, dev, torch.full_like(flex, float("nan"))], -1))
 
 
-def vector_method_angles(seg_vectors: torch.Tensor, idx: LayoutIndices, variant: str = "paper") -> torch.Tensor:
+def vector_method_angles(seg_vectors: torch.Tensor, idx: LayoutIndices | AngleIndices,
+                         variant: str = "paper") -> torch.Tensor:
     """Joint angles from segment vectors (the common core of pos and orient-x).
 
     Args:
@@ -153,18 +234,17 @@ def vector_method_angles(seg_vectors: torch.Tensor, idx: LayoutIndices, variant:
         (F, J, 3) degrees; ``self_rot`` is NaN.
     """
     check_shape(seg_vectors, "F S 3", "seg_vectors")
-    dev = seg_vectors.device
-    return segment_vector_angles(seg_vectors, torch.as_tensor(idx.joint_prox, device=dev),
-                                 torch.as_tensor(idx.joint_dist, device=dev), idx.hand_x, idx.hand_plane,
-                                 idx.handedness_sign, variant)
+    ai = AngleIndices.of(idx, seg_vectors.device)
+    return segment_vector_angles(seg_vectors, ai.joint_prox, ai.joint_dist, ai.hand_x, ai.hand_plane,
+                                 ai.handedness_sign, variant)
 
 
-def pos_angles(positions: torch.Tensor, idx: LayoutIndices, variant: str = "paper") -> torch.Tensor:
-    """pos-based angles (SPEC §4.6).
+def pos_angles(positions: torch.Tensor, idx: LayoutIndices | AngleIndices, variant: str = "paper") -> torch.Tensor:
+    """pos-based angles (SPEC §4.6): segment vectors ``P̄_dis − P̄_prx`` of the mean marker positions.
 
     Args:
         positions: (F, M, 3) mean marker positions P̄ in the reference frame
-            (mm), NaN where no registered camera sees the marker.
+            (mm, :func:`mean_marker_positions`), NaN where no registered camera sees the marker.
         idx: layout indices.
         variant: ``"paper"`` or ``"projected"``.
 
@@ -172,27 +252,24 @@ def pos_angles(positions: torch.Tensor, idx: LayoutIndices, variant: str = "pape
         (F, J, 3) degrees.
     """
     check_shape(positions, "F M 3", "positions")
-    sp = torch.as_tensor(idx.seg_prox, device=positions.device)
-    sd = torch.as_tensor(idx.seg_dist, device=positions.device)
-    return vector_method_angles(positions[:, sd] - positions[:, sp], idx, variant)
+    ai = AngleIndices.of(idx, positions.device)
+    return vector_method_angles(positions[:, ai.seg_dist] - positions[:, ai.seg_prox], ai, variant)
 
 
-def orient_x_angles(x_axes: torch.Tensor, idx: LayoutIndices, variant: str = "paper") -> torch.Tensor:
-    """orient-x-based angles (SPEC §4.6).
+def orient_x_angles(x_axes: torch.Tensor, idx: LayoutIndices | AngleIndices, variant: str = "paper") -> torch.Tensor:
+    """orient-x-based angles (SPEC §4.6): the segments' proximal-marker x-axes as segment vectors.
 
     Args:
-        x_axes: (F, M, 3) camera-averaged marker x-axes OX in the reference
-            frame (unit), NaN where not measured. Only the segments'
-            proximal markers are used.
+        x_axes: (F, S, 3) camera-averaged x-axes OX̄ of each segment's proximal marker in the reference
+            frame (unit, :func:`mean_x_axes`), NaN where not measured.
         idx: layout indices.
         variant: ``"paper"`` or ``"projected"``.
 
     Returns:
         (F, J, 3) degrees.
     """
-    check_shape(x_axes, "F M 3", "x_axes")
-    sp = torch.as_tensor(idx.seg_prox, device=x_axes.device)
-    return vector_method_angles(x_axes[:, sp], idx, variant)
+    check_shape(x_axes, "F S 3", "x_axes")
+    return vector_method_angles(x_axes, idx, variant)
 
 
 def project_to_so3(A: torch.Tensor) -> torch.Tensor:
@@ -262,33 +339,37 @@ def combine_orient_mat(
 
 
 def orient_mat_angles(
-    R: torch.Tensor, valid: torch.Tensor, idx: LayoutIndices, variant: str = "mean"
+    R_seg: torch.Tensor, valid: torch.Tensor, idx: LayoutIndices | AngleIndices, variant: str = "mean",
+    J_ref: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """orient-mat-based angles (SPEC §4.6), per camera then combined.
 
     Args:
-        R: (F, C, M, 3, 3) selected marker→camera rotations.
-        valid: bool (F, C, M) visible and decided.
+        R_seg: (F, C, S, 3, 3) selected marker→camera rotations of each segment's proximal marker.
+        valid: bool (F, C, S) visible and decided.
         idx: layout indices.
         variant: ``"mean"`` (the paper: mean of the per-camera angles),
             ``"median"`` (per-DOF median over cameras) or ``"rotavg"``
             (mean of J over cameras projected to SO(3), then decomposed).
+        J_ref: optional (J, 3, 3) reference rotations: each camera's ``J = R_prxᵀ R_dis`` becomes
+            ``J_refᵀ J`` before it is decomposed (the rotation relative to a resting rotation,
+            :func:`tensorhand.rest.rest_relative_rotations`); None = absolute.
 
     Returns:
         angles: (F, J, 3) degrees, NaN where no camera sees both markers.
         n_cameras: int (F, J) cameras that contributed.
     """
-    s = check_shape(R, "F C M 3 3", "R")
-    check_shape(valid, "F C M", "valid", s)
+    s = check_shape(R_seg, "F C S 3 3", "R_seg")
+    check_shape(valid, "F C S", "valid", s)
     if variant not in ORIENT_MAT_VARIANTS:
         raise ValueError(f"orient-mat variant must be one of {ORIENT_MAT_VARIANTS}, got {variant!r}")
-    dev = R.device
-    sp = torch.as_tensor(idx.seg_prox, device=dev)
-    mp = sp[torch.as_tensor(idx.joint_prox, device=dev)]  # (J,) marker slots
-    md = sp[torch.as_tensor(idx.joint_dist, device=dev)]
-    J = relative_rotations(R[:, :, mp], R[:, :, md])  # (F, C, J, 3, 3)
-    ok = valid[:, :, mp] & valid[:, :, md]  # (F, C, J)
-    return combine_orient_mat(J, ok, idx.handedness_sign, variant)
+    ai = AngleIndices.of(idx, R_seg.device)
+    J = relative_rotations(R_seg[:, :, ai.joint_prox], R_seg[:, :, ai.joint_dist])  # (F, C, J, 3, 3)
+    if J_ref is not None:
+        check_shape(J_ref, "J 3 3", "J_ref", {"J": J.shape[2]})
+        J = relative_rotations(J_ref, J)
+    ok = valid[:, :, ai.joint_prox] & valid[:, :, ai.joint_dist]  # (F, C, J)
+    return combine_orient_mat(J, ok, ai.handedness_sign, variant)
 
 
 def zero_reference(angles: torch.Tensor, mode: str | tuple[int, int] = "first") -> tuple[torch.Tensor, torch.Tensor]:

@@ -244,10 +244,8 @@ def screen_detections(det: Detections, rig: Rig, source: str = "detections") \
     counts = torch.zeros((C, len(REASONS)), dtype=torch.int64)
     for f0 in range(0, det.shape[0], SCREEN_CHUNK_FRAMES):  # blocks of frames: bounded temporaries
         c = corners[f0:f0 + SCREEN_CHUNK_FRAMES]
-        # any coordinate finite: a partly finite entry is reported, not lost (counted as 0·x + 1 finite per value:
-        # cheaper than isfinite().any() over the two small trailing axes)
-        n_fin = torch.nan_to_num(c.reshape(*c.shape[:3], 8) * 0 + 1, nan=0.0).sum(-1)
-        vis = n_fin > 0
+        # any coordinate not NaN (NaN = not detected): a partly finite or infinite entry is reported, not lost
+        vis = torch.isnan(c.reshape(*c.shape[:3], 8)).sum(-1, dtype=torch.int8) < 8
         sc = screen_corners(c, vis, size[:, 0], size[:, 1])
         drop[f0:f0 + SCREEN_CHUNK_FRAMES] = vis & ~sc.keep
         counts += sc.counts
@@ -681,7 +679,12 @@ def _angles_block(Rpk: torch.Tensor, tpk: torch.Tensor, slot: torch.Tensor, choi
                   T_cam: torch.Tensor, sp: torch.Tensor, sd: torch.Tensor, jp: torch.Tensor, jd: torch.Tensor,
                   hand_x: int, hand_plane: int, handedness_sign: float,
                   methods: tuple[tuple[str, str], ...], J_ref: torch.Tensor) -> dict[str, tuple]:
-    """Absolute angles of the requested methods for a chunk of frames; pure tensor maths (fuses under compile).
+    """Angles of the requested methods for a chunk of frames; pure tensor maths (fuses under compile).
+
+    Gathers each entry's selected solution and hands the per-camera tables to the angle stage of
+    :mod:`tensorhand.angles` (:func:`~tensorhand.angles.mean_marker_positions` + ``pos_angles``,
+    :func:`~tensorhand.angles.mean_x_axes` + ``orient_x_angles``, ``orient_mat_angles``): the one
+    implementation of SPEC §4.6.
 
     Args:
         Rpk: (n, 2, 3, 3), tpk: (n, 2, 3) both solutions of the session's visible entries (packed, n ≥ 1);
@@ -702,6 +705,7 @@ def _angles_block(Rpk: torch.Tensor, tpk: torch.Tensor, slot: torch.Tensor, choi
     u = (choice == 1).long()  # u = 0 where undecided (the two solutions' positions barely differ)
     decided = choice >= 0
     regm = reg[None, :, None]
+    ai = A.AngleIndices(sp, sd, jp, jd, hand_x, hand_plane, handedness_sign)
 
     def vector_ncam(per_seg: torch.Tensor) -> torch.Tensor:
         # cameras behind a joint's vector angle = fewest cameras of any marker it uses (per_seg: (f, S))
@@ -716,25 +720,13 @@ def _angles_block(Rpk: torch.Tensor, tpk: torch.Tensor, slot: torch.Tensor, choi
     for method, variant in methods:
         if method == "pos":
             ts = tpk[slot, u] * size_factor[None, :, None, None]  # (f, C, M, 3)
-            P = torch.einsum("cij,fcmj->fcmi", R_cam, ts) - T_cam[None, :, None, :]
-            w = vis & regm
-            n = w.sum(1)
-            Pm = torch.where(w[..., None], P, torch.zeros_like(P)).sum(1) / n[..., None]  # (f, M, 3)
-            ang = A.segment_vector_angles(Pm[:, sd] - Pm[:, sp], jp, jd, hand_x, hand_plane, handedness_sign,
-                                          variant)
-            out[method] = (ang, vector_ncam(torch.minimum(n[:, sp], n[:, sd])))
+            Pm, n = A.mean_marker_positions(ts, vis & regm, R_cam, T_cam)
+            out[method] = (A.pos_angles(Pm, ai, variant), vector_ncam(torch.minimum(n[:, sp], n[:, sd])))
         elif method == "orient_x":
-            w = decp & regm
-            X = torch.einsum("cij,fcsj->fcsi", R_cam, Rp[..., :, 0])
-            n = w.sum(1)
-            Xm = torch.where(w[..., None], X, torch.zeros_like(X)).sum(1) / n[..., None]
-            Xm = Xm / torch.linalg.norm(Xm, dim=-1, keepdim=True)
-            out[method] = (A.segment_vector_angles(Xm, jp, jd, hand_x, hand_plane, handedness_sign, variant),
-                           vector_ncam(n))
+            Xm, n = A.mean_x_axes(Rp, decp & regm, R_cam)
+            out[method] = (A.orient_x_angles(Xm, ai, variant), vector_ncam(n))
         else:
-            Rn = torch.where(decp[..., None, None], Rp, torch.full_like(Rp, float("nan")))
-            J = A.relative_rotations(J_ref, A.relative_rotations(Rn[:, :, jp], Rn[:, :, jd]))
-            out[method] = A.combine_orient_mat(J, decp[:, :, jp] & decp[:, :, jd], handedness_sign, variant)
+            out[method] = A.orient_mat_angles(Rp, decp, ai, variant, J_ref)
     return out
 
 

@@ -90,9 +90,10 @@ def test_left_hand_mirror_reports_the_same_angles():
     RL = torch.tensor(MIRROR) @ R @ torch.tensor(MIRROR)
     idx = LayoutIndices(np.array([0, 2]), np.array([1, 3]), np.array([0]), np.array([1]), 0, 0, 1.0)
     valid = torch.ones(1, 1, 8, dtype=torch.bool)
-    right, _ = orient_mat_angles(R, valid, idx)
+    sp = idx.seg_prox  # orient-mat takes each segment's proximal marker
+    right, _ = orient_mat_angles(R[:, :, sp], valid[:, :, sp], idx)
     idx_l = LayoutIndices(np.array([0, 2]), np.array([1, 3]), np.array([0]), np.array([1]), 0, 0, -1.0)
-    left, _ = orient_mat_angles(RL, valid, idx_l)
+    left, _ = orient_mat_angles(RL[:, :, sp], valid[:, :, sp], idx_l)
     np.testing.assert_allclose(right[0, 0].numpy(), [25, 9, -6], atol=1e-9)
     torch.testing.assert_close(left, right)
 
@@ -150,3 +151,53 @@ def test_zero_reference_modes():
     assert zero_reference(a, "absolute")[0] is a
     with pytest.raises(ValueError):
         zero_reference(a, (2, 9))
+
+
+def test_mean_marker_positions_and_x_axes_match_a_loop():
+    """The pos / orient-x camera means (the engine's angle stage) against a plain loop over frames and cameras."""
+    from tensorhand.angles import mean_marker_positions, mean_x_axes
+
+    rng = np.random.default_rng(2)
+    F, C, M = 3, 4, 5
+    R_cam = torch.tensor(Rotation.random(C, random_state=3).as_matrix())
+    T_cam = torch.tensor(rng.normal(0, 100, (C, 3)))
+    t = torch.tensor(rng.normal(0, 50, (F, C, M, 3)))
+    R = torch.tensor(Rotation.random(F * C * M, random_state=4).as_matrix()).reshape(F, C, M, 3, 3)
+    valid = torch.tensor(rng.random((F, C, M)) > 0.4)
+    valid[0, :, 0] = False  # a marker no camera counts: NaN
+    P, n = mean_marker_positions(t, valid, R_cam, T_cam)
+    X, nx = mean_x_axes(R, valid, R_cam)
+    for f in range(F):
+        for m in range(M):
+            cams = [c for c in range(C) if valid[f, c, m]]
+            assert n[f, m] == nx[f, m] == len(cams)
+            if not cams:
+                assert torch.isnan(P[f, m]).all() and torch.isnan(X[f, m]).all()
+                continue
+            p = np.mean([R_cam[c].numpy() @ t[f, c, m].numpy() - T_cam[c].numpy() for c in cams], 0)
+            x = np.sum([R_cam[c].numpy() @ R[f, c, m, :, 0].numpy() for c in cams], 0)
+            np.testing.assert_allclose(P[f, m].numpy(), p, atol=1e-9)
+            np.testing.assert_allclose(X[f, m].numpy(), x / np.linalg.norm(x), atol=1e-12)
+
+
+def test_orient_mat_relative_to_a_reference_rotation():
+    """``J_ref``: each camera's J becomes J_refᵀ J — zero at the reference, scipy's angles of J_refᵀ J elsewhere."""
+    W = Rotation.random(random_state=8).as_matrix()
+    J_true = _euler(25, 9, -6)
+    R = torch.tensor(np.stack([W, W @ J_true]))[None, None]  # (1, 1, 2, 3, 3): segments 0 -> 1
+    idx = LayoutIndices(np.array([0, 1]), np.array([0, 1]), np.array([0]), np.array([1]), 0, 0, 1.0)
+    valid = torch.ones(1, 1, 2, dtype=torch.bool)
+    a, _ = orient_mat_angles(R, valid, idx, J_ref=torch.tensor(J_true)[None])
+    np.testing.assert_allclose(a[0, 0].numpy(), 0.0, atol=1e-9)
+    J_rest = _euler(15, 5, 0)
+    a, _ = orient_mat_angles(R, valid, idx, J_ref=torch.tensor(J_rest)[None])
+    expect = Rotation.from_matrix(J_rest.T @ J_true).as_euler("YZX", degrees=True)
+    np.testing.assert_allclose(a[0, 0].numpy(), expect, atol=1e-9)
+
+
+def test_orient_mat_gradcheck():
+    W = Rotation.random(random_state=9).as_matrix()
+    R = torch.tensor(np.stack([W, W @ _euler(20, 7, 4)]))[None, None].requires_grad_()
+    idx = LayoutIndices(np.array([0, 1]), np.array([0, 1]), np.array([0]), np.array([1]), 0, 0, 1.0)
+    valid = torch.ones(1, 1, 2, dtype=torch.bool)
+    torch.autograd.gradcheck(lambda r: orient_mat_angles(r, valid, idx)[0], (R,))
