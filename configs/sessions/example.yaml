@@ -20,7 +20,8 @@ sync: audio                     # audio (clap at the start of each recording) | 
 #   offsets:                    # session frame k = camera frame k + offset; one mapping for both videos, or:
 #     hand: {cam0: 12, cam1: 0, cam2: 0, cam3: -4, cam4: 7}
 #     board: {cam0: 3, cam1: 0, cam2: 0, cam3: 1, cam4: 9}
-sync_min_confidence: 8.0        # peak-to-sidelobe ratio below which an audio offset is refused
+sync_min_confidence: 2.0        # correlation peak ratio below which an audio offset is refused
+                                # (the default; experiments/results/sync_confidence.md)
 
 checkerboard:                   # for cameras that calibrate from a checkerboard video
   inner: [12, 9]                # inner corners (columns, rows): the paper's board

@@ -3,27 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import json
 import warnings
 from pathlib import Path
 
-from ..board import BoardSpec
+from ..board import load_board
 from ..errors import InputError
 from ..intercalib import calibrate_rig_from_board
 from ..io import load_detections, load_rig, save_rig
 from .calibrate_intrinsics import check_output, device_type, int_range
-
-
-def load_board(path: Path | None) -> BoardSpec:
-    if path is None:
-        return BoardSpec()
-    if not path.exists():
-        raise InputError(f"{path}: board file not found")
-    try:
-        d = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not valid JSON ({e})") from e
-    return BoardSpec.from_dict(d, str(path))
 
 
 def format_table(report: dict, reference: str | None = None) -> str:

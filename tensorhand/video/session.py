@@ -16,7 +16,7 @@ Example (paths are relative to the YAML file)::
       legacy: false               # true for boards made with OpenCV < 4.6 (even row count)
       spacing_mm: 24.0            # caliper: centre distance of horizontally adjacent markers
     sync: audio                   # audio (default) | none | {offsets: {cam0: 0, cam1: 3, ...}}
-    sync_min_confidence: 8.0      # optional
+    sync_min_confidence: 2.0      # optional (peak ratio; the default)
     checkerboard:                 # only needed where a camera calibrates from a video
       inner: [12, 9]              # inner corners (columns, rows)
       square_mm: 20.0
