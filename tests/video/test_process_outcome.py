@@ -176,3 +176,36 @@ def test_second_run_on_a_locked_out_is_refused(good, rendered, tmp_path, capsys)
     lock = OutputLock(out, "x")  # and it can be taken again
     lock.acquire()
     lock.release()
+
+
+def test_kill_9_mid_run_keeps_the_old_set_and_the_rerun_completes(good, rendered, tmp_path, capsys):
+    """SIGKILL (no cleanup runs): the previous set stays as it was; the next run takes over the stale lock,
+    drops the dead run's staging folder and writes a complete set equal to an uninterrupted run's."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import pandas as pd
+
+    out = _copy(good, tmp_path)
+    before = _digest(out)
+    yml = _session(rendered, good[0])
+    shutil.rmtree(out / "work")  # detection from scratch: the run is still detecting when it is killed
+    p = subprocess.Popen([sys.executable, "-m", "tensorhand", "process", str(yml), "--out", str(out), *FLAGS],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.monotonic()
+    while not list((out / "work").rglob("chunk_*.npz")) and time.monotonic() - t0 < 60 and p.poll() is None:
+        time.sleep(0.05)
+    assert p.poll() is None, "the run ended before it could be killed"
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert (out / LOCK).exists() and (out / STAGING).exists()  # what a killed run leaves
+    assert {k: v for k, v in _digest(out).items() if not k.startswith(".")} == before
+    assert main(["process", str(yml), "--out", str(out), *FLAGS]) == 0
+    printed = capsys.readouterr().out
+    assert "took over the lock" in printed and f"pid {p.pid}" in printed
+    assert "removed the unfinished output files" in printed
+    assert not any((out / n).exists() for n in (STAGING, PREVIOUS, JOURNAL, LOCK))
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "angles.parquet"), pd.read_parquet(good[1] / "angles.parquet"))
+    assert set(_digest(out)) == set(before)
