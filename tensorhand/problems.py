@@ -84,18 +84,33 @@ class OutcomeError(TensorhandError):
         super().__init__("; ".join(p.message for p in self.fatal))
 
 
+def _library_dirs() -> tuple[str, ...]:
+    import sysconfig
+
+    paths = sysconfig.get_paths()
+    return tuple(str(Path(paths[k]).resolve()) for k in ("stdlib", "platstdlib", "purelib", "platlib") if k in paths)
+
+
+_LIBRARY_DIRS = _library_dirs()
+
+
 def is_own_warning(w: warnings.WarningMessage) -> bool:
     """Whether a caught warning is tensorhand's own text (kept) rather than a library's (dropped).
 
-    Own: a ``UserWarning`` issued from a file of the tensorhand package that is
-    not a torch C++ warning surfacing there (those carry "Triggered internally
-    at"). Numpy's ``RuntimeWarning`` s (empty slices, invalid values) are the
-    NaN-propagation the batched maths expects, not messages for the user.
+    Own: a ``UserWarning`` attributed to a tensorhand file, or to a file outside
+    the installed libraries and the standard library (a tensorhand warning whose
+    ``stacklevel`` points at its caller's script), that is not a torch C++
+    warning surfacing there (those carry "Triggered internally at"). Numpy's
+    ``RuntimeWarning`` s (empty slices, invalid values) are the NaN propagation
+    the batched maths expects, not messages for the user; deprecation notices
+    are for developers.
     """
     if not issubclass(w.category, UserWarning) or issubclass(w.category, (DeprecationWarning, FutureWarning)):
         return False
-    msg = str(w.message)
-    return str(Path(w.filename).resolve()).startswith(_PACKAGE_DIR) and "Triggered internally" not in msg
+    if "Triggered internally" in str(w.message):
+        return False
+    f = str(Path(w.filename).resolve())
+    return f.startswith(_PACKAGE_DIR) or not f.startswith(_LIBRARY_DIRS)
 
 
 @dataclass

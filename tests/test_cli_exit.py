@@ -180,3 +180,16 @@ def test_library_warnings_are_counted_not_shown():
     msgs = [p.message for p in pr.items]
     assert msgs == ["camera 'cam0' detected no marker in any frame"] and pr.items[0].camera == "cam0"
     assert pr.suppressed == {"engine": 2}
+
+
+def test_warnings_from_installed_libraries_are_dropped():
+    import sysconfig
+
+    lib = Path(sysconfig.get_paths()["purelib"]) / "somelib" / "core.py"
+    pr = Problems()
+    with pr.capture("board"):
+        warnings.warn_explicit("a library's internal note", UserWarning, filename=str(lib), lineno=3)
+        warnings.warn_explicit("camera 'x': a tensorhand note pointing at the caller's script", UserWarning,
+                               filename="/home/user/analysis.py", lineno=3)
+    assert [p.message for p in pr.items] == ["camera 'x': a tensorhand note pointing at the caller's script"]
+    assert pr.suppressed == {"board": 1}
