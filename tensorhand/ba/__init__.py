@@ -9,7 +9,9 @@ JAX + optimistix, float64: importing this package turns on
 ``solver``             variable-projection LM (optimistix outer, batched inner)
 ``priors``             plug-in residuals; the joint-limit prior
 ``bridge``             torch ↔ JAX through DLPack
-``api``                :func:`refine_board_session`, :func:`refine_hand_session`
+``session``            shared by both sessions: rig ↔ state, camera graph, report
+``api``                board session: :func:`board_problem`, :func:`refine_board_session`
+``hand``               hand session: :func:`hand_problem`, :func:`refine_hand_session`
 =====================  ====================================================
 """
 
@@ -17,8 +19,10 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from .api import BARefinement, refine_board_session, refine_hand_session  # noqa: E402
+from .api import board_problem, refine_board_session  # noqa: E402
+from .hand import hand_problem, refine_hand_session  # noqa: E402
+from .session import BARefinement  # noqa: E402
 from .priors import PriorTerm, joint_limit_prior, orient_mat_angles  # noqa: E402
 
-__all__ = ["refine_board_session", "refine_hand_session", "BARefinement", "PriorTerm", "joint_limit_prior",
+__all__ = ["refine_board_session", "refine_hand_session", "board_problem", "hand_problem", "BARefinement", "PriorTerm", "joint_limit_prior",
            "orient_mat_angles"]

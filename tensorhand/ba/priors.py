@@ -119,4 +119,4 @@ def joint_limit_prior(
             r = r * (d["seen"][:, prx_j] * d["seen"][:, dis_j])[..., None]
         return r.reshape(R.shape[0], -1)
 
-    return PriorTerm("joint_limits", fn, float(weight), data)
+    return PriorTerm("joint_limits", fn, float(weight), data, objects=tuple(sorted({int(i) for i in (*prx, *dis)})))

@@ -57,13 +57,11 @@ per-observation weight (0 masks). Plug-in residuals (see
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .model import distort_project_cf, mm, mm_cf, mv, mv_cf, robust_factor_sq, so3_exp, so3_exp_cf
 
@@ -85,12 +83,16 @@ class PriorTerm:
             ``weight²``; residuals in px-equivalent units).
         data: a pytree of arrays passed to ``fn`` (static Python values must
             be closed over in ``fn``).
+        objects: the object slots (0 … P−1) ``fn`` reads, or None for all. The
+            solver couples only these in a dense block per group; the others keep
+            independent 6×6 blocks (cheaper: the block solve is cubic in its size).
     """
 
     name: str
     fn: Callable[[jnp.ndarray, jnp.ndarray, Any], jnp.ndarray]
     weight: float = 1.0
     data: Any = None
+    objects: tuple[int, ...] | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -282,9 +284,3 @@ def full_residuals(theta: jnp.ndarray, xi: jnp.ndarray, a: BAArrays, cfg: BAConf
                             prior_residuals(xi, a, cfg).reshape(-1)])
 
 
-def replace(a: BAArrays, **kw: Any) -> BAArrays:
-    return dataclasses.replace(a, **kw)
-
-
-def as_jax(a: dict[str, Any]) -> dict[str, jnp.ndarray]:
-    return {k: (jnp.asarray(v) if isinstance(v, np.ndarray) else v) for k, v in a.items()}

@@ -248,11 +248,11 @@ def _spd_solve(A: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
 
     For n ≤ 6 an unrolled Cholesky on (B,) component arrays (XLA on CPU runs
     batched LAPACK calls one small matrix at a time); larger n (dense groups
-    with plug-ins) ``jnp.linalg.solve``.
+    with plug-ins) a batched Cholesky factorisation and two triangular solves.
     """
     n, k = A.shape[-1], b.shape[-1]
     if n > 6:
-        return jnp.linalg.solve(A, b)
+        return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A, lower=True), b)
     L = [[None] * n for _ in range(n)]
     for j in range(n):
         d = A[:, j, j] - sum(L[j][m] * L[j][m] for m in range(j))
@@ -276,50 +276,130 @@ def _damped(H: jnp.ndarray, lam: jnp.ndarray) -> jnp.ndarray:
     return H + jnp.eye(H.shape[-1], dtype=H.dtype) * (lam[:, None, None] * (d + eps)[..., None, :] + eps[..., None])
 
 
-def _prior_lin(xi: jnp.ndarray, a: BAArrays, cfg: BAConfig):
-    """Plug-in residuals (G, n) and their Jacobian (G, n, 6P) wrt the group's increments."""
-    G, P = xi.shape[:2]
+def coupled_slots(cfg: BAConfig, P: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Object slots of a group that the plug-ins couple, and the others (both sorted, static).
+
+    The union of the terms' ``objects`` (all P when a term does not name its
+    objects); no plug-ins: none are coupled.
+    """
+    if not cfg.priors:
+        return (), tuple(range(P))
+    used: set[int] = set()
+    for p in cfg.priors:
+        used |= set(range(P)) if p.objects is None else {int(o) for o in p.objects}
+    cs = tuple(sorted(used))
+    return cs, tuple(o for o in range(P) if o not in used)
+
+
+class GroupSystem(NamedTuple):
+    """Normal equations of the pose problem, per block.
+
+    The objects a plug-in couples (slots ``cs`` of :func:`coupled_slots`) form one dense
+    block per group; every other object is an independent 6×6 block (a marker that no
+    plug-in reads costs as much as without plug-ins).
+
+    Attributes:
+        Hc, gc: (G, 6Pc, 6Pc), (G, 6Pc) dense blocks of the coupled objects (Pc = 0: empty).
+        Hf, gf: (G·Pf, 6, 6), (G·Pf, 6) blocks of the free objects (group-major).
+        cost: (G,) ``0.5 Σ r²`` per group, plug-ins included.
+        Bc, Bf: (G, 6Pc, m), (G·Pf, 6, m) pose–camera cross terms (reduced system only; else None).
+    """
+
+    Hc: jnp.ndarray
+    gc: jnp.ndarray
+    Hf: jnp.ndarray
+    gf: jnp.ndarray
+    cost: jnp.ndarray
+    Bc: jnp.ndarray | None = None
+    Bf: jnp.ndarray | None = None
+
+
+def _prior_lin(xi: jnp.ndarray, a: BAArrays, cfg: BAConfig, cs: tuple[int, ...]):
+    """Plug-in residuals (G, n) and their Jacobian (G, n, 6Pc) wrt the coupled objects' increments."""
+    P, Pc = xi.shape[1], len(cs)
+    idx = jnp.asarray(cs)
 
     def jv(v):
-        return jax.jvp(lambda x: prior_residuals(x, a, cfg), (xi,),
-                       (jnp.broadcast_to(v.reshape(P, 6), xi.shape),))
+        dx = jnp.zeros((P, 6), xi.dtype).at[idx].set(v.reshape(Pc, 6))
+        return jax.jvp(lambda x: prior_residuals(x, a, cfg), (xi,), (jnp.broadcast_to(dx, xi.shape),))
 
-    rp, Jp = jax.vmap(jv, out_axes=(None, -1))(jnp.eye(6 * P, dtype=xi.dtype))
+    rp, Jp = jax.vmap(jv, out_axes=(None, -1))(jnp.eye(6 * Pc, dtype=xi.dtype))
     return rp, Jp
 
 
-def _groups(xi, a, cfg, H, g, cost, B=None):
-    """Per-object blocks in xi coordinates → per-group systems (with plug-ins: dense 6P blocks).
+def _pin_unconstrained(H: jnp.ndarray) -> jnp.ndarray:
+    """(B, n, n) normal matrices with 1 on every exactly-zero diagonal entry.
 
-    H (GP, 6, 6), g (GP, 6), cost (GP,), B (GP, 6, m) in the objects' local
-    coordinates. Returns H (G', n, n), g (G', n), cost (G,), B (G', n, m)
-    with G' = G·P, n = 6 without plug-ins, G' = G, n = 6P with them.
+    A parameter no residual touches (a marker of a hand frame group not
+    observed in that frame, whose joint-limit terms are masked) has a zero
+    row and column and a zero gradient: pinning its diagonal keeps the
+    undamped Schur-complement solve finite and its step zero (the pose stays
+    at its start and does not feed the camera update).
+    """
+    d = jnp.diagonal(H, axis1=-2, axis2=-1)
+    return H + jnp.eye(H.shape[-1], dtype=H.dtype) * (d == 0).astype(H.dtype)[..., None, :]
+
+
+def _groups(xi: jnp.ndarray, a: BAArrays, cfg: BAConfig, H: jnp.ndarray, g: jnp.ndarray, cost: jnp.ndarray,
+            B: jnp.ndarray | None = None) -> GroupSystem:
+    """Per-object blocks in local coordinates → :class:`GroupSystem` in xi coordinates.
+
+    H (GP, 6, 6), g (GP, 6), cost (GP,), B (GP, 6, m) in the objects' local coordinates.
     """
     G, P = xi.shape[:2]
+    cs, fs = coupled_slots(cfg, P)
     Lo = _pose_chart(xi.reshape(-1, 6))
     LT = _mT(Lo)
-    H = mm(mm(LT, H), Lo)
-    g = mv(LT, g)
-    B = None if B is None else mm(LT, B)
+    H = mm(mm(LT, H), Lo).reshape(G, P, 6, 6)
+    g = mv(LT, g).reshape(G, P, 6)
+    B = None if B is None else mm(LT, B).reshape(G, P, 6, -1)
     cost = cost.reshape(G, P).sum(axis=1)
-    if not cfg.priors:
-        return H, g, cost, B
-    rp, Jp = _prior_lin(xi, a, cfg)
-    eyeP = jnp.eye(P, dtype=xi.dtype)
-    Hd = jnp.einsum("gpij,pq->gpiqj", H.reshape(G, P, 6, 6), eyeP).reshape(G, 6 * P, 6 * P)
-    Hd = Hd + jnp.einsum("gki,gkj->gij", Jp, Jp)
-    gd = g.reshape(G, 6 * P) + jnp.einsum("gki,gk->gi", Jp, rp)
-    cost = cost + 0.5 * jnp.sum(rp * rp, axis=1)
-    Bd = None if B is None else B.reshape(G, 6 * P, B.shape[-1])
-    return Hd, gd, cost, Bd
+    fi = jnp.asarray(fs, dtype=jnp.int32)
+    Hf, gf = H[:, fi].reshape(-1, 6, 6), g[:, fi].reshape(-1, 6)
+    Bf = None if B is None else B[:, fi].reshape(G * len(fs), 6, -1)
+    Pc = len(cs)
+    if Pc == 0:
+        Hc, gc = jnp.zeros((G, 0, 0), xi.dtype), jnp.zeros((G, 0), xi.dtype)
+        Bc = None if B is None else jnp.zeros((G, 0, B.shape[-1]), xi.dtype)
+    else:
+        ci = jnp.asarray(cs, dtype=jnp.int32)
+        rp, Jp = _prior_lin(xi, a, cfg, cs)
+        eye = jnp.eye(Pc, dtype=xi.dtype)
+        Hc = jnp.einsum("gpij,pq->gpiqj", H[:, ci], eye).reshape(G, 6 * Pc, 6 * Pc)
+        Hc = _pin_unconstrained(Hc + jnp.einsum("gki,gkj->gij", Jp, Jp))
+        gc = g[:, ci].reshape(G, 6 * Pc) + jnp.einsum("gki,gk->gi", Jp, rp)
+        cost = cost + 0.5 * jnp.sum(rp * rp, axis=1)
+        Bc = None if B is None else B[:, ci].reshape(G, 6 * Pc, -1)
+    return GroupSystem(Hc, gc, _pin_unconstrained(Hf), gf, cost, Bc, Bf)
 
 
-def _inner_system(xi, camo, a, cfg, ob, sorted_):
+def _merge_objects(dc: jnp.ndarray, df: jnp.ndarray, cfg: BAConfig, G: int, P: int) -> jnp.ndarray:
+    """Coupled (G, 6Pc, …) and free (G·Pf, 6, …) rows → (G, P, 6, …) in slot order."""
+    cs, fs = coupled_slots(cfg, P)
+    tail = dc.shape[2:]
+    both = jnp.concatenate([dc.reshape((G, len(cs), 6) + tail), df.reshape((G, len(fs), 6) + tail)], axis=1)
+    order = np.argsort(np.asarray(cs + fs, dtype=np.int64))
+    return both[:, jnp.asarray(order)]
+
+
+def _solve_blocks(sys: GroupSystem, rhs_c: jnp.ndarray, rhs_f: jnp.ndarray, lam: jnp.ndarray | None = None):
+    """Solve every block (damped by λ (G,) per group when given): ``H x = rhs`` with rhs (…, n, k)."""
+    Hc, Hf = sys.Hc, sys.Hf
+    xc, xf = rhs_c, rhs_f                                    # empty sets stay empty
+    if Hc.shape[-1]:
+        xc = _spd_solve(Hc if lam is None else _damped(Hc, lam), rhs_c)
+    if Hf.shape[0]:
+        xf = _spd_solve(Hf if lam is None else _damped(Hf, jnp.repeat(lam, Hf.shape[0] // Hc.shape[0])), rhs_f)
+    return xc, xf
+
+
+def _inner_system(xi: jnp.ndarray, camo: tuple, a: BAArrays, cfg: BAConfig, ob: ObsConst,
+                  sorted_: bool) -> GroupSystem:
     """IRLS normal equations of the pose problem at fixed cameras.
 
     Weights ``w = ρ'(n)/n`` per corner (= ``s² + 2 n² s s'``) so the fixed
     point is the robust cost's stationary point. Returns
-    ``(H, g, cost)`` per group (see :func:`_groups`), cost = ``0.5 Σ r²``.
+    a :class:`GroupSystem` (cost = ``0.5 Σ r²`` per group).
     """
     G, P = xi.shape[:2]
     e, s, ds, J = _linearize(_obj_obs(xi, a, ob), camo, ob, cfg, a.loss_scale, False)
@@ -334,7 +414,24 @@ def _inner_system(xi, camo, a, cfg, ob, sorted_):
 
     V = _materialised(sums, a.loss_scale > -1.0, e, s, ds, J)
     S = jax.ops.segment_sum(V.T, ob.obj, num_segments=G * P, indices_are_sorted=sorted_)
-    return _groups(xi, a, cfg, S[:, :36].reshape(-1, 6, 6), S[:, 36:42], S[:, 42])[:3]
+    return _groups(xi, a, cfg, S[:, :36].reshape(-1, 6, 6), S[:, 36:42], S[:, 42])
+
+
+class _InnerState(NamedTuple):
+    """Loop state of :func:`solve_inner` (G groups).
+
+    Attributes:
+        it: iterations done. xi: (G, P, 6) current increments. lam: (G,) LM damping.
+        sys: the normal equations and cost at ``xi`` (:class:`GroupSystem`, no cross terms).
+        delta: (G, P, 6) the next trial step (0 for finished groups). done: bool (G,).
+    """
+
+    it: jnp.ndarray
+    xi: jnp.ndarray
+    lam: jnp.ndarray
+    sys: GroupSystem
+    delta: jnp.ndarray
+    done: jnp.ndarray
 
 
 def solve_inner(theta: jnp.ndarray, xi0: jnp.ndarray, a: BAArrays, cfg: BAConfig,
@@ -359,49 +456,48 @@ def solve_inner(theta: jnp.ndarray, xi0: jnp.ndarray, a: BAArrays, cfg: BAConfig
     ob = obs_constants(a) if ob is None else ob
     G, P = xi0.shape[:2]
     camo = _cam_obs(theta, a, ob)
-    nb = G if cfg.priors else G * P                     # independent blocks
 
     def system(xi):
-        H, g, cost = _inner_system(xi, camo, a, cfg, ob, sorted_)
-        return H, g, cost
+        return _inner_system(xi, camo, a, cfg, ob, sorted_)
 
-    def to_blocks(v):                                   # (G,) group flags → (nb,)
-        return v if nb == G else jnp.repeat(v, P)
-
-    def step(H, g, lam, cost, done):
+    def step(sys: GroupSystem, lam, done):
         """Damped GN step, and whether the group is done before trying it: the step's
         predicted decrease is below ``inner_rtol`` of the cost, or the step below ``inner_tol``."""
-        delta = -_spd_solve(_damped(H, to_blocks(lam)), g[..., None])[..., 0]
-        pred = -jnp.sum(g * delta, -1) - 0.5 * jnp.einsum("bi,bij,bj->b", delta, H, delta)
-        pred = pred if nb == G else pred.reshape(G, P).sum(1)
-        delta = delta.reshape(G, P, 6)
-        small = (pred <= cfg.inner_rtol * cost + 1e-30) | (jnp.max(jnp.abs(delta), axis=(1, 2)) < cfg.inner_tol)
-        done = done | small | (lam > 1e10) | (cost <= 1e-30)
+        dc, df = _solve_blocks(sys, sys.gc[..., None], sys.gf[..., None], lam)
+        dc, df = -dc[..., 0], -df[..., 0]
+        pred_c = -jnp.sum(sys.gc * dc, -1) - 0.5 * jnp.einsum("bi,bij,bj->b", dc, sys.Hc, dc)
+        pred_f = -jnp.sum(sys.gf * df, -1) - 0.5 * jnp.einsum("bi,bij,bj->b", df, sys.Hf, df)
+        pred = pred_c + pred_f.reshape(G, -1).sum(1)
+        delta = _merge_objects(dc, df, cfg, G, P)
+        small = (pred <= cfg.inner_rtol * sys.cost + 1e-30) | (jnp.max(jnp.abs(delta), axis=(1, 2)) < cfg.inner_tol)
+        done = done | small | (lam > 1e10) | (sys.cost <= 1e-30)
         return jnp.where(done[:, None, None], 0.0, delta), done
 
-    def cond(s):
-        return (s[0] < cfg.inner_max_iters) & ~jnp.all(s[-1])
+    def keep(acc, new: GroupSystem, old: GroupSystem) -> GroupSystem:
+        """Per group: the trial system where accepted, else the old one."""
+        def pick(n, o):
+            flag = acc if n.shape[0] == G else jnp.repeat(acc, n.shape[0] // G)
+            return jnp.where(flag.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
+        return GroupSystem(*(pick(n, o) for n, o in zip(new[:5], old[:5])))
 
-    def body(s):
-        it, xi, lam, cost, H, g, delta, done = s
-        xi_new = xi + delta
-        H_n, g_n, cost_n = system(xi_new)
-        acc = (cost_n <= cost) & jnp.isfinite(cost_n) & ~done
-        ab = to_blocks(acc)
-        xi = jnp.where(acc[:, None, None], xi_new, xi)
-        H = jnp.where(ab[:, None, None], H_n, H)
-        g = jnp.where(ab[:, None], g_n, g)
-        cost = jnp.where(acc, cost_n, cost)
-        lam = jnp.where(acc, jnp.maximum(lam / 3.0, 1e-9), lam * 5.0)
-        delta, done = step(H, g, lam, cost, done)
-        return it + 1, xi, lam, cost, H, g, delta, done
+    def cond(s: _InnerState):
+        return (s.it < cfg.inner_max_iters) & ~jnp.all(s.done)
 
-    H0, g0, c0 = system(xi0)
+    def body(s: _InnerState) -> _InnerState:
+        xi_new = s.xi + s.delta
+        sys_n = system(xi_new)
+        acc = (sys_n.cost <= s.sys.cost) & jnp.isfinite(sys_n.cost) & ~s.done
+        xi = jnp.where(acc[:, None, None], xi_new, s.xi)
+        sys = keep(acc, sys_n, s.sys)
+        lam = jnp.where(acc, jnp.maximum(s.lam / 3.0, 1e-9), s.lam * 5.0)
+        delta, done = step(sys, lam, s.done)
+        return _InnerState(s.it + 1, xi, lam, sys, delta, done)
+
+    sys0 = system(xi0)
     lam = jnp.full((G,), lam0, xi0.dtype)
-    d0, done0 = step(H0, g0, lam, c0, jnp.zeros((G,), bool))
-    init = (jnp.asarray(0), xi0, lam, c0, H0, g0, d0, done0)
-    it, xi, _, _, _, _, _, done = jax.lax.while_loop(cond, body, init)
-    return xi, it, done
+    d0, done0 = step(sys0, lam, jnp.zeros((G,), bool))
+    out = jax.lax.while_loop(cond, body, _InnerState(jnp.asarray(0), xi0, lam, sys0, d0, done0))
+    return out.xi, out.it, out.done
 
 
 def _camera_chart(theta: jnp.ndarray, a: BAArrays) -> jnp.ndarray:
@@ -465,19 +561,20 @@ def reduced_system(theta: jnp.ndarray, xi: jnp.ndarray, a: BAArrays, cfg: BAConf
     Sc = jax.ops.segment_sum(Vc.T, ob.cam, num_segments=C)
     Hx = So[:, :36].reshape(-1, 6, 6)
     Bx = jnp.swapaxes(Sb.reshape(G * P, C, 6, 7), 1, 2).reshape(G * P, 6, C * 7)
-    Hg, gg, cost, Bg = _groups(xi, a, cfg, Hx, So[:, 36:42], So[:, 42], Bx)
+    sys = _groups(xi, a, cfg, Hx, So[:, 36:42], So[:, 42], Bx)
     U = Sc[:, :49].reshape(C, 7, 7)
     Ublk = jnp.einsum("cij,cd->cidj", U, jnp.eye(C, dtype=U.dtype)).reshape(C * 7, C * 7)
     gc = Sc[:, 49:56].reshape(-1)
-    sol = _spd_solve(Hg, jnp.concatenate([Bg, gg[..., None]], axis=-1))
-    M, h = sol[..., :-1], sol[..., -1]
-    S_loc = Ublk - jnp.einsum("gik,gil->kl", Bg, M)
-    g_loc = gc - jnp.einsum("gik,gi->k", Bg, h)
+    xc, xf = _solve_blocks(sys, jnp.concatenate([sys.Bc, sys.gc[..., None]], axis=-1),
+                           jnp.concatenate([sys.Bf, sys.gf[..., None]], axis=-1))
+    S_loc = Ublk - jnp.einsum("gik,gil->kl", sys.Bc, xc[..., :-1]) - jnp.einsum("gik,gil->kl", sys.Bf, xf[..., :-1])
+    g_loc = gc - jnp.einsum("gik,gi->k", sys.Bc, xc[..., -1]) - jnp.einsum("gik,gi->k", sys.Bf, xf[..., -1])
     L = _camera_chart(theta, a)
     S = L.T @ S_loc @ L
-    out = (0.5 * (S + S.T), L.T @ g_loc, jnp.sum(cost))
+    out = (0.5 * (S + S.T), L.T @ g_loc, jnp.sum(sys.cost))
     if sensitivity:
-        out = out + (-(M @ L).reshape(G, P, 6, -1),)
+        M = _merge_objects(xc[..., :-1], xf[..., :-1], cfg, G, P)          # (G, P, 6, 7C)
+        out = out + (-(M @ L),)
     return out
 
 
@@ -661,21 +758,13 @@ def solve(a: BAArrays, cfg: BAConfig, theta0: np.ndarray | None = None,
     cost0 = float(cost_fn(theta0, xi_start, a_final))
     t2 = time.perf_counter()
     ok = bool(result == optx.RESULTS.successful)
-    msg = "successful" if ok else _result_name(result)
+    msg = "successful" if ok else _result_message(result)
     return BASolution(theta=np.asarray(theta), xi=np.asarray(xi), result=msg, success=ok,
                       n_steps=steps_total, cost0=float(cost0), cost=float(cost),
                       inner_converged=float(conv), compile_s=t1 - t0, solve_s=t2 - t1,
                       xi_start=np.asarray(xi_start), stages=run_stages)
 
 
-def _result_name(result: Any) -> str:
-    for name in ("max_steps_reached", "nonlinear_divergence", "singular", "breakdown", "stagnation",
-                 "nonlinear_max_steps_reached", "linear_singular"):
-        item = getattr(optx.RESULTS, name, None)
-        if item is not None:
-            try:
-                if bool(result == item):
-                    return name
-            except Exception:  # pragma: no cover
-                pass
-    return "failed"
+def _result_message(result: optx.RESULTS) -> str:
+    """optimistix's own message for a (non-successful) result code."""
+    return optx.RESULTS[result] or "failed"

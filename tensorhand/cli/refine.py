@@ -25,15 +25,27 @@ def _f(x, fmt="6.2f"):
 
 
 def format_table(report: dict) -> str:
-    rows = ["camera   reproj RMS px (before → after)   registered mm mean±SD (before → after)      deg mean±SD (before → after)   size mm"]
+    """The per-camera before/after table of a refinement report (one row per camera, then the solver line).
+
+    The registered-point columns exist for board sessions; other rows say what
+    happened to the camera (the reference, refined, or why it was left alone).
+    """
+    rows = ["camera   reproj RMS px (before → after)   registered mm mean±SD (before → after)      "
+            "deg mean±SD (before → after)   size mm"]
+    ref = report.get("reference_camera")
     for n, c in report["cameras"].items():
         b, a = c.get("registered_before") or {}, c.get("registered_after") or {}
-        reg = (f"{_f(b.get('mean_mm'))}±{_f(b.get('sd_mm'), '5.2f')} → {_f(a.get('mean_mm'))}±{_f(a.get('sd_mm'), '5.2f')}"
-               if b else "(reference)".ljust(31))
-        deg = (f"{_f(b.get('mean_deg'))}±{_f(b.get('sd_deg'), '5.2f')} → {_f(a.get('mean_deg'))}±{_f(a.get('sd_deg'), '5.2f')}"
-               if b else "")
+        status = c.get("status") or ("reference" if n == ref else "")
+        if b:
+            reg = f"{_f(b.get('mean_mm'))}±{_f(b.get('sd_mm'), '5.2f')} → {_f(a.get('mean_mm'))}±{_f(a.get('sd_mm'), '5.2f')}"
+            deg = f"{_f(b.get('mean_deg'))}±{_f(b.get('sd_deg'), '5.2f')} → {_f(a.get('mean_deg'))}±{_f(a.get('sd_deg'), '5.2f')}"
+            if status not in ("refined", "reference"):
+                deg += f" [{status}]"
+        else:
+            reg, deg = f"({status})" if status else "", ""
+        s0, s1 = c["marker_size_mm_before"], c["marker_size_mm_after"]
         rows.append(f"{n:8s} {_f(c['reprojection_before']['rms_px'], '8.3f')} → {_f(c['reprojection_after']['rms_px'], '6.3f')}"
-                    f"              {reg:40s} {deg:32s} {c['marker_size_mm_before']:.3f} → {c['marker_size_mm_after']:.3f}")
+                    f"              {reg:40s} {deg:32s} {_f(s0, '.3f')} → {_f(s1, '.3f')}")
     s = report["solver"]
     rows.append(f"solver: {s['result']}, {s['outer_steps']} LM steps, cost {s['cost_before']:.6g} → {s['cost_after']:.6g}, "
                 f"{s['solve_s']:.1f} s (+ {s['compile_s']:.1f} s compile)")
