@@ -63,7 +63,7 @@ from ..errors import InputError
 from ..io import CameraModel, Rig, save_detections, save_rig
 from ..io.outputs import PROCESS_FILES, OutputSet, describe_os_error, output_dir, write_json
 from ..problems import (
-    MAX_NAN_FRACTION, OutcomeError, Problems, check_angles, check_cameras_left, check_detections,
+    MAX_NAN_FRACTION, OutcomeError, Problem, Problems, check_angles, check_cameras_left, check_detections,
     check_registration, check_zero_window, is_own_warning,
 )
 from .detect import DetectorSettings, assemble_detections, detect_cameras
@@ -517,6 +517,14 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
     off_h, rep_h = _sync(sess, "hand", hand_videos, problems, opt)
     off_b, rep_b = (_sync(sess, "board", board_videos, problems, opt) if ref in board_videos
                     else ({}, {"method": sess.sync, "skipped": "reference camera has no usable board video"}))
+    refused = [Problem("outcome", f"camera {n!r}: its {kind} video ({vids[n]}) could not be synchronised "
+                                  "(see the sync problem above); pass --allow-low-sync-confidence to accept a weak "
+                                  "offset, or --allow-partial to go on without this camera", n, str(vids[n]), True)
+               for kind, vids, off in (("hand", hand_videos, off_h), ("board", board_videos, off_b))
+               if sess.sync == "audio" and (kind == "hand" or off) for n in vids if n not in off]
+    if refused and not opt.allow_partial:  # sync below its confidence: before the detection spends time on it
+        problems.extend(refused)
+        raise OutcomeError(refused, problems.items)
     if ref_frames is not None and ref in off_h:  # the session length, before the detection spends time on it
         check_zero_window(eopt.zero, ref_frames - off_h[ref], f"the reference camera's hand video "
                                                               f"{hand_videos[ref]}", approx=True)

@@ -16,6 +16,7 @@ import yaml
 
 from tensorhand.cli import main
 from tensorhand.io import load_detections, load_rig
+from tensorhand.video.sync import DEFAULT_MIN_CONFIDENCE
 from tensorhand.layout import load_layout
 from tensorhand.video.detect import DetectionInterrupted, DetectorSettings, assemble_detections, detect_cameras
 from tensorhand.video.intrinsics import load_intrinsics
@@ -77,7 +78,7 @@ def test_offsets_exact_to_the_frame(processed, rendered):
         for cam, c in sync[kind]["cameras"].items():
             if not c.get("reference"):
                 assert abs(c["offset_exact_frames"] - rendered["offsets"][kind][cam]) < 0.1
-                assert c["confidence"] > 20
+                assert c["confidence"] > 3 * DEFAULT_MIN_CONFIDENCE  # far above the gate (the peak ratio)
 
 
 def test_intrinsics_from_checkerboard_video_within_1pct(processed, rendered):

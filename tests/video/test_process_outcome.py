@@ -209,3 +209,30 @@ def test_kill_9_mid_run_keeps_the_old_set_and_the_rerun_completes(good, rendered
     assert not any((out / n).exists() for n in (STAGING, PREVIOUS, JOURNAL, LOCK))
     pd.testing.assert_frame_equal(pd.read_parquet(out / "angles.parquet"), pd.read_parquet(good[1] / "angles.parquet"))
     assert set(_digest(out)) == set(before)
+
+
+def test_board_video_given_as_a_hand_video_is_refused_before_detection(good, rendered, tmp_path, capsys):
+    """Audio sync below its confidence stops the run (exit 2, the previous set kept) unless --allow-partial."""
+    out = _copy(good, tmp_path)
+    before, work = _digest(out), _work(out)
+    d = rendered["dir"]
+    sess = yaml.safe_load((d / "session.yaml").read_text())
+    for c in sess["cameras"].values():
+        for k in list(c):
+            c[k] = str(d / c[k])
+    sess["sync"] = "audio"
+    wrong = next(n for n in sess["cameras"] if n != sess["reference_camera"])
+    sess["cameras"][wrong]["hand_video"] = sess["cameras"][wrong]["board_video"]
+    yml = tmp_path / "swapped.yaml"
+    yml.write_text(yaml.safe_dump(sess))
+    assert main(["process", str(yml), "--out", str(out), *FLAGS]) == 2
+    cap = capsys.readouterr()
+    err = cap.err + cap.out
+    assert f"camera {wrong!r}" in err and "could not be synchronised" in err and "--allow-partial" in err, err
+    assert "Traceback" not in err
+    assert _digest(out) == before
+    assert _work(out) == work, "refused before the detection: its resumable chunks are untouched"
+
+
+def _work(out: Path) -> dict[str, int]:
+    return {str(p.relative_to(out)): p.stat().st_mtime_ns for p in (out / "work").rglob("*") if p.is_file()}
