@@ -111,7 +111,7 @@ def test_bad_argument_exit_2_naming_the_option(argv, fragment, tmp_path, afile, 
 
 def test_unwritable_output_folder_refused_before_work(tmp_path, capsys, monkeypatch):
     """A read-only --out folder (root can write anywhere, so os.access is what the check asks)."""
-    import tensorhand.cli.calibrate_intrinsics as ci
+    import tensorhand.cli._args as ci
 
     ro = tmp_path / "ro"
     ro.mkdir()

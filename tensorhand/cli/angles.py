@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import time
 from pathlib import Path
 
@@ -15,6 +14,7 @@ from ..io import load_detections, load_rig
 from ..io.outputs import write_outputs
 from ..layout import load_layout
 from ..selection import load_overrides
+from ._args import device_type, int_range
 
 
 #: The paper-faithful configuration (``--paper``): its methods, variants and zero. ``process --paper`` adds the
@@ -26,36 +26,6 @@ PAPER_ZERO = "first"
 
 def _arg_error(msg: str) -> argparse.ArgumentTypeError:
     return argparse.ArgumentTypeError(msg)
-
-
-def int_at_least(low: int, what: str = "a whole number"):
-    """argparse ``type=``: an integer ≥ ``low`` (the parser reports anything else and exits with 2)."""
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise _arg_error(f"expected {what} ≥ {low}, got {text!r}") from None
-        if v < low:
-            raise _arg_error(f"expected {what} ≥ {low}, got {v}")
-        return v
-    parse.__name__ = f"int>={low}"
-    return parse
-
-
-def float_in(low: float, high: float, low_open: bool = False, what: str = "a number"):
-    """argparse ``type=``: a finite float in [low, high] (``(low, high]`` with ``low_open``)."""
-    interval = f"{'(' if low_open else '['}{low:g}, {high:g}]"
-
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise _arg_error(f"expected {what} in {interval}, got {text!r}") from None
-        if not math.isfinite(v) or v < low or v > high or (low_open and v == low):
-            raise _arg_error(f"expected {what} in {interval}, got {text}")
-        return v
-    parse.__name__ = f"float in {interval}"
-    return parse
 
 
 def parse_zero(text: str | tuple[int, int]) -> str | tuple[int, int]:
@@ -118,28 +88,6 @@ def parse_variants(items: list) -> dict[str, str]:
     return dict(parse_variant(it) for it in items)
 
 
-def parse_device(text: str) -> str:
-    """A torch device this machine has: ``cpu``, ``cuda``, ``cuda:N``, ``mps``."""
-    import torch
-
-    try:
-        dev = torch.device(text)
-    except (RuntimeError, ValueError):
-        raise _arg_error(f"expected a torch device (cpu, cuda, cuda:N), got {text!r}") from None
-    if dev.type == "cpu":
-        return text
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise _arg_error(f"{text}: CUDA is not available in this torch build/machine; use cpu")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise _arg_error(f"{text}: this machine has {torch.cuda.device_count()} CUDA device(s)")
-        return text
-    if dev.type == "mps" and getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
-        return text
-    raise _arg_error(f"device {text!r} is not available here; use cpu" +
-                     (" or cuda" if torch.cuda.is_available() else ""))
-
-
 def add_engine_options(p: argparse.ArgumentParser, layout: bool = True, chunks: bool = True) -> None:
     """The engine's options, shared by ``angles`` and ``process`` (which has its own layout and chunks)."""
     if layout:
@@ -158,16 +106,16 @@ def add_engine_options(p: argparse.ArgumentParser, layout: bool = True, chunks: 
                             "; with process also OpenCV sub-pixel corners, the closed-form rig (no bundle "
                             "adjustment) and whole-frame sync offsets" if not layout else ""))
     p.add_argument("--overrides", type=Path, help="manual-override CSV: camera,marker,first_frame,last_frame,u")
-    p.add_argument("--delta", type=int_at_least(1), default=15,
+    p.add_argument("--delta", type=int_range(1), default=15,
                    help="Algorithm 2 half window in frames (default 15)")
-    p.add_argument("--device", default="cpu", type=parse_device, help="torch device: cpu (default), cuda, cuda:1, …")
+    p.add_argument("--device", default="cpu", type=device_type, help="torch device: cpu (default), cuda, cuda:1, …")
     if chunks:
-        p.add_argument("--chunk-frames", type=int_at_least(1), default=2048,
+        p.add_argument("--chunk-frames", type=int_range(1), default=2048,
                        help="frames per chunk (memory bound)")
     p.add_argument("--compile", action="store_true",
                    help="fuse the pose, Algorithm 1 and angle kernels with torch.compile (long sessions; one-off "
                         "compile of ~30-60 s, cached)")
-    p.add_argument("--threads", type=int_at_least(0), default=0,
+    p.add_argument("--threads", type=int_range(0), default=0,
                    help="torch CPU threads (default: torch's, = cores); 1 is faster on a busy shared machine")
     p.add_argument("--allow-partial", action="store_true",
                    help="write the outputs even when the result is mostly unusable (no marker detected, no camera "

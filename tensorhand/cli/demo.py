@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .calibrate_intrinsics import check_output, device_type, float_range, int_range
+from ._args import check_output, device_type, float_range, int_range
 
 
 def run(args: argparse.Namespace) -> int:

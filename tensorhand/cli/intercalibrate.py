@@ -10,7 +10,7 @@ from ..board import load_board
 from ..errors import InputError
 from ..intercalib import calibrate_rig_from_board
 from ..io import load_detections, load_rig, save_rig
-from .calibrate_intrinsics import check_output, device_type, int_range
+from ._args import check_output, device_type, int_range
 
 
 def format_table(report: dict, reference: str | None = None) -> str:

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import InputError
-from .calibrate_intrinsics import check_output, dictionary_size, dictionary_type, float_range, pair_type
+from ._args import check_output, dictionary_size, dictionary_type, float_range, pair_type
 
 #: The largest page the board is printed on (A0, mm, either orientation).
 MAX_PAGE_MM = (841.0, 1189.0)
@@ -53,7 +53,7 @@ def check_board_args(squares: tuple[int, int], square_mm: float, marker_mm: floa
 def run(args: argparse.Namespace) -> int:
     from ..board import BoardSpec
     from ..video.printables import write_board_pdf
-    from .calibrate_intrinsics import parse_pair
+    from ._args import parse_pair
 
     sx, sy = args.squares if isinstance(args.squares, tuple) else parse_pair(args.squares, "--squares")
     check_board_args((sx, sy), args.square_mm, args.marker_mm, args.dictionary)

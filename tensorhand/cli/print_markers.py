@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import InputError
-from .calibrate_intrinsics import check_output, dictionary_size, dictionary_type, float_range
+from ._args import check_output, dictionary_size, dictionary_type, float_range
 
 
 def register(sub: argparse._SubParsersAction) -> None:

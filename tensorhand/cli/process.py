@@ -6,7 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from .angles import add_engine_options, float_in, int_at_least
+from ._args import float_range, int_range
+from .angles import add_engine_options
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,16 +18,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "Rerunning after an interruption continues the detection where it stopped.")
     p.add_argument("session", type=Path, help="session.yaml")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--jobs", type=int_at_least(1), default=None, help="detection processes (default: CPU count)")
-    p.add_argument("--chunk-frames", type=int_at_least(1), default=64,
+    p.add_argument("--jobs", type=int_range(1), default=None, help="detection processes (default: CPU count)")
+    p.add_argument("--chunk-frames", type=int_range(1), default=64,
                    help="frames per resumable detection chunk (default 64)")
     p.add_argument("--allow-low-sync-confidence", action="store_true",
                    help="accept audio offsets whose correlation peak is weak")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--detect-downscale", type=float_in(1.0, 64.0), default=1.0,
+    p.add_argument("--detect-downscale", type=float_range(1.0, 64.0), default=1.0,
                    help="detect on frames shrunk by this factor, refine corners at full resolution "
                         "(2 is several times faster on 5K video; default 1 = off)")
-    p.add_argument("--subpix-window", type=float_in(0.0, 1.0, low_open=True), default=0.3,
+    p.add_argument("--subpix-window", type=float_range(0.0, 1.0, low_open=True), default=0.3,
                    help="sub-pixel window as a fraction of a marker cell (OpenCV's default 0.3)")
     p.add_argument("--corner-refinement", choices=("edges", "subpix", "contour", "apriltag", "none"),
                    default=None, help="marker corners: 'edges' (default: fitted edge lines, unbiased on small "
@@ -41,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "corners in time to the reference camera's frame times)")
     add_engine_options(p, layout=False, chunks=False)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.add_argument("--stop-after-chunks", type=int_at_least(1), default=None, help=argparse.SUPPRESS)  # test hook
+    p.add_argument("--stop-after-chunks", type=int_range(1), default=None, help=argparse.SUPPRESS)  # test hook
     p.set_defaults(func=run)
 
 

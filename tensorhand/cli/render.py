@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import InputError
-from .calibrate_intrinsics import check_output, float_range, int_range, pair_type
+from ._args import check_output, float_range, int_range, pair_type
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..video.rendered import PRESETS, render_session
-    from .calibrate_intrinsics import parse_pair
+    from ._args import parse_pair
 
     make_cfg, make_rc = PRESETS[args.preset]
     sim: dict = {"seed": args.seed}

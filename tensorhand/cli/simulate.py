@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-from .calibrate_intrinsics import check_output, float_range, int_range
+from ._args import check_output, float_range, int_range
 
 
 def run(args: argparse.Namespace) -> int:
