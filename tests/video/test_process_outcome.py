@@ -215,11 +215,7 @@ def test_board_video_given_as_a_hand_video_is_refused_before_detection(good, ren
     """Audio sync below its confidence stops the run (exit 2, the previous set kept) unless --allow-partial."""
     out = _copy(good, tmp_path)
     before, work = _digest(out), _work(out)
-    d = rendered["dir"]
-    sess = yaml.safe_load((d / "session.yaml").read_text())
-    for c in sess["cameras"].values():
-        for k in list(c):
-            c[k] = str(d / c[k])
+    sess = yaml.safe_load(_session(rendered, good[0]).read_text())  # absolute paths, cam0's true intrinsics
     sess["sync"] = "audio"
     wrong = next(n for n in sess["cameras"] if n != sess["reference_camera"])
     sess["cameras"][wrong]["hand_video"] = sess["cameras"][wrong]["board_video"]
