@@ -34,6 +34,7 @@ from typing import Sequence
 import torch
 
 from ._checks import check_shape
+from ._compile import CompiledOrEager
 
 __all__ = ["REASONS", "CornerScreen", "screen_corners", "screen_report"]
 
@@ -61,6 +62,38 @@ class CornerScreen:
         return self.counts[:, 1:].sum(-1)
 
 
+def _reason_codes(p: torch.Tensor, W: torch.Tensor, H: torch.Tensor, margin_px: float, min_area_px2: float,
+                  min_side_px: float, max_abs_px: float) -> torch.Tensor:
+    """int8 (N,) reason code of each packed entry (N, 4, 2) with its image size W, H (N,).
+
+    The corners are taken apart into component rows (x (4, N), y (4, N)), so that every check is elementwise
+    over N with small reductions across rows — no reductions over the tiny trailing axes (slow in eager
+    torch), one fused loop under ``torch.compile``.
+    """
+    c = p.reshape(-1, 8).T  # (8, N): x0 y0 x1 y1 x2 y2 x3 y3
+    finite = (c * 0).sum(0) == 0  # 0·x is NaN for ±inf and NaN
+    q = torch.nan_to_num(c, nan=0.0, posinf=0.0, neginf=0.0)  # checks below stay defined
+    absurd = c.abs().nan_to_num(nan=0.0).amax(0) > max_abs_px
+    x, y = q[0::2], q[1::2]  # (4, N)
+    outside = ((x.amin(0) < -0.5 - margin_px) | (x.amax(0) > W - 0.5 + margin_px)
+               | (y.amin(0) < -0.5 - margin_px) | (y.amax(0) > H - 0.5 + margin_px))
+    xn, yn = x.roll(-1, 0), y.roll(-1, 0)
+    area = 0.5 * (x * yn - xn * y).sum(0).abs()  # shoelace
+    ex, ey = xn - x, yn - y  # edges k -> k+1
+    dx, dy = x[2:] - x[:2], y[2:] - y[:2]  # diagonals 0 -> 2 and 1 -> 3
+    min_side2 = torch.minimum((ex * ex + ey * ey).amin(0), (dx * dx + dy * dy).amin(0))  # the 6 distances²
+    degenerate = (area < min_area_px2) | (min_side2 < min_side_px * min_side_px)
+    turn = ex * ey.roll(-1, 0) - ey * ex.roll(-1, 0)  # (4, N) z of edge_k x edge_k+1
+    convex = (turn.amin(0) > 0) | (turn.amax(0) < 0)
+    code = torch.zeros(c.shape[1], dtype=torch.int8, device=c.device)
+    for k, bad in reversed(list(enumerate((~finite, absurd, outside, degenerate, ~convex), start=1))):
+        code = torch.where(bad, torch.full_like(code, k), code)  # earlier checks win
+    return code
+
+
+_CODES_KERNEL = CompiledOrEager(_reason_codes, "the corner screening", dynamic=True)
+
+
 def screen_corners(
     corners: torch.Tensor,
     visible: torch.Tensor,
@@ -70,6 +103,7 @@ def screen_corners(
     min_area_px2: float = 1.0,
     min_side_px: float = 0.5,
     max_abs_px: float = 1e6,
+    compile: bool = False,
 ) -> CornerScreen:
     """Flag visible marker entries whose corners cannot come from a detector.
 
@@ -84,6 +118,7 @@ def screen_corners(
         min_area_px2: smallest accepted quad area (px²).
         min_side_px: smallest accepted distance between two of the four corners (px).
         max_abs_px: coordinates beyond this are ``absurd`` whatever the image size.
+        compile: run the checks through ``torch.compile`` (the engine's ``compile=True``).
 
     Returns:
         :class:`CornerScreen` (keep mask, reason codes, per-camera counts).
@@ -101,28 +136,11 @@ def screen_corners(
     cam = torch.arange(C, device=corners.device)[None, :, None].expand(vis.shape)[vis]  # (N,) camera of each
     p = corners[vis]  # (N, 4, 2)
     p = p if p.dtype in (torch.float32, torch.float64) else p.to(torch.float64)
-    W = width.to(device=p.device, dtype=p.dtype)[cam][:, None]
-    H = height.to(device=p.device, dtype=p.dtype)[cam][:, None]
+    W = width.to(device=p.device, dtype=p.dtype)[cam]
+    H = height.to(device=p.device, dtype=p.dtype)[cam]
 
-    finite = torch.isfinite(p).all(-1).all(-1)
-    q = torch.where(torch.isfinite(p), p, torch.zeros_like(p))  # NaN-free copy: checks below stay defined
-    absurd = (q.abs() > max_abs_px).any(-1).any(-1)
-    x, y = q[..., 0], q[..., 1]
-    outside = ((x < -0.5 - margin_px) | (x > W - 0.5 + margin_px)
-               | (y < -0.5 - margin_px) | (y > H - 0.5 + margin_px)).any(-1)
-    nxt = q.roll(-1, dims=-2)
-    area = 0.5 * (x * nxt[..., 1] - nxt[..., 0] * y).sum(-1).abs()
-    e = nxt - q  # edges k -> k+1
-    diag = q[..., 2:, :] - q[..., :2, :]  # 0 -> 2 and 1 -> 3
-    min_side2 = torch.minimum((e * e).sum(-1).amin(-1), (diag * diag).sum(-1).amin(-1))  # the 6 distances²
-    degenerate = (area < min_area_px2) | (min_side2 < min_side_px * min_side_px)
-    e2 = e.roll(-1, dims=-2)
-    turn = e[..., 0] * e2[..., 1] - e[..., 1] * e2[..., 0]  # (N, 4) z of edge_k x edge_k+1
-    convex = (turn > 0).all(-1) | (turn < 0).all(-1)
-
-    code = torch.zeros(p.shape[0], dtype=torch.int8, device=p.device)
-    for k, bad in reversed(list(enumerate((~finite, absurd, outside, degenerate, ~convex), start=1))):
-        code = torch.where(bad, torch.full_like(code, k), code)  # earlier checks win
+    code = (_CODES_KERNEL if compile else _reason_codes)(p, W, H, float(margin_px), float(min_area_px2),
+                                                         float(min_side_px), float(max_abs_px))
     reason = torch.zeros(vis.shape, dtype=torch.int8, device=p.device)
     reason[vis] = code
     keep = vis & (reason == 0)
