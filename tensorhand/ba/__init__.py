@@ -6,7 +6,9 @@ JAX + optimistix, float64: importing this package turns on
 =====================  ====================================================
 ``model``              OpenCV projection with distortion, SO(3) exp, robust loss
 ``problem``            state (``theta`` cameras, ``xi`` object poses), residuals
-``solver``             variable-projection LM (optimistix outer, batched inner)
+``linearize``          per-observation errors and analytic Jacobians
+``inner``              batched inner LM on the object poses (dense blocks for plug-ins)
+``solver``             variable-projection LM: reduced camera system, optimistix driver
 ``priors``             plug-in residuals; the joint-limit prior
 ``bridge``             torch ↔ JAX through DLPack
 ``session``            shared by both sessions: rig ↔ state, camera graph, report

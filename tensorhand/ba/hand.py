@@ -9,7 +9,7 @@ residuals every seen (frame, marker) is its own group (P = 1); with them
 (the joint-limit prior couples the markers of a frame) a group is a frame
 and its P = M objects are the marker slots. A slot not observed in a frame
 then has no residual at all: its pose stays at its start (the solver pins
-parameters no residual touches, :func:`tensorhand.ba.solver._pin_unconstrained`)
+parameters no residual touches, :func:`tensorhand.ba.inner.pin_unconstrained`)
 and the joint-limit terms that would read it are masked.
 
 Cameras (each gets a status in the report): the reference camera is fixed;

@@ -57,12 +57,18 @@ absolute units: 12 steps at 2,000 frames), so it is not done.
 
 Performance note: XLA on CPU fuses consumers into producers and drops
 ``optimization_barrier``; where one projection feeds ~100 Jacobian sums it
-recomputed the projection in each. :func:`_materialised` routes such
+recomputed the projection in each. :func:`~tensorhand.ba.linearize.materialised` routes such
 intermediates through a conditional so they are written once.
 
 With plug-in residuals that couple the objects of a group (the joint-limit
-prior couples the markers of a frame), the inner blocks become dense
-(6P × 6P) per group; that is exact but O(G (6P)³).
+prior couples the markers of a frame), the objects they read
+(``PriorTerm.objects``, e.g. the 20 proximal markers of the 40) form one
+dense (6Pc × 6Pc) block per group and the others keep their 6 × 6 blocks
+(:class:`~tensorhand.ba.inner.GroupSystem`); exact, O(G (6Pc)³). A parameter no residual touches
+(a marker unseen in that frame) is pinned (:func:`~tensorhand.ba.inner.pin_unconstrained`).
+Where a plug-in stays active at the optimum (a residual that is not zero
+there), the inner Gauss–Newton converges only linearly and often runs to
+``inner_max_iters``.
 """
 
 from __future__ import annotations
@@ -71,7 +77,7 @@ import dataclasses
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -79,425 +85,12 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from .model import MIN_DEPTH_MM, distort_project_cf, hat, mm, mv, robust_factor_sq
-from .problem import BAArrays, BAConfig, cameras, full_residuals, n_theta, object_poses, prior_residuals
+from .inner import group_system, merge_objects, solve_blocks, solve_inner
+from .linearize import ObsConst, cam_obs, linearize, materialised, mT, obj_obs, obs_constants
+from .model import mm
+from .problem import BAArrays, BAConfig, cameras, full_residuals, n_theta
 
 __all__ = ["BASolution", "ObsConst", "obs_constants", "solve", "solve_inner", "reduced_system", "make_solver"]
-
-
-def _cross(p, q):
-    return [p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]]
-
-
-class ObsConst(NamedTuple):
-    """Per-observation constants, gathered once per solve (component first, N last).
-
-    Attributes:
-        Xc: (3, 1, N) centre of the observed part (marker) in the object frame (mm).
-        D: (3, 4, N) corner offsets from that centre × ``size_per_sigma`` (mm; × σ_c at
-        use, see :func:`tensorhand.ba.problem.part_corners`). uv: (2, 4, N) observed pixels.
-        w: (N,) weights. fx, fy, cx, cy: (N,) intrinsics (px). k: 14 × (N,) distortion coefficients.
-        cam: (N,) camera; obj: (N,) object (``group · P + object``); objcam: ``obj · C + cam``.
-    """
-
-    Xc: jnp.ndarray
-    D: jnp.ndarray
-    uv: jnp.ndarray
-    w: jnp.ndarray
-    fx: jnp.ndarray
-    fy: jnp.ndarray
-    cx: jnp.ndarray
-    cy: jnp.ndarray
-    k: tuple
-    cam: jnp.ndarray
-    obj: jnp.ndarray
-    objcam: jnp.ndarray
-
-
-def obs_constants(a: BAArrays) -> ObsConst:
-    """Gather the loop-invariant per-observation data of ``a`` (see :class:`ObsConst`)."""
-    P = a.Ro0.shape[1]
-    C = a.fx.shape[0]
-    c = a.obs_cam
-    obj = a.obs_group * P + a.obs_obj
-    X = a.geometry[:, :, a.obs_part]
-    Xc = jnp.mean(X, axis=1, keepdims=True)
-    return ObsConst(Xc=Xc, D=(X - Xc) * a.size_per_sigma, uv=a.obs_uv, w=a.obs_w,
-                    fx=a.fx[c], fy=a.fy[c], cx=a.cx[c], cy=a.cy[c],
-                    k=tuple(a.dist[i, c] for i in range(a.dist.shape[0])), cam=c, obj=obj, objcam=obj * C + c)
-
-
-def _cam_obs(theta: jnp.ndarray, a: BAArrays, ob: ObsConst):
-    """Each observation's camera: R_c (3, 3, N), t_c (3, N) and size factor σ_c (N,)."""
-    R_c, t_c, sigma = cameras(theta, a)
-    return jnp.moveaxis(R_c, 0, -1)[..., ob.cam], t_c.T[:, ob.cam], sigma[ob.cam]
-
-
-def _obj_obs(xi: jnp.ndarray, a: BAArrays, ob: ObsConst):
-    """Each observation's object pose (object→reference): R (3, 3, N), t (3, N)."""
-    R, t = object_poses(xi.reshape(-1, 6), a.Ro0.reshape(-1, 3, 3), a.to0.reshape(-1, 3))
-    return jnp.moveaxis(R, 0, -1)[..., ob.obj], t.T[:, ob.obj]
-
-
-def _project_lin(obj, camo, ob: ObsConst, cfg: BAConfig):
-    """Per-corner pieces of :func:`_linearize` (all (4, N)): rows ``a_u``, ``a_v`` of
-    d(pixel)/d(camera-frame point), errors, ``R_o X``, ``R_c P``, and ``R_o (σ D)`` (the corners'
-    offsets from the marker centre, reference frame: d(corner)/d(log σ))."""
-    Ro, to = obj
-    Rc, tc, sig = camo
-    fx, fy = ob.fx, ob.fy
-    Ds = ob.D * sig
-    X = ob.Xc + Ds
-    Q = [Ro[i, 0] * X[0] + Ro[i, 1] * X[1] + Ro[i, 2] * X[2] for i in range(3)]     # R_o X (reference frame)
-    Qd = [Ro[i, 0] * Ds[0] + Ro[i, 1] * Ds[1] + Ro[i, 2] * Ds[2] for i in range(3)]  # R_o σ D
-    Pr = [Q[i] + to[i] for i in range(3)]
-    Yr = [Rc[i, 0] * Pr[0] + Rc[i, 1] * Pr[1] + Rc[i, 2] * Pr[2] for i in range(3)]  # R_c P
-    z = Yr[2] + tc[2]
-    front = z > MIN_DEPTH_MM
-    iz = 1.0 / jnp.where(front, z, MIN_DEPTH_MM)
-    x, y = (Yr[0] + tc[0]) * iz, (Yr[1] + tc[1]) * iz
-
-    def dist(x_, y_):
-        return distort_project_cf(x_, y_, 1.0, 1.0, 1.0, 0.0, 0.0, ob.k, tilt=cfg.tilt)
-
-    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
-    (xd, yd), (xdx, ydx) = jax.jvp(dist, (x, y), (one, zero))
-    _, (xdy, ydy) = jax.jvp(dist, (x, y), (zero, one))
-    u = fx * xd + ob.cx
-    v = fy * yd + ob.cy
-    eu, ev = u - ob.uv[0], v - ob.uv[1]
-    au = [fx * xdx * iz, fx * xdy * iz]
-    au.append(-(au[0] * x + au[1] * y) * front)
-    av = [fy * ydx * iz, fy * ydy * iz]
-    av.append(-(av[0] * x + av[1] * y) * front)
-    return au, av, eu, ev, Q, Yr, Qd
-
-
-def _materialised(f, token, *args):
-    """``f(*args)`` with its outputs written to memory.
-
-    XLA on CPU fuses consumers with their producers and, where one
-    projection feeds ~100 Jacobian sums, recomputes it in every one
-    (``optimization_barrier`` is removed early in its CPU pipeline). The
-    outputs of a conditional are always materialised; ``token`` is a traced
-    boolean that is true at run time.
-    """
-    shapes = jax.eval_shape(f, *args)
-    return jax.lax.cond(token, f, lambda *_: jax.tree.map(lambda z: jnp.zeros(z.shape, z.dtype), shapes), *args)
-
-
-def _linearize(obj, camo, ob: ObsConst, cfg: BAConfig, loss_scale, with_cam: bool):
-    """Corner errors and their analytic Jacobians.
-
-    Returns ``(e, s, ds, J)``: pixel errors e (8, N) (u of corners 0–3, then
-    v), robust × weight factor ``s(n²)`` and its derivative ``ds/dn²`` (8, N)
-    (per corner, repeated for u and v), and the Jacobian of ``e`` (k, 8, N)
-    with k columns: 6 for the object's local pose perturbation
-    (``R_o ← exp(φ) R_o``, ``t_o ← t_o + dt``, reference frame), then with
-    ``with_cam`` 7 for the camera's (``R_c ← exp(φ_c) R_c``, ``t_c ← t_c + ε``,
-    ``σ_c ← σ_c e^{du}``, which scales the observed marker about its centre).
-    Only the distortion's 2 × 2 Jacobian comes from forward-mode AD (so every
-    OpenCV term, tilt included, is covered); the
-    rest is the chain rule written out.
-    """
-    token = loss_scale > -1.0
-    au, av, eu, ev, Q, Yr, Qd = _materialised(lambda o, c, b: _project_lin(o, c, b, cfg), token, obj, camo, ob)
-
-    def columns(au, av, eu, ev, Q, Yr, Qd, Rc, w):
-        bu = [au[0] * Rc[0, j] + au[1] * Rc[1, j] + au[2] * Rc[2, j] for j in range(3)]   # a R_c
-        bv = [av[0] * Rc[0, j] + av[1] * Rc[1, j] + av[2] * Rc[2, j] for j in range(3)]
-        Ju = _cross(Q, bu) + bu
-        Jv = _cross(Q, bv) + bv
-        if with_cam:
-            Ju = Ju + _cross(Yr, au) + au + [bu[0] * Qd[0] + bu[1] * Qd[1] + bu[2] * Qd[2]]
-            Jv = Jv + _cross(Yr, av) + av + [bv[0] * Qd[0] + bv[1] * Qd[1] + bv[2] * Qd[2]]
-        n2 = eu * eu + ev * ev
-        s, ds = jax.jvp(lambda q: robust_factor_sq(q, cfg.loss, loss_scale), (n2,), (jnp.ones_like(n2),))
-        s, ds = s * w, ds * w
-        J = jnp.concatenate([jnp.stack(Ju), jnp.stack(Jv)], axis=1)                     # (k, 8, N)
-        return jnp.concatenate([eu, ev]), jnp.concatenate([s, s]), jnp.concatenate([ds, ds]), J
-
-    return _materialised(columns, token, au, av, eu, ev, Q, Yr, Qd, camo[0], ob.w)
-
-
-def _pose_chart(xi: jnp.ndarray) -> jnp.ndarray:
-    """(B, 6) increments → (B, 6, 6) d(local perturbation)/d(xi) = diag(J_l(w), I).
-
-    ``exp(w + dw) ≈ exp(J_l(w) dw) exp(w)`` with the SO(3) left Jacobian
-    ``J_l = I + (1 − cos θ)/θ² [w]× + (θ − sin θ)/θ³ [w]×²``.
-    """
-    w = xi[:, :3]
-    th2 = jnp.sum(w * w, axis=-1)
-    small = th2 < 1e-8
-    th2s = jnp.where(small, 1.0, th2)
-    th = jnp.sqrt(th2s)
-    ca = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
-    cb = jnp.where(small, 1.0 / 6.0 - th2 / 120.0, (th - jnp.sin(th)) / (th2s * th))
-    W = hat(w)
-    Jl = jnp.eye(3, dtype=xi.dtype) + ca[:, None, None] * W + cb[:, None, None] * mm(W, W)
-    L = jnp.zeros((xi.shape[0], 6, 6), xi.dtype).at[:, :3, :3].set(Jl)
-    return L.at[:, 3:, 3:].set(jnp.eye(3, dtype=xi.dtype))
-
-
-def _mT(A):
-    return jnp.swapaxes(A, -1, -2)
-
-
-def _spd_solve(A: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
-    """Solve SPD systems A (B, n, n) x = b (B, n, k).
-
-    For n ≤ 6 an unrolled Cholesky on (B,) component arrays (XLA on CPU runs
-    batched LAPACK calls one small matrix at a time); larger n (dense groups
-    with plug-ins) a batched Cholesky factorisation and two triangular solves.
-    """
-    n, k = A.shape[-1], b.shape[-1]
-    if n > 6:
-        return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A, lower=True), b)
-    L = [[None] * n for _ in range(n)]
-    for j in range(n):
-        d = A[:, j, j] - sum(L[j][m] * L[j][m] for m in range(j))
-        L[j][j] = jnp.sqrt(jnp.maximum(d, 1e-300))
-        inv = 1.0 / L[j][j]
-        for i in range(j + 1, n):
-            L[i][j] = (A[:, i, j] - sum(L[i][m] * L[j][m] for m in range(j))) * inv
-    y = [None] * n
-    for i in range(n):
-        y[i] = (b[:, i, :] - sum(L[i][m][:, None] * y[m] for m in range(i))) / L[i][i][:, None]
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (y[i] - sum(L[m][i][:, None] * x[m] for m in range(i + 1, n))) / L[i][i][:, None]
-    return jnp.stack(x, axis=1)
-
-
-def _damped(H: jnp.ndarray, lam: jnp.ndarray) -> jnp.ndarray:
-    """``H + λ (diag H + ε) + ε`` on the diagonal, λ (B,)."""
-    d = jnp.diagonal(H, axis1=-2, axis2=-1)
-    eps = 1e-9 * jnp.max(d, axis=-1, keepdims=True) + 1e-12
-    return H + jnp.eye(H.shape[-1], dtype=H.dtype) * (lam[:, None, None] * (d + eps)[..., None, :] + eps[..., None])
-
-
-def coupled_slots(cfg: BAConfig, P: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
-    """Object slots of a group that the plug-ins couple, and the others (both sorted, static).
-
-    The union of the terms' ``objects`` (all P when a term does not name its
-    objects); no plug-ins: none are coupled.
-    """
-    if not cfg.priors:
-        return (), tuple(range(P))
-    used: set[int] = set()
-    for p in cfg.priors:
-        used |= set(range(P)) if p.objects is None else {int(o) for o in p.objects}
-    cs = tuple(sorted(used))
-    return cs, tuple(o for o in range(P) if o not in used)
-
-
-class GroupSystem(NamedTuple):
-    """Normal equations of the pose problem, per block.
-
-    The objects a plug-in couples (slots ``cs`` of :func:`coupled_slots`) form one dense
-    block per group; every other object is an independent 6×6 block (a marker that no
-    plug-in reads costs as much as without plug-ins).
-
-    Attributes:
-        Hc, gc: (G, 6Pc, 6Pc), (G, 6Pc) dense blocks of the coupled objects (Pc = 0: empty).
-        Hf, gf: (G·Pf, 6, 6), (G·Pf, 6) blocks of the free objects (group-major).
-        cost: (G,) ``0.5 Σ r²`` per group, plug-ins included.
-        Bc, Bf: (G, 6Pc, m), (G·Pf, 6, m) pose–camera cross terms (reduced system only; else None).
-    """
-
-    Hc: jnp.ndarray
-    gc: jnp.ndarray
-    Hf: jnp.ndarray
-    gf: jnp.ndarray
-    cost: jnp.ndarray
-    Bc: jnp.ndarray | None = None
-    Bf: jnp.ndarray | None = None
-
-
-def _prior_lin(xi: jnp.ndarray, a: BAArrays, cfg: BAConfig, cs: tuple[int, ...]):
-    """Plug-in residuals (G, n) and their Jacobian (G, n, 6Pc) wrt the coupled objects' increments."""
-    P, Pc = xi.shape[1], len(cs)
-    idx = jnp.asarray(cs)
-
-    def jv(v):
-        dx = jnp.zeros((P, 6), xi.dtype).at[idx].set(v.reshape(Pc, 6))
-        return jax.jvp(lambda x: prior_residuals(x, a, cfg), (xi,), (jnp.broadcast_to(dx, xi.shape),))
-
-    rp, Jp = jax.vmap(jv, out_axes=(None, -1))(jnp.eye(6 * Pc, dtype=xi.dtype))
-    return rp, Jp
-
-
-def _pin_unconstrained(H: jnp.ndarray) -> jnp.ndarray:
-    """(B, n, n) normal matrices with 1 on every exactly-zero diagonal entry.
-
-    A parameter no residual touches (a marker of a hand frame group not
-    observed in that frame, whose joint-limit terms are masked) has a zero
-    row and column and a zero gradient: pinning its diagonal keeps the
-    undamped Schur-complement solve finite and its step zero (the pose stays
-    at its start and does not feed the camera update).
-    """
-    d = jnp.diagonal(H, axis1=-2, axis2=-1)
-    return H + jnp.eye(H.shape[-1], dtype=H.dtype) * (d == 0).astype(H.dtype)[..., None, :]
-
-
-def _groups(xi: jnp.ndarray, a: BAArrays, cfg: BAConfig, H: jnp.ndarray, g: jnp.ndarray, cost: jnp.ndarray,
-            B: jnp.ndarray | None = None) -> GroupSystem:
-    """Per-object blocks in local coordinates → :class:`GroupSystem` in xi coordinates.
-
-    H (GP, 6, 6), g (GP, 6), cost (GP,), B (GP, 6, m) in the objects' local coordinates.
-    """
-    G, P = xi.shape[:2]
-    cs, fs = coupled_slots(cfg, P)
-    Lo = _pose_chart(xi.reshape(-1, 6))
-    LT = _mT(Lo)
-    H = mm(mm(LT, H), Lo).reshape(G, P, 6, 6)
-    g = mv(LT, g).reshape(G, P, 6)
-    B = None if B is None else mm(LT, B).reshape(G, P, 6, -1)
-    cost = cost.reshape(G, P).sum(axis=1)
-    fi = jnp.asarray(fs, dtype=jnp.int32)
-    Hf, gf = H[:, fi].reshape(-1, 6, 6), g[:, fi].reshape(-1, 6)
-    Bf = None if B is None else B[:, fi].reshape(G * len(fs), 6, -1)
-    Pc = len(cs)
-    if Pc == 0:
-        Hc, gc = jnp.zeros((G, 0, 0), xi.dtype), jnp.zeros((G, 0), xi.dtype)
-        Bc = None if B is None else jnp.zeros((G, 0, B.shape[-1]), xi.dtype)
-    else:
-        ci = jnp.asarray(cs, dtype=jnp.int32)
-        rp, Jp = _prior_lin(xi, a, cfg, cs)
-        eye = jnp.eye(Pc, dtype=xi.dtype)
-        Hc = jnp.einsum("gpij,pq->gpiqj", H[:, ci], eye).reshape(G, 6 * Pc, 6 * Pc)
-        Hc = _pin_unconstrained(Hc + jnp.einsum("gki,gkj->gij", Jp, Jp))
-        gc = g[:, ci].reshape(G, 6 * Pc) + jnp.einsum("gki,gk->gi", Jp, rp)
-        cost = cost + 0.5 * jnp.sum(rp * rp, axis=1)
-        Bc = None if B is None else B[:, ci].reshape(G, 6 * Pc, -1)
-    return GroupSystem(Hc, gc, _pin_unconstrained(Hf), gf, cost, Bc, Bf)
-
-
-def _merge_objects(dc: jnp.ndarray, df: jnp.ndarray, cfg: BAConfig, G: int, P: int) -> jnp.ndarray:
-    """Coupled (G, 6Pc, …) and free (G·Pf, 6, …) rows → (G, P, 6, …) in slot order."""
-    cs, fs = coupled_slots(cfg, P)
-    tail = dc.shape[2:]
-    both = jnp.concatenate([dc.reshape((G, len(cs), 6) + tail), df.reshape((G, len(fs), 6) + tail)], axis=1)
-    order = np.argsort(np.asarray(cs + fs, dtype=np.int64))
-    return both[:, jnp.asarray(order)]
-
-
-def _solve_blocks(sys: GroupSystem, rhs_c: jnp.ndarray, rhs_f: jnp.ndarray, lam: jnp.ndarray | None = None):
-    """Solve every block (damped by λ (G,) per group when given): ``H x = rhs`` with rhs (…, n, k)."""
-    Hc, Hf = sys.Hc, sys.Hf
-    xc, xf = rhs_c, rhs_f                                    # empty sets stay empty
-    if Hc.shape[-1]:
-        xc = _spd_solve(Hc if lam is None else _damped(Hc, lam), rhs_c)
-    if Hf.shape[0]:
-        xf = _spd_solve(Hf if lam is None else _damped(Hf, jnp.repeat(lam, Hf.shape[0] // Hc.shape[0])), rhs_f)
-    return xc, xf
-
-
-def _inner_system(xi: jnp.ndarray, camo: tuple, a: BAArrays, cfg: BAConfig, ob: ObsConst,
-                  sorted_: bool) -> GroupSystem:
-    """IRLS normal equations of the pose problem at fixed cameras.
-
-    Weights ``w = ρ'(n)/n`` per corner (= ``s² + 2 n² s s'``) so the fixed
-    point is the robust cost's stationary point. Returns
-    a :class:`GroupSystem` (cost = ``0.5 Σ r²`` per group).
-    """
-    G, P = xi.shape[:2]
-    e, s, ds, J = _linearize(_obj_obs(xi, a, ob), camo, ob, cfg, a.loss_scale, False)
-
-    def sums(e, s, ds, J):
-        w = s * s + 2.0 * (e[:4] ** 2 + e[4:] ** 2)[jnp.array([0, 1, 2, 3, 0, 1, 2, 3])] * s * ds
-        Jw = J * w[None]
-        H = sum(Jw[:, None, r] * J[None, :, r] for r in range(8)).reshape(36, -1)   # unrolled: one fused loop
-        g = sum(Jw[:, r] * e[r] for r in range(8))
-        c = 0.5 * sum(s[r] * s[r] * e[r] * e[r] for r in range(8))
-        return jnp.concatenate([H, g, c[None]], axis=0)
-
-    V = _materialised(sums, a.loss_scale > -1.0, e, s, ds, J)
-    S = jax.ops.segment_sum(V.T, ob.obj, num_segments=G * P, indices_are_sorted=sorted_)
-    return _groups(xi, a, cfg, S[:, :36].reshape(-1, 6, 6), S[:, 36:42], S[:, 42])
-
-
-class _InnerState(NamedTuple):
-    """Loop state of :func:`solve_inner` (G groups).
-
-    Attributes:
-        it: iterations done. xi: (G, P, 6) current increments. lam: (G,) LM damping.
-        sys: the normal equations and cost at ``xi`` (:class:`GroupSystem`, no cross terms).
-        delta: (G, P, 6) the next trial step (0 for finished groups). done: bool (G,).
-    """
-
-    it: jnp.ndarray
-    xi: jnp.ndarray
-    lam: jnp.ndarray
-    sys: GroupSystem
-    delta: jnp.ndarray
-    done: jnp.ndarray
-
-
-def solve_inner(theta: jnp.ndarray, xi0: jnp.ndarray, a: BAArrays, cfg: BAConfig,
-                ob: ObsConst | None = None, sorted_: bool = False, lam0: float = 1e-3):
-    """Per-group Levenberg–Marquardt (IRLS Gauss–Newton) on the object poses for fixed cameras.
-
-    One linearisation per iteration: the trial point's system doubles as
-    the next step's when it is accepted, and a group stops without trying a
-    step whose predicted decrease is below ``cfg.inner_rtol`` of its cost.
-
-    Args:
-        theta: (n_theta,) camera parameters.
-        xi0: (G, P, 6) starting increments.
-        ob: :func:`obs_constants` of ``a`` (computed when not given).
-        sorted_: observations sorted by object (see :func:`make_solver`).
-        lam0: starting LM damping (relative to the diagonal); small for warm starts,
-            where a damped step would slow the otherwise quadratic convergence.
-
-    Returns:
-        ``(xi, n_iters, converged (G,))``.
-    """
-    ob = obs_constants(a) if ob is None else ob
-    G, P = xi0.shape[:2]
-    camo = _cam_obs(theta, a, ob)
-
-    def system(xi):
-        return _inner_system(xi, camo, a, cfg, ob, sorted_)
-
-    def step(sys: GroupSystem, lam, done):
-        """Damped GN step, and whether the group is done before trying it: the step's
-        predicted decrease is below ``inner_rtol`` of the cost, or the step below ``inner_tol``."""
-        dc, df = _solve_blocks(sys, sys.gc[..., None], sys.gf[..., None], lam)
-        dc, df = -dc[..., 0], -df[..., 0]
-        pred_c = -jnp.sum(sys.gc * dc, -1) - 0.5 * jnp.einsum("bi,bij,bj->b", dc, sys.Hc, dc)
-        pred_f = -jnp.sum(sys.gf * df, -1) - 0.5 * jnp.einsum("bi,bij,bj->b", df, sys.Hf, df)
-        pred = pred_c + pred_f.reshape(G, -1).sum(1)
-        delta = _merge_objects(dc, df, cfg, G, P)
-        small = (pred <= cfg.inner_rtol * sys.cost + 1e-30) | (jnp.max(jnp.abs(delta), axis=(1, 2)) < cfg.inner_tol)
-        done = done | small | (lam > 1e10) | (sys.cost <= 1e-30)
-        return jnp.where(done[:, None, None], 0.0, delta), done
-
-    def keep(acc, new: GroupSystem, old: GroupSystem) -> GroupSystem:
-        """Per group: the trial system where accepted, else the old one."""
-        def pick(n, o):
-            flag = acc if n.shape[0] == G else jnp.repeat(acc, n.shape[0] // G)
-            return jnp.where(flag.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
-        return GroupSystem(*(pick(n, o) for n, o in zip(new[:5], old[:5])))
-
-    def cond(s: _InnerState):
-        return (s.it < cfg.inner_max_iters) & ~jnp.all(s.done)
-
-    def body(s: _InnerState) -> _InnerState:
-        xi_new = s.xi + s.delta
-        sys_n = system(xi_new)
-        acc = (sys_n.cost <= s.sys.cost) & jnp.isfinite(sys_n.cost) & ~s.done
-        xi = jnp.where(acc[:, None, None], xi_new, s.xi)
-        sys = keep(acc, sys_n, s.sys)
-        lam = jnp.where(acc, jnp.maximum(s.lam / 3.0, 1e-9), s.lam * 5.0)
-        delta, done = step(sys, lam, s.done)
-        return _InnerState(s.it + 1, xi, lam, sys, delta, done)
-
-    sys0 = system(xi0)
-    lam = jnp.full((G,), lam0, xi0.dtype)
-    d0, done0 = step(sys0, lam, jnp.zeros((G,), bool))
-    out = jax.lax.while_loop(cond, body, _InnerState(jnp.asarray(0), xi0, lam, sys0, d0, done0))
-    return out.xi, out.it, out.done
 
 
 def _camera_chart(theta: jnp.ndarray, a: BAArrays) -> jnp.ndarray:
@@ -506,7 +99,7 @@ def _camera_chart(theta: jnp.ndarray, a: BAArrays) -> jnp.ndarray:
 
     def local(th):
         R, t, sig = cameras(th, a)
-        M = mm(R, _mT(R0))
+        M = mm(R, mT(R0))
         phi = 0.5 * jnp.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], -1)
         return jnp.concatenate([phi, t, jnp.log(sig)[:, None]], axis=1)          # (C, 7)
 
@@ -536,7 +129,7 @@ def reduced_system(theta: jnp.ndarray, xi: jnp.ndarray, a: BAArrays, cfg: BAConf
     """
     G, P = xi.shape[:2]
     C = a.fx.shape[0]
-    e, s, ds, J = _linearize(_obj_obs(xi, a, ob), _cam_obs(theta, a, ob), ob, cfg, a.loss_scale, True)
+    e, s, ds, J = linearize(obj_obs(xi, a, ob), cam_obs(theta, a, ob), ob, cfg, a.loss_scale, True)
 
     def sums(e, s, ds, J):
         eu, ev, su, dsu = e[:4], e[4:], s[:4], ds[:4]
@@ -544,7 +137,7 @@ def reduced_system(theta: jnp.ndarray, xi: jnp.ndarray, a: BAArrays, cfg: BAConf
         Jr = jnp.concatenate([Wuu * J[:, :4] + Wuv * J[:, 4:], Wuv * J[:, :4] + Wvv * J[:, 4:]], axis=1)  # of r = s e
         return Jr, s * e
 
-    Jr, r = _materialised(sums, a.loss_scale > -1.0, e, s, ds, J)
+    Jr, r = materialised(sums, a.loss_scale > -1.0, e, s, ds, J)
 
     def blocks(Jr, r):
         Jp, Jc = Jr[:6], Jr[6:]
@@ -555,17 +148,17 @@ def reduced_system(theta: jnp.ndarray, xi: jnp.ndarray, a: BAArrays, cfg: BAConf
                               sum(Jc[:, k] * r[k] for k in range(8))])
         return Vo, Vb, Vc
 
-    Vo, Vb, Vc = _materialised(blocks, a.loss_scale > -1.0, Jr, r)
+    Vo, Vb, Vc = materialised(blocks, a.loss_scale > -1.0, Jr, r)
     So = jax.ops.segment_sum(Vo.T, ob.obj, num_segments=G * P, indices_are_sorted=sorted_)
     Sb = jax.ops.segment_sum(Vb.T, ob.objcam, num_segments=G * P * C, indices_are_sorted=sorted_)
     Sc = jax.ops.segment_sum(Vc.T, ob.cam, num_segments=C)
     Hx = So[:, :36].reshape(-1, 6, 6)
     Bx = jnp.swapaxes(Sb.reshape(G * P, C, 6, 7), 1, 2).reshape(G * P, 6, C * 7)
-    sys = _groups(xi, a, cfg, Hx, So[:, 36:42], So[:, 42], Bx)
+    sys = group_system(xi, a, cfg, Hx, So[:, 36:42], So[:, 42], Bx)
     U = Sc[:, :49].reshape(C, 7, 7)
     Ublk = jnp.einsum("cij,cd->cidj", U, jnp.eye(C, dtype=U.dtype)).reshape(C * 7, C * 7)
     gc = Sc[:, 49:56].reshape(-1)
-    xc, xf = _solve_blocks(sys, jnp.concatenate([sys.Bc, sys.gc[..., None]], axis=-1),
+    xc, xf = solve_blocks(sys, jnp.concatenate([sys.Bc, sys.gc[..., None]], axis=-1),
                            jnp.concatenate([sys.Bf, sys.gf[..., None]], axis=-1))
     S_loc = Ublk - jnp.einsum("gik,gil->kl", sys.Bc, xc[..., :-1]) - jnp.einsum("gik,gil->kl", sys.Bf, xf[..., :-1])
     g_loc = gc - jnp.einsum("gik,gi->k", sys.Bc, xc[..., -1]) - jnp.einsum("gik,gi->k", sys.Bf, xf[..., -1])
@@ -573,7 +166,7 @@ def reduced_system(theta: jnp.ndarray, xi: jnp.ndarray, a: BAArrays, cfg: BAConf
     S = L.T @ S_loc @ L
     out = (0.5 * (S + S.T), L.T @ g_loc, jnp.sum(sys.cost))
     if sensitivity:
-        M = _merge_objects(xc[..., :-1], xf[..., :-1], cfg, G, P)          # (G, P, 6, 7C)
+        M = merge_objects(xc[..., :-1], xf[..., :-1], cfg, G, P)          # (G, P, 6, 7C)
         out = out + (-(M @ L),)
     return out
 

@@ -67,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
             layout = load_layout(args.layout) if args.joint_limits else None
             res = ba.refine_hand_session(det, rig, layout, marker_size_mm=args.marker_size_mm,
                                          refine_sizes=not args.keep_sizes, joint_limits=args.joint_limits,
-                                         joint_limit_weight=args.joint_limit_weight, loss=args.loss,
+                                         joint_limit_weight=args.joint_limit_weight,
+                                         joint_limit_scale_deg=args.joint_limit_scale_deg, loss=args.loss,
                                          loss_scale_px=args.loss_scale_px, max_steps=args.max_steps,
                                          source=str(args.hand))
         else:
@@ -108,5 +109,7 @@ def register(sub) -> None:
     p.add_argument("--marker-size-mm", type=float, help="hand: true printed marker size (default: the rig's)")
     p.add_argument("--joint-limits", action="store_true", help="hand: add the joint-limit prior of --layout")
     p.add_argument("--joint-limit-weight", type=float, default=1.0, help="hand: prior weight (default 1)")
+    p.add_argument("--joint-limit-scale-deg", type=float, default=2.0,
+                   help="hand: degrees beyond a limit that cost like a 1 px corner error (default 2)")
     p.add_argument("--layout", default="right_hand", help="hand: layout name or YAML (default right_hand)")
     p.set_defaults(func=run)

@@ -61,7 +61,8 @@ def session():
     start = _perturbed(sim.rig)
     free = ba.refine_hand_session(sim.detections, start)
     layout = _limited_layout(sim.layout)
-    limited = ba.refine_hand_session(sim.detections, start, layout, joint_limits=True,
+    # from the true rig: the test is about the prior (the free run above shows the camera recovery)
+    limited = ba.refine_hand_session(sim.detections, sim.rig, layout, joint_limits=True,
                                      joint_limit_weight=20.0, joint_limit_scale_deg=0.5)
     return sim, start, layout, free, limited
 
