@@ -63,7 +63,7 @@ def session():
     layout = _limited_layout(sim.layout)
     # from the true rig: the test is about the prior (the free run above shows the camera recovery)
     limited = ba.refine_hand_session(sim.detections, sim.rig, layout, joint_limits=True,
-                                     joint_limit_weight=20.0, joint_limit_scale_deg=0.5)
+                                     joint_limit_weight=10.0, joint_limit_scale_deg=1.0)
     return sim, start, layout, free, limited
 
 
