@@ -192,13 +192,7 @@ class EngineResult:
 def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str,
               cam_seen: Sequence[bool]) -> tuple[list[int], list[str]]:
     msgs: list[str] = []
-    unknown = [n for n in det.camera_names if n not in rig.cameras]
-    if unknown:
-        raise InputError(f"{source}: camera(s) {unknown} of the detections are not in the rig "
-                         f"(rig cameras: {sorted(rig.cameras)})")
-    if rig.reference_camera not in det.camera_names:
-        raise InputError(f"{source}: the rig's reference camera {rig.reference_camera!r} has no detections "
-                         f"(detections' cameras: {det.camera_names})")
+    rig.check_cameras(det.camera_names, source)
     slot = {int(m): i for i, m in enumerate(det.marker_ids)}
     missing = [m for m in layout.marker_ids if m not in slot]
     if missing:

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -21,3 +23,16 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "cuda" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def sim_cli(tmp_path_factory) -> Path:
+    """A small simulated session on disk (30 frames, 3 cameras, seed 7, with its board video's detections),
+    shared by the command-line tests; tests must not write into it."""
+    from tensorhand.synth import SimConfig, simulate_board_session, simulate_session, write_session
+
+    d = tmp_path_factory.mktemp("sim_cli")
+    cfg = SimConfig(n_frames=30, n_cameras=3, seed=7)
+    write_session(d, simulate_session(cfg), simulate_board_session(cfg, n_frames=60))
+    return d
+

@@ -17,22 +17,15 @@ import pandas as pd
 import pytest
 
 from tensorhand.cli import main
-from tensorhand.synth import SimConfig, simulate_board_session, simulate_session, write_session
+from _cli_helpers import npz_with
 
 
-@pytest.fixture(scope="module")
-def sim(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("sim_bad")
-    cfg = SimConfig(n_frames=30, n_cameras=3, seed=7)
-    write_session(d, simulate_session(cfg), simulate_board_session(cfg, n_frames=60))
-    return d
+@pytest.fixture
+def sim(sim_cli) -> Path:
+    return sim_cli
 
 
-def _npz(src: Path, dst: Path, **changes) -> Path:
-    z = dict(np.load(src))
-    z.update(changes)
-    np.savez(dst, **z)
-    return dst
+_npz = npz_with
 
 
 def _rig(src: Path, dst: Path, edit) -> Path:

@@ -4,15 +4,11 @@ import pandas as pd
 import pytest
 
 from tensorhand.cli import main
-from tensorhand.synth import SimConfig, simulate_board_session, simulate_session, write_session
 
 
-@pytest.fixture(scope="module")
-def session_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("sim")
-    cfg = SimConfig(n_frames=30, n_cameras=3, seed=7)
-    write_session(d, simulate_session(cfg), simulate_board_session(cfg, n_frames=60))
-    return d
+@pytest.fixture
+def session_dir(sim_cli):
+    return sim_cli  # the shared simulated session (tests/conftest.py)
 
 
 def test_intercalibrate_then_angles(session_dir, tmp_path, capsys):

@@ -13,15 +13,12 @@ import torch
 
 from tensorhand.cli import main
 from tensorhand.problems import Problems
-from tensorhand.synth import SimConfig, simulate_board_session, simulate_session, write_session
+from _cli_helpers import npz_with
 
 
-@pytest.fixture(scope="module")
-def sim(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("sim_exit")
-    cfg = SimConfig(n_frames=30, n_cameras=3, seed=7)
-    write_session(d, simulate_session(cfg), simulate_board_session(cfg, n_frames=60))
-    return d
+@pytest.fixture
+def sim(sim_cli) -> Path:
+    return sim_cli
 
 
 def _run(capsys, argv) -> tuple[int, str, str]:
@@ -88,11 +85,7 @@ def test_zero_window_outside_the_session(sim, tmp_path, capsys):
     assert rc == 2 and "--zero 25:40" in err and "0..29" in err and "detections.npz" in err
 
 
-def _npz(src: Path, dst: Path, **changes) -> Path:
-    z = dict(np.load(src))
-    z.update(changes)
-    np.savez(dst, **z)
-    return dst
+_npz = npz_with
 
 
 def test_detections_that_measure_nothing_fail_and_keep_the_previous_outputs(sim, tmp_path, capsys):

@@ -31,13 +31,7 @@ def run(args: argparse.Namespace) -> int:
     det = load_detections(args.board_detections)
     rig = load_rig(args.rig)
     board = load_board(args.board)
-    missing = [n for n in det.camera_names if n not in rig.cameras]
-    if missing:
-        raise InputError(f"{args.board_detections}: camera {missing[0]!r} is not in {args.rig} "
-                         f"(its cameras: {', '.join(rig.cameras)})")
-    if rig.reference_camera not in det.camera_names:
-        raise InputError(f"{args.board_detections}: holds no detections of the reference camera "
-                         f"{rig.reference_camera!r} of {args.rig} (cameras: {', '.join(det.camera_names)})")
+    rig.check_cameras(det.camera_names, str(args.board_detections), str(args.rig))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         new, report = calibrate_rig_from_board(det, rig, board, estimate_sizes=not args.keep_sizes,

@@ -113,6 +113,21 @@ class Rig:
         except KeyError:
             raise InputError(f"{source}: camera {name!r} is not in the rig (cameras: {sorted(self.cameras)})") from None
 
+    def check_cameras(self, camera_names: Sequence[str], source: str, rig_source: str = "the rig") -> None:
+        """InputError unless every camera of a detections file is in the rig and the reference is among them.
+
+        Args:
+            camera_names: the detections' cameras; source: the detections file (named in the message);
+            rig_source: the rig file (named in the message).
+        """
+        unknown = [n for n in camera_names if n not in self.cameras]
+        if unknown:
+            raise InputError(f"{source}: camera(s) {unknown} of the detections are not in {rig_source} "
+                             f"(its cameras: {sorted(self.cameras)})")
+        if self.reference_camera not in camera_names:
+            raise InputError(f"{source}: the reference camera {self.reference_camera!r} has no detections "
+                             f"(reference of {rig_source}; the detections' cameras: {list(camera_names)})")
+
     def tensors(
         self,
         camera_names: Sequence[str],
