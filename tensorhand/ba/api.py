@@ -29,8 +29,8 @@ from ..io.rig import Rig
 from .hand import hand_problem, refine_hand_session
 from .model import pad_dist
 from .problem import BAArrays, BAConfig
-from .session import (BARefinement, camera_arrays, camera_status, connected, finite_or_raise, object_poses_np,
-                      rig_from_theta, session_report)
+from .session import (BARefinement, camera_arrays, camera_extrinsics, camera_status, connected, finite_or_raise,
+                      object_poses_np, rig_from_theta, session_report)
 from .solver import solve
 
 __all__ = ["BARefinement", "refine_board_session", "refine_hand_session", "board_problem", "hand_problem",
@@ -125,9 +125,7 @@ def board_problem(det: Detections, rig: Rig, board: BoardSpec, *, refine_sizes: 
     warn: list[str] = []
 
     K, dist, sigma0 = camera_arrays(rig, names)
-    has_ext = np.array([rig.cameras[n].has_extrinsics or j == ref for j, n in enumerate(names)])
-    R_to = np.stack([rig.cameras[n].R_to_ref if has_ext[j] and j != ref else np.eye(3) for j, n in enumerate(names)])
-    T_to = np.stack([rig.cameras[n].T_to_ref if has_ext[j] and j != ref else np.zeros(3) for j, n in enumerate(names)])
+    has_ext, R_to, T_to = camera_extrinsics(rig, names)
     vis = np.isfinite(corners).all((-1, -2))                           # (F, C, M)
     for j, n in enumerate(names):
         if not has_ext[j] and vis[:, j].any():

@@ -38,8 +38,8 @@ from ..io.rig import Rig
 from ..layout import HandLayout
 from .model import pad_dist, project_opencv
 from .problem import BAArrays, BAConfig, PriorTerm, prior_residuals
-from .session import (BARefinement, camera_arrays, camera_status, connected, finite_or_raise, object_poses_np,
-                      rig_from_theta, session_report)
+from .session import (BARefinement, camera_arrays, camera_extrinsics, camera_status, connected, finite_or_raise,
+                      object_poses_np, rig_from_theta, session_report)
 from .solver import solve
 
 __all__ = ["hand_problem", "refine_hand_session", "hand_start_poses"]
@@ -147,9 +147,7 @@ def hand_problem(det: Detections, rig: Rig, layout: HandLayout | None = None, *,
         raise InputError(f"{source}: marker_size_mm must be a positive number of mm, got {marker_size_mm!r}")
     warn: list[str] = []
     K, dist, sigma0 = camera_arrays(rig, names)
-    has_ext = np.array([rig.cameras[n].has_extrinsics or j == ref for j, n in enumerate(names)])
-    R_to = np.stack([rig.cameras[n].R_to_ref if has_ext[j] and j != ref else np.eye(3) for j, n in enumerate(names)])
-    T_to = np.stack([rig.cameras[n].T_to_ref if has_ext[j] and j != ref else np.zeros(3) for j, n in enumerate(names)])
+    has_ext, R_to, T_to = camera_extrinsics(rig, names)
     finite = np.isfinite(corners).all((-1, -2))                         # (F, C, M)
     vis = finite & has_ext[None, :, None]
     for j, n in enumerate(names):

@@ -18,8 +18,8 @@ from ..io.rig import CameraModel, Rig
 from .problem import BAArrays, BAConfig, cameras, object_poses, raw_errors
 from .solver import BASolution, _compiled
 
-__all__ = ["BARefinement", "camera_arrays", "rig_from_theta", "connected", "camera_status", "finite_or_raise",
-           "object_poses_np", "reprojection_table", "session_report"]
+__all__ = ["BARefinement", "camera_arrays", "camera_extrinsics", "rig_from_theta", "connected", "camera_status",
+           "finite_or_raise", "object_poses_np", "reprojection_table", "session_report"]
 
 
 @dataclass
@@ -48,6 +48,14 @@ def camera_arrays(rig: Rig, names: Sequence[str]) -> tuple[np.ndarray, np.ndarra
     """Intrinsics of ``names`` (that order): K (C, 3, 3), dist (C, D) zero-padded, σ (C,) = s_j / s0."""
     rt = rig.tensors(names)
     return rt.K.numpy(), rt.dist.numpy(), rt.size_factor.numpy()
+
+
+def camera_extrinsics(rig: Rig, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Extrinsics of ``names`` (that order) as the rig holds them: has (C,) bool (the reference counts as
+    registered), R_to_ref (C, 3, 3) and T_to_ref (C, 3) — identity / zero for the reference and for cameras
+    without extrinsics (``P_ref = R p − T``, SPEC Eq. 2)."""
+    rt = rig.tensors(names)
+    return rt.has_extrinsics.numpy(), rt.R.numpy(), rt.T.numpy()
 
 
 def rig_from_theta(rig: Rig, names: Sequence[str], theta: np.ndarray, a: BAArrays,
