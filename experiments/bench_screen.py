@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=10_000)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--compile", action="store_true", help="the engine's compile=True (screening included)")
+    ap.add_argument("--compile", action="store_true", help="the engine's compile=True (the screening stays eager)")
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -52,7 +52,7 @@ def main(argv=None) -> int:
                                   sess.detections.camera_names, sess.detections.fps), sess.rig, sess.layout, opt)
         for _ in range(a.repeat):
             t0 = time.perf_counter()
-            _, sc, _ = screen_detections(sess.detections, sess.rig, compile=a.compile)
+            _, sc, _ = screen_detections(sess.detections, sess.rig)
             t1 = time.perf_counter()
             run_engine(sess.detections, sess.rig, sess.layout, opt)
             t2 = time.perf_counter()

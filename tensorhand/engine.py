@@ -215,7 +215,7 @@ def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str,
 SCREEN_CHUNK_FRAMES = 2048
 
 
-def screen_detections(det: Detections, rig: Rig, source: str = "detections", compile: bool = False) \
+def screen_detections(det: Detections, rig: Rig, source: str = "detections") \
         -> tuple[Detections, dict[str, Any], list[str]]:
     """Drop the entries no detector could have produced (:func:`tensorhand.screen.screen_corners`), counted.
 
@@ -240,7 +240,7 @@ def screen_detections(det: Detections, rig: Rig, source: str = "detections", com
         c = corners[f0:f0 + SCREEN_CHUNK_FRAMES]
         # any coordinate not NaN (NaN = not detected): a partly finite or infinite entry is reported, not lost
         vis = torch.isnan(c.reshape(*c.shape[:3], 8)).sum(-1, dtype=torch.int8) < 8
-        sc = screen_corners(c, vis, size[:, 0], size[:, 1], compile=compile)
+        sc = screen_corners(c, vis, size[:, 0], size[:, 1])
         drop[f0:f0 + SCREEN_CHUNK_FRAMES] = vis & ~sc.keep
         counts += sc.counts
     per_cam = counts[:, 1:].sum(-1).tolist()
@@ -264,7 +264,7 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
     if det.shape[0] == 0:
         raise InputError(f"{source}: the detections hold no frames (shape {tuple(det.corners.shape)}); "
                          "nothing to measure")
-    det, screened, screen_msgs = screen_detections(det, rig, source, opt.compile)
+    det, screened, screen_msgs = screen_detections(det, rig, source)
     vis_all = corners_visible(torch.from_numpy(det.corners))  # (F, C, M) over all detected IDs, on the CPU
     slots, msgs = _validate(det, rig, layout, source, vis_all.any(2).any(0).tolist())
     msgs = screen_msgs + msgs

@@ -34,7 +34,6 @@ from typing import Sequence
 import torch
 
 from ._checks import check_shape
-from ._compile import CompiledOrEager
 
 __all__ = ["REASONS", "CornerScreen", "screen_corners", "screen_report"]
 
@@ -68,9 +67,10 @@ def _reason_codes(p: torch.Tensor, W: torch.Tensor, H: torch.Tensor, margin_px: 
 
     The corners are taken apart into component rows (x (4, N), y (4, N)), so that every check is elementwise
     over N with small reductions across rows — no reductions over the tiny trailing axes (slow in eager
-    torch), one fused loop under ``torch.compile``.
+    torch). (Measured at 10,000 frames, quiet VM: 0.14 s eager; through ``torch.compile`` 0.19 s, so it is
+    not compiled.)
     """
-    c = p.reshape(-1, 8).T  # (8, N): x0 y0 x1 y1 x2 y2 x3 y3
+    c = p.reshape(-1, 8).T.contiguous()  # (8, N): x0 y0 x1 y1 x2 y2 x3 y3 (rows contiguous: vectorised)
     finite = (c * 0).sum(0) == 0  # 0·x is NaN for ±inf and NaN
     q = torch.nan_to_num(c, nan=0.0, posinf=0.0, neginf=0.0)  # checks below stay defined
     absurd = c.abs().nan_to_num(nan=0.0).amax(0) > max_abs_px
@@ -91,9 +91,6 @@ def _reason_codes(p: torch.Tensor, W: torch.Tensor, H: torch.Tensor, margin_px: 
     return code
 
 
-_CODES_KERNEL = CompiledOrEager(_reason_codes, "the corner screening", dynamic=True)
-
-
 def screen_corners(
     corners: torch.Tensor,
     visible: torch.Tensor,
@@ -103,7 +100,6 @@ def screen_corners(
     min_area_px2: float = 1.0,
     min_side_px: float = 0.5,
     max_abs_px: float = 1e6,
-    compile: bool = False,
 ) -> CornerScreen:
     """Flag visible marker entries whose corners cannot come from a detector.
 
@@ -118,7 +114,6 @@ def screen_corners(
         min_area_px2: smallest accepted quad area (px²).
         min_side_px: smallest accepted distance between two of the four corners (px).
         max_abs_px: coordinates beyond this are ``absurd`` whatever the image size.
-        compile: run the checks through ``torch.compile`` (the engine's ``compile=True``).
 
     Returns:
         :class:`CornerScreen` (keep mask, reason codes, per-camera counts).
@@ -139,8 +134,7 @@ def screen_corners(
     W = width.to(device=p.device, dtype=p.dtype)[cam]
     H = height.to(device=p.device, dtype=p.dtype)[cam]
 
-    code = (_CODES_KERNEL if compile else _reason_codes)(p, W, H, float(margin_px), float(min_area_px2),
-                                                         float(min_side_px), float(max_abs_px))
+    code = _reason_codes(p, W, H, float(margin_px), float(min_area_px2), float(min_side_px), float(max_abs_px))
     reason = torch.zeros(vis.shape, dtype=torch.int8, device=p.device)
     reason[vis] = code
     keep = vis & (reason == 0)

@@ -14,12 +14,11 @@ def sim():
     return simulate_session(SimConfig(n_frames=12, seed=3))
 
 
-def _screen(corners, visible, rig, names, device="cpu", compile=False):
+def _screen(corners, visible, rig, names, device="cpu"):
     cams = [rig.cameras[n] for n in names]
     W = torch.tensor([c.width for c in cams], device=device)
     H = torch.tensor([c.height for c in cams], device=device)
-    return screen_corners(torch.as_tensor(corners, device=device), torch.as_tensor(visible, device=device), W, H,
-                          compile=compile)
+    return screen_corners(torch.as_tensor(corners, device=device), torch.as_tensor(visible, device=device), W, H)
 
 
 def test_clean_simulated_detections_are_all_kept(sim, device):
@@ -30,8 +29,7 @@ def test_clean_simulated_detections_are_all_kept(sim, device):
     assert int(s.dropped.sum()) == 0 and screen_report(s, d.camera_names) == {}
 
 
-@pytest.mark.parametrize("compile", [False, True], ids=["eager", "compiled"])
-def test_injected_corruptions_are_flagged_with_their_reason(sim, compile):
+def test_injected_corruptions_are_flagged_with_their_reason(sim):
     d = sim.detections
     c = d.corners.copy()
     vis = d.visible.copy()
@@ -48,7 +46,7 @@ def test_injected_corruptions_are_flagged_with_their_reason(sim, compile):
     c[f4, j4, m4] = c[f4, j4, m4][[0, 2, 1, 3]] + [[0, 0], [0, 0], [3, 0], [0, 0]]  # a bow tie
     q = c[f5, j5, m5].astype(np.float64)
     c[f5, j5, m5, 1] = q.mean(0) - 0.2 * (q[1] - q.mean(0))     # TR pulled across the TL-BR diagonal: a reflex corner
-    s = _screen(c, vis1, sim.rig, d.camera_names, compile=compile)
+    s = _screen(c, vis1, sim.rig, d.camera_names)
     truth = {(f0, j0, m0): "absurd", (f1, j1, m1): "nonfinite", (f2, j2, m2): "outside",
              (f3, j3, m3): "degenerate", (f4, j4, m4): ("degenerate", "nonconvex"), (f5, j5, m5): "nonconvex"}
     for (f, j, m), want in truth.items():
