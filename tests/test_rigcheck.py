@@ -1,0 +1,132 @@
+"""The rig checked against the hand session (tensorhand.rigcheck) on simulated sessions with a known bump.
+
+The simulator's rig holds the true extrinsics of the hand session; a camera "knocked after the board
+recording" is a rig whose extrinsics for that camera are the true ones rotated (or shifted) by a known
+amount. The truth the check is compared with is the simulator's rig and angles, never the check's own.
+"""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from tensorhand.engine import EngineOptions, run_engine
+from tensorhand.errors import InputError
+from tensorhand.io.rig import CameraModel, Rig
+from tensorhand.rigcheck import check_rig, check_rig_on_detections, marker_positions, recalibrated_rig
+from tensorhand.synth import SimConfig, simulate_session
+
+AXIS = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return simulate_session(SimConfig(n_frames=150, seed=1))
+
+
+def bumped(rig: Rig, name: str, deg: float = 3.0, shift_mm=(0.0, 0.0, 0.0)) -> Rig:
+    """The board rig of a camera moved before the hand session: its true pose is the rig's one moved by
+    ``deg`` about AXIS (in its own frame, about its centre) and ``shift_mm``; for the reference camera the
+    others are expressed in its moved frame instead."""
+    dR = Rotation.from_rotvec(np.deg2rad(deg) * AXIS).as_matrix()
+    cams = dict(rig.cameras)
+    if name == rig.reference_camera:
+        for n, c in rig.cameras.items():
+            if n != name:
+                cams[n] = CameraModel(n, c.K, c.dist, c.width, c.height, dR.T @ c.R_to_ref, dR.T @ c.T_to_ref,
+                                      c.marker_size_mm, c.extra)
+    else:
+        c = rig.cameras[name]
+        cams[name] = CameraModel(name, c.K, c.dist, c.width, c.height, c.R_to_ref @ dR,
+                                 c.T_to_ref + np.asarray(shift_mm), c.marker_size_mm, c.extra)
+    return Rig(rig.reference_camera, rig.marker_size_mm, cams, dict(rig.extra))
+
+
+def rot_err_deg(Ra, Rb) -> float:
+    return float(np.degrees(Rotation.from_matrix(np.asarray(Ra) @ np.asarray(Rb).T).magnitude()))
+
+
+def fused_rmse(sim, rig) -> float:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = run_engine(sim.detections, rig, sim.layout, EngineOptions(zero="absolute", methods=("fused",),
+                                                                        progress=False))
+    e = res.angle_tensors["fused"].numpy() - sim.truth["angles_orient_mat"]   # absolute angles, true marker poses
+    return float(np.sqrt(np.nanmean(e**2)))
+
+
+def test_unbumped_session_is_not_flagged(sim):
+    chk = check_rig_on_detections(sim.detections, sim.rig)
+    assert chk.flagged_names == [] and chk.excluded == []
+    assert (chk.n_frames >= 10).all()
+    assert float(chk.rotation_deg.max()) < 1.0
+
+
+def test_bumped_camera_is_flagged_by_name_with_its_change(sim):
+    chk = check_rig_on_detections(sim.detections, bumped(sim.rig, "cam1", 3.0))
+    assert chk.flagged_names == ["cam1"]
+    j = chk.camera_names.index("cam1")
+    assert abs(float(chk.rotation_deg[j]) - 3.0) < 1.0
+    # the estimate is the hand session's true pose (the simulator's rig), within 1°
+    assert rot_err_deg(chk.R_est[j], sim.rig.cameras["cam1"].R_to_ref) < 1.0
+    # the axis of the change, in the reference frame: R_rig dR R_rigᵀ's axis = R_rig AXIS, sign reversed
+    # (the estimate undoes the bump)
+    want = -3.0 * (sim.rig.cameras["cam1"].R_to_ref @ AXIS)
+    assert np.linalg.norm(chk.rotvec_deg[j].numpy() - want) < 1.0
+    msgs = chk.messages()
+    assert len(msgs) == 1 and "'cam1'" in msgs[0] and "--recalibrate-from-hand" in msgs[0]
+    assert chk.as_dict()["cameras"]["cam1"]["flagged"] is True
+
+
+def test_bumped_reference_camera_is_flagged(sim):
+    ref = sim.rig.reference_camera
+    chk = check_rig_on_detections(sim.detections, bumped(sim.rig, ref, 3.0))
+    assert chk.flagged_names == [ref]
+    assert abs(float(chk.rotation_deg[chk.camera_names.index(ref)]) - 3.0) < 1.0
+
+
+def test_shifted_camera_is_flagged_on_translation(sim):
+    chk = check_rig_on_detections(sim.detections, bumped(sim.rig, "cam3", 0.0, shift_mm=(8.0, -6.0, 0.0)))
+    j = chk.camera_names.index("cam3")
+    assert chk.flagged_names == ["cam3"]
+    assert abs(float(chk.translation_mm[j]) - 10.0) < 3.0
+
+
+def test_recalibration_restores_the_unbumped_accuracy(sim):
+    base = fused_rmse(sim, sim.rig)
+    rig_b = bumped(sim.rig, "cam1", 3.0)
+    worse = fused_rmse(sim, rig_b)
+    chk = check_rig_on_detections(sim.detections, rig_b)
+    rig_r = recalibrated_rig(rig_b, chk)
+    assert rig_r.extra["recalibrated_from_hand"] == ["cam1"]
+    assert rot_err_deg(rig_r.cameras["cam1"].R_to_ref, sim.rig.cameras["cam1"].R_to_ref) < 0.5
+    fixed = fused_rmse(sim, rig_r)
+    assert worse > 2 * base                      # the bump matters to the angles (the test can fail)
+    assert abs(fixed - base) < 0.1 * base + 0.02, (base, worse, fixed)
+    # the recalibrated rig passes the check
+    assert check_rig_on_detections(sim.detections, rig_r).flagged_names == []
+
+
+def test_recalibrated_reference_re_expresses_the_others(sim):
+    ref = sim.rig.reference_camera
+    rig_b = bumped(sim.rig, ref, 3.0)
+    rig_r = recalibrated_rig(rig_b, check_rig_on_detections(sim.detections, rig_b))
+    for n, c in sim.rig.cameras.items():
+        if n != ref:
+            assert rot_err_deg(rig_r.cameras[n].R_to_ref, c.R_to_ref) < 0.5, n
+            assert np.linalg.norm(rig_r.cameras[n].T_to_ref - c.T_to_ref) < 5.0, n
+
+
+def test_degenerate_inputs_give_nan_not_errors(sim):
+    """A camera that shares nothing with the others has no estimate (NaN) and is never flagged."""
+    rt = sim.rig.tensors(sim.detections.camera_names)
+    pos, vis = marker_positions(torch.as_tensor(sim.detections.corners[:20]), rt.K, rt.dist, rt.size_factor,
+                                sim.rig.marker_size_mm)
+    vis = vis.clone()
+    vis[:, 0] = False
+    chk = check_rig(pos, vis, rt.R, rt.T, rt.has_extrinsics, rt.reference, min_frames=5)
+    assert int(chk.n_frames[0]) == 0 and torch.isnan(chk.R_est[0]).all() and not bool(chk.flagged[0])
+    with pytest.raises(InputError, match="cam0"):
+        recalibrated_rig(sim.rig, chk, ["cam0"])
