@@ -17,7 +17,7 @@ LEFT = sorted((DATA / "opencv_samples_stereo_chessboard").glob("left*.jpg"))
 def test_real_images_match_reference_figures():
     assert len(LEFT) == 13
     # MANIFEST reference (findChessboardCorners + cornerSubPix 11×11): RMS 0.4087, fx 536.07, fy 536.02
-    ref = calibrate_from_images(LEFT, (9, 6), subpix_win=11)
+    ref = calibrate_from_images(LEFT, (9, 6), subpix_win=11, distortion="k1k2p1p2k3", n_resamples=0)
     assert abs(ref.rms - 0.4087) < 0.003 and abs(ref.K[0, 0] - 536.07) < 0.2 and abs(ref.K[1, 1] - 536.02) < 0.2
     # default adaptive window (does not reach the neighbouring corners): lower error, same camera
     ours = calibrate_from_images(LEFT, (9, 6))
