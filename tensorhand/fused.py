@@ -236,13 +236,32 @@ def initial_segment_poses(
     return (torch.where(found[..., None, None], R0, float("nan")), torch.where(found[..., None], t0, float("nan")))
 
 
+# (row, col) of the first 21 of the 27 sums of :func:`_evaluate`: H's upper triangle (H_ωω, H_ωτ, H_ττ); then g
+_H_ENTRIES = [(i, j) for i in range(3) for j in range(i, 3)]  # H_ωω upper triangle: 6
+_H_ENTRIES += [(i, 3 + j) for i in range(3) for j in range(3)]  # H_ωτ: 9
+_H_ENTRIES += [(3 + i, 3 + j) for i in range(3) for j in range(i, 3)]  # H_ττ upper triangle: 6
+# for each of H's 36 entries (row-major), the sum it is read from
+_H_GATHER = [next(k for k, (r, c) in enumerate(_H_ENTRIES) if (r, c) == (min(i, j), max(i, j)))
+             for i in range(6) for j in range(6)]
+
+
+def _normal_equations(sums: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """H (P, 6, 6) and g (P, 6) from the (P, 27) sums of :func:`_evaluate` (21 of H's entries, then g)."""
+    H = sums[:, torch.tensor(_H_GATHER, device=sums.device)].reshape(-1, 6, 6)
+    return H, sums[:, 21:27]
+
+
 def _evaluate(R: torch.Tensor, t: torch.Tensor, Xg: torch.Tensor, obs: torch.Tensor, m: torch.Tensor,
               cam: torch.Tensor, problem: torch.Tensor, n_problems: int, huber_px: float) -> tuple[torch.Tensor, ...]:
     """Robust cost, residual norms and IRLS normal equations, summed per problem.
 
-    Elementwise over the (G, 4) corners of G marker observations, in components (cheap in eager mode, one fused
-    loop under ``torch.compile``); each observation's 6×6 normal equations by one batched matmul, summed into its
-    problem's by ``index_add``.
+    Everything is elementwise over the (G, 4) corners of G marker observations, in components: cheap in eager
+    mode, one fused loop under ``torch.compile``. The normal equations are not formed as ``JᵀWJ`` of a
+    (G, 8, 6) Jacobian (a batched 8×6 product is slow on the CPU) but from its structure: each residual's
+    Jacobian row in (ω, τ) is ``[p × a, a]`` (p the rotated segment point, a the projection's derivative row),
+    so with ``M = w (a₁a₁ᵀ + a₂a₂ᵀ)`` per corner, ``H_ττ = Σ M``, ``H_ωτ = Σ [p]× M``,
+    ``H_ωω = Σ [p]× M [p]×ᵀ``, and with ``s = w (a₁ r₁ + a₂ r₂)``, ``g_τ = Σ s``, ``g_ω = Σ p × s``. The 21
+    independent entries of H and the 6 of g are summed over corners, then per problem by one ``index_add``.
 
     Args:
         R: (P, 9) row-major rotations; t: (P, 3); Xg: (3, G, 4) each observation's segment-frame corners;
@@ -271,22 +290,37 @@ def _evaluate(R: torch.Tensor, t: torch.Tensor, Xg: torch.Tensor, obs: torch.Ten
     big = e > huber_px
     cost_g = (m * torch.where(big, huber_px * (e - 0.5 * huber_px), 0.5 * e * e)).sum(-1)
     w = m * torch.where(big, huber_px / e.clamp(min=1e-12), torch.ones_like(e))  # IRLS weights
-    # d(u, v)/dY = [[1/z, 0, −u/z], [0, 1/z, −v/z]] (× f); dY = R_jᵀ (ω × p + τ): with a the rows of
-    # (d(u, v)/dY) R_jᵀ, each residual's Jacobian in (ω, τ) is [p × a, a]
+    # d(u, v)/dY = [[1/z, 0, −u/z], [0, 1/z, −v/z]] (× f); dY = R_jᵀ (ω × p + τ): a₁, a₂ the rows of
+    # (d(u, v)/dY) R_jᵀ
     a1 = [fx * inv * (c[j] - u * c[6 + j]) for j in range(3)]
     a2 = [fy * inv * (c[3 + j] - v * c[6 + j]) for j in range(3)]
+    wa1, wa2 = [w * x for x in a1], [w * x for x in a2]
+    M = {(i, j): wa1[i] * a1[j] + wa2[i] * a2[j] for i in range(3) for j in range(i, 3)}
 
-    def cross(b):
-        return [p[1] * b[2] - p[2] * b[1], p[2] * b[0] - p[0] * b[2], p[0] * b[1] - p[1] * b[0]]
+    def Mf(i: int, j: int) -> torch.Tensor:
+        return M[(i, j) if i <= j else (j, i)]
 
-    J = torch.stack([torch.stack(cross(a1) + a1, -1), torch.stack(cross(a2) + a2, -1)], 2).flatten(1, 2)  # (G, 8, 6)
-    rr = torch.stack([r0, r1], 2).flatten(1, 2)  # (G, 8)
-    Jw = (J * w.repeat_interleave(2, 1)[..., None]).transpose(1, 2)  # (G, 6, 8)
+    # N = [p]× M, [p]× = [[0, −p₂, p₁], [p₂, 0, −p₀], [−p₁, p₀, 0]]
+    N = [[p[1] * Mf(2, j) - p[2] * Mf(1, j) for j in range(3)],
+         [p[2] * Mf(0, j) - p[0] * Mf(2, j) for j in range(3)],
+         [p[0] * Mf(1, j) - p[1] * Mf(0, j) for j in range(3)]]
+
+    def Nx(i: int, j: int) -> torch.Tensor:  # (N [p]×ᵀ)_ij = Σ_k N_ik ([p]×)_jk
+        if j == 0:
+            return p[1] * N[i][2] - p[2] * N[i][1]
+        if j == 1:
+            return p[2] * N[i][0] - p[0] * N[i][2]
+        return p[0] * N[i][1] - p[1] * N[i][0]
+
+    s = [wa1[j] * r0 + wa2[j] * r1 for j in range(3)]
+    gw = [p[1] * s[2] - p[2] * s[1], p[2] * s[0] - p[0] * s[2], p[0] * s[1] - p[1] * s[0]]  # p × s
+    terms = [Nx(i, j) for i in range(3) for j in range(i, 3)] + [N[i][j] for i in range(3) for j in range(3)]
+    terms += [M[(i, j)] for i in range(3) for j in range(i, 3)] + gw + s
+    per_obs = torch.stack([x.sum(-1) for x in terms] + [cost_g], -1)  # (G, 28)
     dt, dev = R.dtype, R.device
-    H = torch.zeros((n_problems, 6, 6), dtype=dt, device=dev).index_add_(0, problem, Jw @ J)
-    g = torch.zeros((n_problems, 6), dtype=dt, device=dev).index_add_(0, problem, (Jw @ rr[..., None])[..., 0])
-    cost = torch.zeros(n_problems, dtype=dt, device=dev).index_add_(0, problem, cost_g)
-    return cost, e, m, H, g
+    sums = torch.zeros((n_problems, 28), dtype=dt, device=dev).index_add_(0, problem, per_obs)
+    H, g = _normal_equations(sums[:, :27])
+    return sums[:, 27], e, m, H, g
 
 
 def _lm(R: torch.Tensor, t: torch.Tensor, Xg: torch.Tensor, obs: torch.Tensor, m: torch.Tensor, cam: torch.Tensor,
