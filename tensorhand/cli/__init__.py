@@ -36,6 +36,7 @@ SUBCOMMAND_MODULES = [
     "tensorhand.cli.print_markers",
     "tensorhand.cli.print_board",
     "tensorhand.cli.render",
+    "tensorhand.cli.report",
 ]
 
 
