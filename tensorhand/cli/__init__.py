@@ -37,6 +37,8 @@ SUBCOMMAND_MODULES = [
     "tensorhand.cli.print_board",
     "tensorhand.cli.render",
     "tensorhand.cli.report",
+    "tensorhand.cli.compare",
+    "tensorhand.cli.export",
 ]
 
 
