@@ -10,6 +10,7 @@ import numpy as np
 
 from ..engine import METHODS, EngineOptions, run_engine, screen_detections
 from ..errors import InputError
+from ..filtering import filter_angles_table
 from ..io import load_detections, load_rig
 from ..io.outputs import write_outputs
 from ..layout import load_layout
@@ -166,6 +167,7 @@ def run(args: argparse.Namespace) -> int:
 
     det = load_detections(args.detections)
     eopt = engine_options(args, det=det)
+    spec = _filter_spec(args, det.fps)
     rig = load_rig(args.rig)
     layout = load_layout(args.layout)
     src = str(args.detections)
@@ -185,6 +187,9 @@ def run(args: argparse.Namespace) -> int:
             problems.add("output", None, note)
         with problems.capture("engine", det.camera_names):
             res = run_engine(det, rig, layout, eopt, source=src)
+        if spec is not None or getattr(args, "fill_gaps", 0):  # raw angle_deg kept, angle_filtered_deg added
+            res.angles, res.selection_report["filter"] = filter_angles_table(res.angles, det.fps, spec,
+                                                                             args.fill_gaps)
         rep = res.selection_report
         outcome = check_registration(rig, det.camera_names,
                                      hint=f"{args.rig} has extrinsics for no other camera (tensorhand "
@@ -205,7 +210,20 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _filter_spec(args: argparse.Namespace, fps: float):
+    """``--filter`` parsed and checked against the session's frame rate before anything runs (None: no filter)."""
+    from ..filtering import butterworth_sos, parse_filter
+
+    if getattr(args, "filter", None) is None:
+        return None
+    spec = parse_filter(args.filter)
+    butterworth_sos(spec, fps)  # InputError: cut-off at or above the Nyquist frequency
+    return spec
+
+
 def register(sub) -> None:
+    from .export import add_filter_options
+
     p = sub.add_parser("angles", help="joint angles from detections.npz + rig.json",
                        description="Poses, solution selection and joint angles (SPEC §4.2, §4.5, §4.6).")
     p.add_argument("detections", type=Path, help="detections.npz")
@@ -213,4 +231,5 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--no-csv", action="store_true", help="write angles.parquet only")
     add_engine_options(p)
+    add_filter_options(p, "the angles (adds angle_filtered_deg to angles.*; angle_deg stays raw)")
     p.set_defaults(func=run)
