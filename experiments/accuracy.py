@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tensorhand.demo import run_accuracy
+from tensorhand.testing.demo import run_accuracy
 from tensorhand.io.outputs import write_json
 from tensorhand.synth import SimConfig
 

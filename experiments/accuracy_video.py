@@ -4,13 +4,13 @@
     python experiments/accuracy_video.py --quick              # 1 seed, 60 hand frames (a smoke run)
     python experiments/accuracy_video.py --variant paper="--paper"   # also a run with extra CLI flags
 
-Per seed: a realistic rendered session (:func:`tensorhand.video.rendered.realistic_sim_config` /
+Per seed: a realistic rendered session (:func:`tensorhand.synth.rendered.realistic_sim_config` /
 ``realistic_render_config``: 9 mm markers of ~26 px on paper on skin, the paper's wide lens, blur,
 noise, fractional audio offsets; every camera's intrinsics from its checkerboard video, offsets from
 audio — nothing true is passed on), cached under ``--work`` and reused when complete. Then
 ``tensorhand process session.yaml --out …`` as a subprocess with its defaults (plus ``--quiet
 --no-plots``, which change no number), and once more per ``--variant``. Everything is judged from the
-output files only (:func:`tensorhand.video.evaluate_video.evaluate_process_output`): angles of every
+output files only (:func:`tensorhand.testing.evaluate_video.evaluate_process_output`): angles of every
 method/variant in ``angles.parquet`` against the truth relative to the true resting pose, both the
 marker-pose truth (each method's own definition on the true marker poses) and the bone (kinematic)
 truth; rig vs truth per camera; detected vs true corners (head-on vs tilted); audio offsets; undecided
@@ -44,7 +44,7 @@ def _git(*args: str) -> str:
 
 def render_dir(work: Path, seed: int, frames: int, board_frames: int, checker_frames: int, cameras: int) -> Path:
     """Render (or reuse) one realistic session; complete when ``READY`` exists."""
-    from tensorhand.video.rendered import realistic_render_config, realistic_sim_config, render_session
+    from tensorhand.synth.rendered import realistic_render_config, realistic_sim_config, render_session
 
     d = work / f"real_c{cameras}_f{frames}_b{board_frames}_k{checker_frames}_s{seed}"
     lock = d / "RENDERING"
@@ -272,7 +272,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results",
                     help="results folder (accuracy_video.json / .md)")
     a = ap.parse_args(argv)
-    from tensorhand.video.evaluate_video import evaluate_process_output
+    from tensorhand.testing.evaluate_video import evaluate_process_output
 
     seeds = a.seeds if a.seeds is not None else ([0] if a.quick else [0, 1, 2])
     frames = a.frames or (60 if a.quick else 300)

@@ -5,7 +5,7 @@ after refinement. Per seed, a simulated 5-camera hand session + board video
 (tensorhand.synth, 0.3 px noise, focal error ``--focal-error`` in the rig
 handed to the engine, so the true per-camera size factors s_j/s0 ≠ 1) and
 six rigs, each fed to the engine (tensorhand.engine.run_engine) with the
-RMSE of every method/variant against the truth (tensorhand.demo's comparison):
+RMSE of every method/variant against the truth (tensorhand.testing.demo's comparison):
 
 * ``true_K``     — the simulator's true intrinsics and extrinsics, no size
   factors (the floor that only marker-pose noise and selection leave);
@@ -55,9 +55,9 @@ import numpy as np
 import torch
 
 import tensorhand.ba as ba
-from tensorhand.demo import VARIANTS, intrinsics_only
+from tensorhand.testing.demo import VARIANTS, intrinsics_only
 from tensorhand.engine import EngineOptions, compute_angles, run_engine, selected
-from tensorhand.evaluate import angle_errors, rmse_table, truth_angles
+from tensorhand.testing.evaluate import angle_errors, rmse_table, truth_angles
 from tensorhand.intercalib import calibrate_rig_from_board, to_reference
 from tensorhand.io._atomic import write_text_atomic
 from tensorhand.io.rig import CameraModel, Rig

@@ -1,6 +1,6 @@
 """Detection benchmark: throughput (frames/s per core), recall and corner error on rendered frames.
 
-Frames are rendered (tensorhand.video.render) from a simulated 5-camera hand
+Frames are rendered (tensorhand.synth.render) from a simulated 5-camera hand
 session (tensorhand.synth, paper-like geometry: 9 mm markers ~250 mm away,
 strong barrel distortion, optics blur σ = 1 px, noise σ = 2 grey levels), at
 1920×1080 and 5120×2880 (focal length scaled
@@ -34,7 +34,7 @@ import numpy as np
 def run(size: tuple[int, int], n_frames: int, n_cameras: int, variants=((1.0, 0.3),), seed: int = 0) -> list[dict]:
     from tensorhand.synth import SimConfig, simulate_session
     from tensorhand.video.detect import DetectorSettings, detect_markers, make_detector
-    from tensorhand.video.render import (DistortionMap, RenderCamera, background_texture, marker_corners_3d,
+    from tensorhand.synth.render import (DistortionMap, RenderCamera, background_texture, marker_corners_3d,
                                          marker_quad, marker_texture, project_truth, render_view)
 
     W, H = size

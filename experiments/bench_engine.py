@@ -5,7 +5,7 @@ markers, 0.3 px noise, default rig):
 
 1. F = 1,000 and 10,000 frames: wall time of ``run_engine`` (poses,
    Algorithms 1 + 2, all three angle methods, the long table and the
-   selection report) and of ``tensorhand.reference.reference_angles`` (the
+   selection report) and of ``tensorhand.testing.reference.reference_angles`` (the
    same pipeline as per-entry OpenCV / NumPy loops), in the same process,
    and their ratio. Engine and reference runs are interleaved (``--repeat``
    engine runs, ``--ref-repeat`` reference runs) and the fastest of each
@@ -62,7 +62,7 @@ from tensorhand.io._atomic import write_text_atomic  # noqa: E402
 from tensorhand.io.detections import Detections, load_detections, save_detections  # noqa: E402
 from tensorhand.io.rig import load_rig, save_rig  # noqa: E402
 from tensorhand.layout import load_layout  # noqa: E402
-from tensorhand.reference import reference_angles  # noqa: E402
+from tensorhand.testing.reference import reference_angles  # noqa: E402
 from tensorhand.synth import SimConfig, simulate_session  # noqa: E402
 
 TARGET_SPEEDUP_AT_10K = 100.0
@@ -243,7 +243,7 @@ def _git_state() -> dict:
         except (OSError, subprocess.SubprocessError):
             return ""
     files = ["tensorhand/pose.py", "tensorhand/selection.py", "tensorhand/angles.py", "tensorhand/engine.py",
-             "tensorhand/intercalib.py", "tensorhand/geometry/camera.py", "tensorhand/reference.py"]
+             "tensorhand/intercalib.py", "tensorhand/geometry/camera.py", "tensorhand/testing/reference.py"]
     return {"commit": git("rev-parse", "HEAD"), "engine_files_modified": git("status", "--short", "--", *files).splitlines()}
 
 

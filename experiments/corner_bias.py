@@ -1,6 +1,6 @@
 """Corner bias of ArUco corner refiners on rendered markers, per marker size.
 
-Renders 2560×1440 images (tensorhand.video.render: perspective, lens
+Renders 2560×1440 images (tensorhand.synth.render: perspective, lens
 distortion k1 = −0.30, k2 = 0.10 at focal 900 px as in the rendered sessions,
 blur σ uniform in [0.6, 1.0] px, noise σ = 2 grey levels, smooth random
 background) holding one marker size each: a grid of cells with one marker per
@@ -54,7 +54,7 @@ def _rot(axis_angle: np.ndarray) -> np.ndarray:
 
 def make_scene(side_px: float, n_markers: int, rng: np.random.Generator, cam) -> tuple[np.ndarray, ...]:
     """Poses of ``n_markers`` markers on a grid of cells over the image (marker→camera)."""
-    from tensorhand.video.render import marker_corners_3d, project_truth
+    from tensorhand.synth.render import marker_corners_3d, project_truth
 
     nx = int(np.ceil(np.sqrt(n_markers * W / H)))
     ny = int(np.ceil(n_markers / nx))
@@ -92,7 +92,7 @@ def make_scene(side_px: float, n_markers: int, rng: np.random.Generator, cam) ->
 
 
 def render_set(sizes, per_size: int, seed: int, per_image: int = 32):
-    from tensorhand.video.render import (DistortionMap, RenderCamera, background_texture, marker_corners_3d,
+    from tensorhand.synth.render import (DistortionMap, RenderCamera, background_texture, marker_corners_3d,
                                          marker_quad, marker_texture, project_truth, render_view)
 
     K = np.array([[F, 0, W / 2 - 0.5 + 3.3], [0, F, H / 2 - 0.5 - 2.1], [0, 0, 1]])

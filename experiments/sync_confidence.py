@@ -1,6 +1,6 @@
 """Audio sync confidence: which measure separates recordings of one take from different takes.
 
-Renders small sessions with the project's renderer (``tensorhand.video.rendered.render_session``:
+Renders small sessions with the project's renderer (``tensorhand.synth.rendered.render_session``:
 320×180, 3 cameras, no checkerboard videos, AAC audio holding the scene's claps and noise at each
 camera's true start offset). Two render settings alternate over the seeds: the ``small`` preset's
 audio (claps at 0.6 and 1.5 s, 75 hand / 60 board frames, starts within 12 frames) and the
@@ -49,8 +49,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tensorhand.video.media import read_audio_mono  # noqa: E402
-from tensorhand.video.render import write_video  # noqa: E402
-from tensorhand.video.rendered import RenderConfig, render_session, small_sim_config  # noqa: E402
+from tensorhand.synth.render import write_video  # noqa: E402
+from tensorhand.synth.rendered import RenderConfig, render_session, small_sim_config  # noqa: E402
 from tensorhand.video.sync import DEFAULT_MIN_CONFIDENCE, audio_offsets, gcc_phat, peak_ratio  # noqa: E402
 
 SR = 8000  # audio_offsets' default correlation rate

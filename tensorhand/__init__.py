@@ -14,7 +14,7 @@ Stages of SPEC §4, one module each:
 
 ``tensorhand.engine`` strings the pure stages together over a whole session;
 ``tensorhand.io`` reads and writes the interchange files; ``tensorhand.synth``
-simulates sessions with known ground truth; ``tensorhand.reference`` is a plain
+simulates sessions with known ground truth; ``tensorhand.testing.reference`` is a plain
 per-entry NumPy implementation used by tests and benchmarks.
 """
 

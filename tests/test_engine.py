@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from tensorhand.demo import intrinsics_only, run_accuracy
+from tensorhand.testing.demo import intrinsics_only, run_accuracy
 from tensorhand.engine import _ANGLES_KERNEL, _UNDISTORT_KERNEL, EngineOptions, run_engine
 from tensorhand.fused import _LM_KERNEL
 from tensorhand.errors import InputError
-from tensorhand.evaluate import angle_errors, oracle_choice, selection_accuracy, truth_angles
+from tensorhand.testing.evaluate import angle_errors, oracle_choice, selection_accuracy, truth_angles
 from tensorhand.io import Detections
 from tensorhand.pose import _POSE_KERNEL
 from tensorhand.selection import _ACROSS_KERNEL

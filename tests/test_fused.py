@@ -9,7 +9,7 @@ import torch
 
 import tensorhand.fused as FU
 from tensorhand.engine import EngineOptions, fused_poses, run_engine, segment_offsets
-from tensorhand.evaluate import angle_errors, oracle_angles, oracle_choice, truth_angles
+from tensorhand.testing.evaluate import angle_errors, oracle_angles, oracle_choice, truth_angles
 from tensorhand.io import Detections
 from tensorhand.synth import SimConfig, simulate_session
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from tensorhand.engine import EngineOptions, run_engine
-from tensorhand.evaluate import oracle_choice
+from tensorhand.testing.evaluate import oracle_choice
 from tensorhand.selection import STAGE_PREDICTED
 from tensorhand.synth import SimConfig, simulate_session
 
@@ -74,7 +74,7 @@ def test_orient_mat_on_the_fused_rest_is_the_rotation_relative_to_rest():
     """With the fused method present, orient-mat reports ``yzx(J_restᵀ J)`` per camera: against the true
     rotation relative to rest it is far better than the paper's Euler difference at a joint that rests far
     from the identity (the thumb's TMC joint), and no worse elsewhere."""
-    from tensorhand.evaluate import rest_relative_truth, truth_angles, angle_errors
+    from tensorhand.testing.evaluate import rest_relative_truth, truth_angles, angle_errors
 
     sim = simulate_session(SimConfig(n_frames=80, seed=4))
     with warnings.catch_warnings():

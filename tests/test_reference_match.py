@@ -1,4 +1,4 @@
-"""The batched engine must match the plain reference loop (tensorhand.reference).
+"""The batched engine must match the plain reference loop (tensorhand.testing.reference).
 
 Small sessions from a self-contained fixture (random marker poses moving
 smoothly in front of C cameras on an arc, projected with distortion by
@@ -22,7 +22,7 @@ from tensorhand.geometry.camera import undistort_to_normalized
 from tensorhand.io.detections import Detections
 from tensorhand.io.rig import CameraModel, Rig
 from tensorhand.layout import load_layout
-from tensorhand.reference import reference_angles
+from tensorhand.testing.reference import reference_angles
 from tensorhand.selection import Override
 
 ANGLE_TOL_DEG = 1e-6

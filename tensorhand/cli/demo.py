@@ -9,7 +9,7 @@ from ._args import check_output, device_type, float_range, int_range
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..demo import format_report, run_accuracy
+    from ..testing.demo import format_report, run_accuracy
     from ..io.outputs import write_json
     from ..synth import SimConfig
 

@@ -42,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..video.rendered import PRESETS, render_session
+    from ..synth.rendered import PRESETS, render_session
     from ._args import parse_pair
 
     make_cfg, make_rc = PRESETS[args.preset]
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
 
 def run_from_simulate(args: argparse.Namespace) -> int:
     """``tensorhand simulate OUT --video``: render-session with simulate's options (frames, cameras, seed, hand)."""
-    from ..video.rendered import RenderConfig, render_session, small_sim_config
+    from ..synth.rendered import RenderConfig, render_session, small_sim_config
 
     cfg = small_sim_config(n_cameras=args.cameras, handedness=args.hand, seed=args.seed)
     check_output(args.out, "out", folder=True)

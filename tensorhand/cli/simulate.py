@@ -12,7 +12,7 @@ from ._args import check_output, float_range, int_range
 def run(args: argparse.Namespace) -> int:
     from ..synth import SimConfig, simulate_board_session, simulate_session, write_session
 
-    if getattr(args, "video", False):  # real video files (tensorhand.video.rendered)
+    if getattr(args, "video", False):  # real video files (tensorhand.synth.rendered)
         from .render import run_from_simulate
         return run_from_simulate(args)
     check_output(args.out, "out", folder=True)

@@ -21,7 +21,7 @@ def _rot(v) -> np.ndarray:
 @pytest.fixture(scope="module")
 def rendered_markers():
     """Two 1280×720 images of 15 markers each (~24–30 px, tilts 0–60°, blur, noise, lens distortion)."""
-    from tensorhand.video.render import (DistortionMap, RenderCamera, background_texture, marker_corners_3d,
+    from tensorhand.synth.render import (DistortionMap, RenderCamera, background_texture, marker_corners_3d,
                                          marker_quad, marker_texture, project_truth, render_view)
 
     W, H, f = 1280, 720, 700.0

@@ -15,7 +15,7 @@ import pytest
 from tensorhand.errors import InputError
 from tensorhand.video.detect import (DetectionInterrupted, DetectorSettings, assemble_detections, detect_cameras,
                                      detect_video)
-from tensorhand.video.render import write_video
+from tensorhand.synth.render import write_video
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 

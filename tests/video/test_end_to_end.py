@@ -21,7 +21,7 @@ from tensorhand.layout import load_layout
 from tensorhand.video.detect import DetectionInterrupted, DetectorSettings, assemble_detections, detect_cameras
 from tensorhand.video.intrinsics import load_intrinsics
 from tensorhand.video.process import ProcessOptions, process_session
-from tensorhand.video.render import write_video
+from tensorhand.synth.render import write_video
 
 # process runs the board bundle adjustment; XLA's CPU backend spends most of it compiling, and its LLVM
 # optimisation level barely matters for this tiny problem (as in tests/ba/conftest.py; read when the

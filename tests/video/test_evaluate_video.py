@@ -1,11 +1,11 @@
-"""The rendered-video evaluation against hand-made numbers (tensorhand.video.evaluate_video)."""
+"""The rendered-video evaluation against hand-made numbers (tensorhand.testing.evaluate_video)."""
 
 import numpy as np
 import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tensorhand.video.evaluate_video import (angle_arrays, corner_errors, error_stats, marker_truth_key,
+from tensorhand.testing.evaluate_video import (angle_arrays, corner_errors, error_stats, marker_truth_key,
                                              relative_truth, rig_errors, series_present, sync_errors, true_corners,
                                              undecided_fraction)
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from tensorhand.errors import InputError
-from tensorhand.video.render import clap_audio, write_video
+from tensorhand.synth.render import clap_audio, write_video
 from tensorhand.video.sync import DEFAULT_MIN_CONFIDENCE, audio_offsets, gcc_phat, overlap_fraction, peak_ratio
 
 

@@ -79,9 +79,9 @@ from typing import Any, Iterable, Sequence
 import cv2
 import numpy as np
 
-from .io.detections import Detections
-from .io.rig import Rig
-from .layout import HandLayout
+from ..io.detections import Detections
+from ..io.rig import Rig
+from ..layout import HandLayout
 
 __all__ = ["reference_poses", "reference_select", "reference_angles", "REFERENCE_METHODS"]
 

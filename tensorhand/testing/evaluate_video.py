@@ -1,6 +1,6 @@
 """Accuracy of a ``tensorhand process`` run on a rendered session, from its output files only.
 
-The truth comes from the renderer (:func:`tensorhand.video.rendered.render_session`:
+The truth comes from the renderer (:func:`tensorhand.synth.rendered.render_session`:
 ``truth.npz``, ``truth_render.json``), never from the engine. The engine's
 outputs are read from disk as a user would have them: ``angles.parquet``,
 ``rig.json``, ``detections.npz``, ``sync.json``, ``selection.json``.
@@ -310,7 +310,7 @@ def evaluate_process_output(out_dir: str | Path, render_dir: str | Path, head_on
         sel = json.loads((out / "selection.json").read_text()) if (out / "selection.json").exists() else {}
         om_rel = m == "orient_mat" and "orient_mat" in sel.get("zero", {})  # zeroed as a rotation (engine)
         if m == "fused" or om_rel:  # the rotation relative to rest: its truth is the true one (frame 0)
-            from ..evaluate import rest_relative_truth
+            from .evaluate import rest_relative_truth
             from ..layout import load_layout
 
             sc = info.get("sim_config", {})

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from tensorhand.video.detect import DetectorSettings, detect_markers, make_detector
-from tensorhand.video.render import (DistortionMap, RenderCamera, background_texture, board_quad, board_texture,
+from tensorhand.synth.render import (DistortionMap, RenderCamera, background_texture, board_quad, board_texture,
                                      marker_corners_3d, marker_quad, marker_texture, project_truth, render_view)
 from tensorhand.board import BoardSpec
 
@@ -97,7 +97,7 @@ def test_fractional_offsets_truth_and_audio(tmp_path):
     truth.npz is the scene at the reference camera's frame times, cam_* at each camera's own."""
     import json
 
-    from tensorhand.video.rendered import RenderConfig, render_session, small_sim_config
+    from tensorhand.synth.rendered import RenderConfig, render_session, small_sim_config
     from tensorhand.video.sync import audio_offsets
 
     cfg = small_sim_config(n_cameras=2, image_size=(320, 180), focal_px=333.0, seed=4)
@@ -121,7 +121,7 @@ def test_fractional_offsets_truth_and_audio(tmp_path):
 
 
 def test_realistic_preset():
-    from tensorhand.video.rendered import realistic_render_config, realistic_sim_config
+    from tensorhand.synth.rendered import realistic_render_config, realistic_sim_config
 
     cfg, rc = realistic_sim_config(seed=3), realistic_render_config(n_frames=10)
     assert cfg.n_cameras == 5 and cfg.image_size == (2560, 1440) and cfg.marker_size_mm == 9.0

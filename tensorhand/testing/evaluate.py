@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from .engine import EngineOptions, EngineResult, SessionTensors, compute_angles
-from .layout import DOFS
+from ..engine import EngineOptions, EngineResult, SessionTensors, compute_angles
+from ..layout import DOFS
 
 __all__ = ["truth_angles", "rest_relative_truth", "angle_errors", "oracle_choice", "selection_accuracy", "oracle_angles", "rmse_table"]
 
@@ -66,7 +66,7 @@ def rest_relative_truth(truth: dict[str, np.ndarray], layout, used: np.ndarray |
     markers, ``J_rest`` their chordal mean over the frames the engine used for its resting reference
     (``used`` (F, J, 3) bool; None = frame 0), projected to SO(3) by SVD.
     """
-    from .synth.truth import orient_mat_angles
+    from ..synth.truth import orient_mat_angles
 
     R = np.asarray(truth["R_marker"], dtype=np.float64)  # (F, M, 3, 3) marker → common frame
     idx = layout.indices([int(m) for m in truth["marker_ids"]])

@@ -2,7 +2,7 @@
 
 :func:`render_session` takes the true marker poses of :mod:`tensorhand.synth`
 (hand session and board session of the same rig), renders every camera's
-frames with :mod:`tensorhand.video.render` (perspective, lens distortion,
+frames with :mod:`tensorhand.synth.render` (perspective, lens distortion,
 blur, noise), writes H.264 MP4s with an AAC audio track holding claps plus
 noise at a known per-camera start offset, a checkerboard video per camera
 (for intrinsics), true intrinsics as OpenCV YAML, a ``session.yaml`` and the
@@ -42,7 +42,7 @@ import yaml
 from ..board import BoardSpec
 from ..errors import InputError
 from ..io._atomic import atomic_path, write_text_atomic
-from .intrinsics import Intrinsics, save_intrinsics
+from ..video.intrinsics import Intrinsics, save_intrinsics
 from .render import (QUIET_CELLS, DistortionMap, RenderCamera, background_texture, board_quad, board_texture,
                      checkerboard_poses, checkerboard_texture, clap_audio, marker_quad, marker_texture, render_view,
                      skin_texture, write_video)
@@ -108,7 +108,7 @@ class RenderConfig:
 
 def small_sim_config(**changes: Any):
     """A ``SimConfig`` for small, fast rendered sessions (3 cameras, 960×540, 8 mm markers of ~32 px)."""
-    from ..synth import SimConfig
+    from . import SimConfig
 
     d = dict(n_cameras=3, image_size=(960, 540), focal_px=1000.0, camera_distance_mm=250.0, camera_span_deg=40.0,
              k1=-0.15, k2=0.04, pixel_noise_px=0.0, dropout_prob=0.0, marker_size_mm=8.0, global_motion_mm=8.0,
@@ -124,7 +124,7 @@ def realistic_sim_config(**changes: Any):
     the resolution: k1 = −0.30, k2 = 0.10) give markers of ~26–32 px; the cameras'
     ±70° semicircle over the back of the hand gives head-on and oblique views.
     """
-    from ..synth import SimConfig
+    from . import SimConfig
 
     d = dict(n_cameras=5, image_size=(2560, 1440), focal_px=900.0, camera_distance_mm=250.0, camera_span_deg=70.0,
              k1=-0.30, k2=0.10, pixel_noise_px=0.0, dropout_prob=0.0, marker_size_mm=9.0, min_marker_px=12.0,
@@ -179,7 +179,7 @@ def render_session(
     """
     from tqdm.auto import tqdm
 
-    from ..synth import simulate_board_session, simulate_session
+    from . import simulate_board_session, simulate_session
 
     rc = render or RenderConfig()
     cfg = sim_config or small_sim_config()
@@ -336,7 +336,7 @@ def render_session(
         else:
             e["intrinsics"] = f"calib/{n}.yaml"
         sess["cameras"][n] = e
-    write_text_atomic(out / "session.yaml", "# rendered by tensorhand.video.rendered.render_session\n"
+    write_text_atomic(out / "session.yaml", "# rendered by tensorhand.synth.rendered.render_session\n"
                       + yaml.safe_dump(sess, sort_keys=False))
     info = {"offsets": offsets, "start_frames": {"hand": a_hand.tolist(), "board": a_board.tolist()},
             "fractional_offsets": bool(rc.fractional_offsets), "motion_start_s": t0,

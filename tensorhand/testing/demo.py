@@ -13,12 +13,12 @@ from typing import Any
 
 import numpy as np
 
-from .angles import ORIENT_MAT_VARIANTS, VECTOR_VARIANTS
-from .engine import EngineOptions, compute_angles, run_engine
+from ..angles import ORIENT_MAT_VARIANTS, VECTOR_VARIANTS
+from ..engine import EngineOptions, compute_angles, run_engine
 from .evaluate import (angle_errors, oracle_angles, oracle_choice, rest_relative_truth, rmse_table, selection_accuracy,
                        truth_angles)
-from .intercalib import calibrate_rig_from_board
-from .io.rig import CameraModel, Rig
+from ..intercalib import calibrate_rig_from_board
+from ..io.rig import CameraModel, Rig
 
 __all__ = ["run_accuracy", "intrinsics_only", "format_report"]
 
@@ -63,7 +63,7 @@ def run_accuracy(cfg, extrinsics: str = "board", device: str = "cpu", board_fram
         selection and for the oracle selection, ``selection`` accuracy,
         ``selection_report`` counts, ``intercalibration`` errors, timings.
     """
-    from .synth import simulate_board_session, simulate_session  # the truth's side
+    from ..synth import simulate_board_session, simulate_session  # the truth's side
 
     t0 = time.perf_counter()
     sim = simulate_session(cfg)
