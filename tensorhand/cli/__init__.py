@@ -38,7 +38,6 @@ SUBCOMMAND_MODULES = [
     "tensorhand.cli.render",
     "tensorhand.cli.report",
     "tensorhand.cli.compare",
-    "tensorhand.cli.export",
 ]
 
 
