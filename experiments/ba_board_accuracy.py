@@ -2,7 +2,7 @@
 
 Simulated 5-camera ChArUco session (tensorhand.synth, 0.3 px noise, 1 % focal
 error in the rig → true per-camera size factors ≠ 1): the closed-form
-calibration (tensorhand.intercalib.calibrate_rig_from_board) vs the BA started
+calibration (tensorhand.pipeline.calibration.calibrate_rig_from_board) vs the BA started
 from the closed-form extrinsics with marker sizes perturbed ±5 % around the
 truth. Prints per camera the rotation / translation / size errors against the
 truth, and the reprojection and registration (Table 2) residuals.
@@ -14,7 +14,7 @@ warnings.simplefilter("ignore")
 import tensorhand.ba as ba
 from tensorhand.synth.session import simulate_board_session
 from tensorhand.synth.config import SimConfig
-from tensorhand.intercalib import calibrate_rig_from_board
+from tensorhand.pipeline.calibration import calibrate_rig_from_board
 from tensorhand.io.rig import Rig, CameraModel, save_rig, load_rig
 import os
 F = int(sys.argv[1]) if len(sys.argv) > 1 else 300

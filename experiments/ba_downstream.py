@@ -58,7 +58,8 @@ import tensorhand.ba as ba
 from tensorhand.testing.demo import VARIANTS, intrinsics_only
 from tensorhand.engine import EngineOptions, compute_angles, run_engine, selected
 from tensorhand.testing.evaluate import angle_errors, rmse_table, truth_angles
-from tensorhand.intercalib import calibrate_rig_from_board, to_reference
+from tensorhand.intercalib import to_reference
+from tensorhand.pipeline.calibration import calibrate_rig_from_board
 from tensorhand.io._atomic import write_text_atomic
 from tensorhand.io.rig import CameraModel, Rig
 from tensorhand.synth import SimConfig

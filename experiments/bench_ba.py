@@ -44,7 +44,7 @@ from scipy.optimize import least_squares
 from tensorhand.ba.api import board_problem
 from tensorhand.ba.problem import BAConfig, full_residuals, n_theta
 from tensorhand.ba.solver import solve
-from tensorhand.intercalib import calibrate_rig_from_board
+from tensorhand.pipeline.calibration import calibrate_rig_from_board
 from tensorhand.io.rig import CameraModel, Rig
 from tensorhand.synth.config import SimConfig
 from tensorhand.synth.session import simulate_board_session

@@ -132,7 +132,7 @@ def main() -> None:
         if s == "true":
             starts[s] = sim.rig
         elif s == "closed_form":
-            from tensorhand.intercalib import calibrate_rig_from_board
+            from tensorhand.pipeline.calibration import calibrate_rig_from_board
 
             board = simulate_board_session(SimConfig(n_frames=args.frames, n_cameras=args.cameras, seed=args.seed))
             with warnings.catch_warnings():

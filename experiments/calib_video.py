@@ -1,6 +1,15 @@
-"""Calibration default and sub-frame offsets on a rendered session (issue 9, items 5 and 6).
+"""Calibration default and sub-frame offsets on a rendered session (issue 9, items 5 and 6); intrinsics
+coverage on simulated checkerboard views (issue 15, item 1).
 
 Usage: python experiments/calib_video.py RENDER_DIR [--out DIR] [--reuse]
+       python experiments/calib_video.py --coverage [--out FILE.json]
+
+``--coverage``: simulated checkerboard corners (9x6 inner, 20 mm; ``cv2.projectPoints`` of the true camera
++ 0.1 px noise; 40 views) for two cameras (960x540 f 1000 k1 -0.15 k2 0.04; 2560x1440 f 900 k1 -0.3 k2 0.1)
+and two view sets (``central``: every corner in the middle half of the image; ``spread``: board centres over
+the middle half, 35-70 % of the width): the held-out RMS of each distortion model, the chosen one, the error
+against the true model at the image corners and edge midpoints (px) of the chosen and of every model, the
+bootstrap spread there, the coverage fraction and the calibration's warning.
 
 Runs ``tensorhand process`` (defaults, but ``subframe=False`` so that the raw
 rounded-offset detections are kept; the sub-frame resampling is then applied
@@ -31,7 +40,7 @@ import numpy as np
 from tensorhand.engine import EngineOptions, run_engine
 from tensorhand.io import Detections, load_detections, load_rig
 from tensorhand.layout import load_layout
-from tensorhand.video.process import ProcessOptions, process_session
+from tensorhand.pipeline.process import ProcessOptions, process_session
 from tensorhand.video.subframe import resample_to_reference_times, subframe_shifts
 
 DOFS = ["flex_ext", "rad_uln", "self_rot"]
@@ -82,13 +91,62 @@ def rmse_vs_truth(df, truth, method):
     return res
 
 
+def coverage_experiment(out: Path | None) -> dict:
+    from tensorhand.synth.render import RenderCamera, checkerboard_poses, project_truth
+    from tensorhand.video.intrinsics import (DISTORTION_MODELS, PROBE_NAMES, _probes, calibrate_views,
+                                             calibration_coverage, coverage_warning, model_error_px)
+
+    inner, sq = (9, 6), 20.0
+    obj = np.array([[(i + 1) * sq, (j + 1) * sq, 0] for j in range(inner[1]) for i in range(inner[0])], float)
+    res = {"probes": list(PROBE_NAMES)}
+    for W, H, f, k1, k2 in ((960, 540, 1000.0, -0.15, 0.04), (2560, 1440, 900.0, -0.3, 0.1)):
+        K = np.array([[f, 0, W / 2 - 0.5], [0, f, H / 2 - 0.5], [0, 0, 1.0]])
+        d = np.array([k1, k2, 0, 0, 0.0])
+        cam = RenderCamera("c", K, d, W, H)
+        for case in ("central", "spread"):
+            rng = np.random.default_rng(1)
+            central = case == "central"
+            R, t = checkerboard_poses(cam, inner, sq, 400 if central else 40, rng,
+                                      fill=(0.2, 0.3) if central else (0.35, 0.7))
+            pts = []
+            for Ri, ti in zip(R, t):
+                p = project_truth(obj @ Ri.T + ti, cam)
+                if central and not ((p[:, 0] > 0.25 * W) & (p[:, 0] < 0.75 * W) & (p[:, 1] > 0.25 * H)
+                                    & (p[:, 1] < 0.75 * H)).all():
+                    continue
+                pts.append((p + rng.normal(0, 0.1, p.shape)).astype(np.float32))
+                if len(pts) == 40:
+                    break
+            t0 = time.perf_counter()
+            intr, cov = calibration_coverage(pts, inner, sq, (W, H))
+            wall = time.perf_counter() - t0
+            pr = _probes((W, H), (8, 8))[:8]
+            per_model = {m: model_error_px(pr, K, d, (i := calibrate_views(pts, inner, sq, (W, H), fl)).K,
+                                           i.dist).round(2).tolist() for m, fl in DISTORTION_MODELS.items()}
+            key = f"{W}x{H}/{case}"
+            res[key] = {"views": len(pts), "wall_s": wall, "chosen": cov.distortion_model,
+                        "heldout_rms_px": cov.heldout_rms, "rms_px": intr.rms,
+                        "error_px": model_error_px(pr, K, d, intr.K, intr.dist).round(2).tolist(),
+                        "error_px_per_model": per_model, "spread_px": np.round(cov.spread_px, 2).tolist(),
+                        "coverage_fraction": cov.fraction, "warning": coverage_warning(cov)}
+            print(key, json.dumps({k: v for k, v in res[key].items() if k != "warning"}, default=float),
+                  "warns" if res[key]["warning"] else "no warning")
+    if out is not None:
+        out.write_text(json.dumps(res, indent=1, default=float))
+    return res
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("render", type=Path)
+    ap.add_argument("--coverage", action="store_true", help="the intrinsics coverage experiment (no RENDER_DIR)")
+    ap.add_argument("render", type=Path, nargs="?")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--reuse", action="store_true", help="reuse an existing processed folder")
     ap.add_argument("--jobs", type=int, default=1)
     args = ap.parse_args()
+    if args.coverage:
+        coverage_experiment(args.out)
+        return
     out = args.out or args.render / "proc_calib"
     warnings.simplefilter("ignore")
     if not (args.reuse and (out / "process_report.json").exists()):
@@ -126,12 +184,12 @@ def main():
     # the default path: the board detections resampled to the reference's frame times too (the board moves)
     from tensorhand.ba import refine_board_session
     from tensorhand.board import BoardSpec
-    from tensorhand.video.process import refinement_regressions
+    from tensorhand.pipeline.board_refine import refinement_regressions
     det_b = load_detections(out / "board_detections.npz")
     sb = subframe_shifts(det_b.extra["frame_offsets_exact"], det_b.extra["frame_offsets"])
     cb, _ = resample_to_reference_times(det_b.corners, sb)
     det_bs = Detections(cb, det_b.marker_ids, det_b.camera_names, det_b.fps, dict(det_b.extra))
-    from tensorhand.intercalib import calibrate_rig_from_board
+    from tensorhand.pipeline.calibration import calibrate_rig_from_board
     cf_s = calibrate_rig_from_board(det_bs, cf, BoardSpec(**json.loads((out / "board.json").read_text())))[0]
     t = time.perf_counter()
     ref_s = refine_board_session(det_bs, cf_s, BoardSpec(**json.loads((out / "board.json").read_text())))

@@ -64,7 +64,7 @@ def test_bad_files_name_the_file(tmp_path, session_dir, capsys):
 
 def _process_options(monkeypatch, argv):
     """The ProcessOptions that ``tensorhand process ARGV`` hands to process_session (which is not run)."""
-    import tensorhand.video.process as vp
+    import tensorhand.pipeline.process as vp
     from tensorhand.cli import build_parser
 
     seen = {}

@@ -117,7 +117,7 @@ def test_board_registration_residuals_measure_the_extrinsics():
     from pathlib import Path
 
     import cv2
-    from tensorhand.intercalib import board_registration_residuals
+    from tensorhand.pipeline.calibration import board_registration_residuals
     from tensorhand.io.rig import CameraModel, Rig
 
     sys.path.insert(0, str(Path(__file__).parent / "ba"))
@@ -152,7 +152,7 @@ def sim_pair():
 def test_hand_detections_fed_as_a_board_are_refused(sim_pair):
     """The hand's marker IDs 0..39 are the default board's: only the geometry tells them apart."""
     from tensorhand.errors import InputError
-    from tensorhand.intercalib import BOARD_MAX_DISTANCE_SPREAD, calibrate_rig_from_board
+    from tensorhand.pipeline.calibration import BOARD_MAX_DISTANCE_SPREAD, calibrate_rig_from_board
 
     hand, board = sim_pair
     assert set(hand.detections.marker_ids.tolist()) <= set(board.board.marker_ids.tolist())
@@ -195,7 +195,7 @@ def test_board_distance_spread_separates_board_from_hand(sim_pair):
 
 def test_board_id_mismatch_names_both_id_ranges(sim_pair):
     from tensorhand.errors import InputError
-    from tensorhand.intercalib import calibrate_rig_from_board
+    from tensorhand.pipeline.calibration import calibrate_rig_from_board
     from tensorhand.io.detections import Detections
 
     _, board = sim_pair
@@ -209,7 +209,7 @@ def test_board_never_seen_hints_at_the_dictionary(sim_pair):
     import warnings
 
     from tensorhand.errors import InputError
-    from tensorhand.intercalib import calibrate_rig_from_board
+    from tensorhand.pipeline.calibration import calibrate_rig_from_board
     from tensorhand.io.detections import Detections
 
     _, board = sim_pair

@@ -2,7 +2,7 @@
 
 :func:`refine_board_session` — ``Detections`` of a ChArUco board + a rig
 with a starting calibration (closed-form §4.3–§4.4 from
-:func:`tensorhand.intercalib.calibrate_rig_from_board`, run automatically
+:func:`tensorhand.pipeline.calibration.calibrate_rig_from_board`, run automatically
 when the rig lacks extrinsics) → refined extrinsics and marker-size factors,
 with a before/after report per camera like the paper's Table 2.
 :func:`board_problem` builds its problem (one board pose per frame).
@@ -230,7 +230,7 @@ def refine_board_session(det: Detections, rig: Rig, board: BoardSpec, *, refine_
         det: board detections (board marker IDs; others ignored).
         rig: intrinsics and a starting calibration. Cameras without
             extrinsics get the closed-form one first
-            (:func:`tensorhand.intercalib.calibrate_rig_from_board`).
+            (:func:`tensorhand.pipeline.calibration.calibrate_rig_from_board`).
         board: board geometry; ``spacing_mm`` (caliper) fixes the scale.
         refine_sizes: also refine the per-camera marker-size factors.
         loss, loss_scale_px: robust loss and its scale (px).
@@ -239,7 +239,7 @@ def refine_board_session(det: Detections, rig: Rig, board: BoardSpec, *, refine_
             start the board pose / link cameras.
         table2: compute the registration residuals before/after: the paper's Table 2
             (``registered_*``, one planar pose per marker) and the whole-board version
-            (``registered_board_*``, :func:`tensorhand.intercalib.board_registration_residuals`).
+            (``registered_board_*``, :func:`tensorhand.pipeline.calibration.board_registration_residuals`).
 
     Returns:
         :class:`BARefinement`; ``rig.extra["bundle_adjustment"]`` holds the report.
@@ -249,7 +249,7 @@ def refine_board_session(det: Detections, rig: Rig, board: BoardSpec, *, refine_
                and not rig.cameras[n].has_extrinsics]
     pre_warn: list[str] = []
     if missing:
-        from ..intercalib import calibrate_rig_from_board
+        from ..pipeline.calibration import calibrate_rig_from_board
         rig0, _ = calibrate_rig_from_board(det, rig, board)
         pre_warn.append(f"cameras {missing} had no extrinsics: started from the closed-form calibration")
         rig = rig0
@@ -262,7 +262,7 @@ def refine_board_session(det: Detections, rig: Rig, board: BoardSpec, *, refine_
     new = rig_from_theta(rig, names, sol.theta, a, meta["refined"], meta["sized"])
     registered = registered_board = None
     if table2:
-        from ..intercalib import board_registration_residuals
+        from ..pipeline.calibration import board_registration_residuals
 
         registered = (registration_table(det, rig, board), registration_table(det, new, board))
         registered_board = (board_registration_residuals(det, rig, board), board_registration_residuals(det, new, board))

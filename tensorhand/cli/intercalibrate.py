@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..board import load_board
 from ..errors import InputError
-from ..intercalib import calibrate_rig_from_board
+from ..pipeline.calibration import calibrate_rig_from_board
 from ..io import load_detections, load_rig, save_rig
 from ._args import check_output, device_type, int_range
 

@@ -48,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..video.detect import DetectorSettings
-    from ..video.process import ProcessOptions, process_session
+    from ..pipeline.process import ProcessOptions, process_session
     from . import print_problems
     from .angles import engine_options
 

@@ -17,7 +17,7 @@ from ..angles import ORIENT_MAT_VARIANTS, VECTOR_VARIANTS
 from ..engine import EngineOptions, compute_angles, run_engine
 from .evaluate import (angle_errors, oracle_angles, oracle_choice, rest_relative_truth, rmse_table, selection_accuracy,
                        truth_angles)
-from ..intercalib import calibrate_rig_from_board
+from ..pipeline.calibration import calibrate_rig_from_board
 from ..io.rig import CameraModel, Rig
 
 __all__ = ["run_accuracy", "intrinsics_only", "format_report"]

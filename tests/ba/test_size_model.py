@@ -16,7 +16,7 @@ import pytest
 import torch
 
 import tensorhand.ba as ba
-from tensorhand.intercalib import board_registration_residuals, calibrate_rig_from_board
+from tensorhand.pipeline.calibration import board_registration_residuals, calibrate_rig_from_board
 from tensorhand.io.detections import Detections
 from tensorhand.pose import solve_marker_poses
 

@@ -20,7 +20,7 @@ from tensorhand.video.sync import DEFAULT_MIN_CONFIDENCE
 from tensorhand.layout import load_layout
 from tensorhand.video.detect import DetectionInterrupted, DetectorSettings, assemble_detections, detect_cameras
 from tensorhand.video.intrinsics import load_intrinsics
-from tensorhand.video.process import ProcessOptions, process_session
+from tensorhand.pipeline.process import ProcessOptions, process_session
 from tensorhand.synth.render import write_video
 
 # process runs the board bundle adjustment; XLA's CPU backend spends most of it compiling, and its LLVM
@@ -276,7 +276,7 @@ def test_a_worse_bundle_adjustment_is_rejected_with_a_problem(processed, rendere
     """A board spec that does not match the video (the other marker pattern, ``legacy`` flipped) makes the
     BA worse: the closed-form rig is kept and the cameras are named."""
     from tensorhand.board import BoardSpec
-    from tensorhand.video.process import refine_board_rig
+    from tensorhand.pipeline.board_refine import refine_board_rig
 
     out, _ = processed
     good = BoardSpec(**json.loads((out / "board.json").read_text()))

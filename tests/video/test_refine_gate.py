@@ -1,6 +1,6 @@
 """The gate that keeps a board bundle adjustment only when no camera gets worse (pure function on a report)."""
 
-from tensorhand.video.process import refinement_regressions
+from tensorhand.pipeline.board_refine import refinement_regressions
 
 
 def _report(board_after=(0.4, 0.2), marker_after=(1.4, 1.72), rms_after=0.3, success=True):
