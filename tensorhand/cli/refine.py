@@ -7,12 +7,19 @@ Board session::
 Hand session::
 
     tensorhand refine --hand DETECTIONS.npz --rig RIG.json --out RIG_REFINED.json [--joint-limits]
+
+The refined rig is written only when :func:`tensorhand.ba.api.refinement_verdict` accepts it (the solver
+converged, the robust cost fell, no camera's reprojection RMS or registered-board residuals rose beyond
+noise); otherwise the reasons and the likely causes (legacy pattern, board spec, sync) are printed, no
+rig is written and the exit code is 2 — unless ``--force`` (written, exit 1). The before/after table is
+printed, and with ``--report`` written as JSON, on every run.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import warnings
 from pathlib import Path
 
@@ -47,13 +54,17 @@ def format_table(report: dict) -> str:
         rows.append(f"{n:8s} {_f(c['reprojection_before']['rms_px'], '8.3f')} → {_f(c['reprojection_after']['rms_px'], '6.3f')}"
                     f"              {reg:40s} {deg:32s} {_f(s0, '.3f')} → {_f(s1, '.3f')}")
     s = report["solver"]
+    v = report.get("verdict")
+    tail = [] if v is None else [("verdict: accepted" if v["accepted"] else
+                                  "verdict: REJECTED — " + "; ".join(r["message"] for r in v["reasons"]))]
     rows.append(f"solver: {s['result']}, {s['outer_steps']} LM steps, cost {s['cost_before']:.6g} → {s['cost_after']:.6g}, "
                 f"{s['solve_s']:.1f} s (+ {s['compile_s']:.1f} s compile)")
-    return "\n".join(rows)
+    return "\n".join(rows + tail)
 
 
 def run(args: argparse.Namespace) -> int:
     from .. import ba
+    from ..ba.api import refinement_verdict
     from .intercalibrate import load_board
 
     rig = load_rig(args.rig)
@@ -82,13 +93,23 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: {w.message}")
     for w in res.report["warnings"]:
         print(f"warning: {w}")
-    save_rig(args.out, res.rig)
-    if args.report:
-        from ..io._atomic import write_text_atomic
-        write_text_atomic(args.report, json.dumps(res.report, indent=2) + "\n")
+    verdict = refinement_verdict(res.report, res.rig)
+    res.report["verdict"] = verdict.as_dict()
     print(format_table(res.report))
-    print(f"wrote {args.out}")
-    return 0 if res.solution.success else 1
+    if args.report:  # every run, accepted or not: the before/after table as JSON
+        from ..io._atomic import write_text_atomic
+        write_text_atomic(args.report, json.dumps(res.report, indent=2, default=float) + "\n")
+        print(f"wrote {args.report}")
+    if not verdict.accepted and not args.force:
+        kept = f"{args.out} not written; the starting rig {args.rig} stays the one to use"
+        print(f"tensorhand refine: error: {verdict.message(kept)} (--force writes it anyway)", file=sys.stderr)
+        return 2
+    res.rig.extra["bundle_adjustment"] = res.report              # with the verdict
+    if not verdict.accepted:
+        print(f"warning: {verdict.message('written anyway: --force')}")
+    save_rig(args.out, res.rig)
+    print(f"wrote {args.out}" + ("" if verdict.accepted else " (REJECTED refinement, --force)"))
+    return 0 if verdict.accepted else 1
 
 
 def register(sub) -> None:
@@ -101,7 +122,11 @@ def register(sub) -> None:
                    "(cameras without extrinsics get the closed-form one first, board sessions only)")
     p.add_argument("--board", type=Path, help="board.json (BoardSpec fields); default: 8x10, 12/9 mm, DICT_4X4_50")
     p.add_argument("--out", type=Path, required=True, help="refined rig.json (report under 'bundle_adjustment')")
-    p.add_argument("--report", type=Path, help="also write the report as JSON here")
+    p.add_argument("--report", type=Path, help="also write the report (before/after per camera, solver, verdict) "
+                                               "as JSON here, accepted or not")
+    p.add_argument("--force", action="store_true",
+                   help="write --out even when the refinement is rejected (did not converge, raised the robust "
+                        "cost or a camera's residuals); exit code 1. Default: exit 2 and write no rig")
     p.add_argument("--keep-sizes", action="store_true", help="do not refine the per-camera marker sizes")
     p.add_argument("--loss", choices=["huber", "cauchy", "linear"], default="huber", help="robust loss (default huber)")
     p.add_argument("--loss-scale-px", type=float, default=2.0, help="robust loss scale in px (default 2)")
