@@ -4,9 +4,10 @@ What the file holds (arrays in, file out; :mod:`tensorhand.export.result` reads 
 
 * **Marker points**, one per marker ID, labelled ``{prefix}M{id:02d}`` (``R_M07``): the marker centre in the
   reference camera's frame (RCS), millimetres. Residual ``-1`` (and coordinates 0) where the marker was not
-  measured — the C3D convention for a gap; elsewhere the residual is the RMS distance (mm) of the cameras'
-  estimates from their mean (0 when one camera saw it), rounded to whole mm and at most 255 (a float C3D keeps
-  the residual as a byte in units of ``|POINT:SCALE|`` = 1 mm).
+  measured — the C3D convention for a gap — and 0 where it was. No residual magnitude or camera mask is written:
+  ezc3d packs the two bytes of a float file's fourth word the other way round from the C3D manual and the
+  ``c3d`` package (ezc3d issue #386, reproduced here: a residual of 2 with camera 1 is written as 0x201, read by
+  ``c3d`` as residual 1 and camera mask 2), so any value but 0 and −1 would read differently in other tools.
 * **Angle points**, one per joint, labelled ``{prefix}{joint}Angles`` (``R_index_PIPJAngles``), listed in
   ``POINT:ANGLES`` with ``POINT:ANGLE_UNITS`` ``deg``: X = flexion/extension, Y = radial/ulnar deviation,
   Z = self-rotation, in degrees (flexion and radial deviation positive, as ``angles.parquet``). Residual ``-1``
@@ -40,7 +41,7 @@ DOF_AXES = ("flex_ext", "rad_uln", "self_rot")
 
 
 def write_c3d(path: str | os.PathLike, *, fps: float, marker_xyz: np.ndarray, marker_labels: Sequence[str],
-              marker_residual: np.ndarray | None, angles: np.ndarray, angle_labels: Sequence[str],
+              angles: np.ndarray, angle_labels: Sequence[str],
               angle_defined: np.ndarray, handedness: str, prefix: str, camera_names: Sequence[str],
               reference_camera: str, method: str, variant: str, filter_text: str = "none",
               extra: Mapping[str, str] | None = None) -> Path:
@@ -51,7 +52,6 @@ def write_c3d(path: str | os.PathLike, *, fps: float, marker_xyz: np.ndarray, ma
         fps: frame rate (Hz).
         marker_xyz: (F, M, 3) marker centres in the RCS, mm, NaN where not measured (M may be 0).
         marker_labels: M labels.
-        marker_residual: (F, M) mm (≥ 0) or None (0 where measured).
         angles: (F, J, 3) degrees, components in :data:`DOF_AXES` order, NaN where not measured.
         angle_labels: J labels (``…Angles``).
         angle_defined: bool (J, 3) the DOFs the method defines for each joint.
@@ -72,16 +72,12 @@ def write_c3d(path: str | os.PathLike, *, fps: float, marker_xyz: np.ndarray, ma
     if len(marker_labels) != M or len(angle_labels) != J:
         raise ValueError(f"labels: {len(marker_labels)} marker and {len(angle_labels)} angle labels for "
                          f"{M} markers and {J} joints")
-    if marker_residual is not None:
-        check_shape(marker_residual, "F M", "marker_residual", s)
 
     m_ok = np.isfinite(marker_xyz).all(-1)  # (F, M)
     a_ok = (np.isfinite(angles) | ~angle_defined[None]).all(-1)  # (F, J): every defined DOF measured
     xyz = np.concatenate([np.where(m_ok[..., None], marker_xyz, 0.0),
                           np.where(a_ok[..., None] & angle_defined[None], np.nan_to_num(angles), 0.0)], axis=1)
-    res_m = np.zeros((F, M)) if marker_residual is None else \
-        np.clip(np.round(np.nan_to_num(np.asarray(marker_residual, float))), 0, 255)  # the file's byte, 1 mm units
-    residual = np.concatenate([np.where(m_ok, res_m, -1.0), np.where(a_ok, 0.0, -1.0)], axis=1)  # (F, P)
+    residual = np.concatenate([np.where(m_ok, 0.0, -1.0), np.where(a_ok, 0.0, -1.0)], axis=1)  # (F, P)
     P = M + J
 
     c = ezc3d.c3d()
@@ -89,7 +85,7 @@ def write_c3d(path: str | os.PathLike, *, fps: float, marker_xyz: np.ndarray, ma
     pts[:3] = xyz.transpose(2, 1, 0)
     c["data"]["points"] = pts
     c["data"]["meta_points"] = {"residuals": residual.T[None].astype(np.float64),
-                                "camera_masks": np.zeros((7, P, F), dtype=bool)}
+                                "camera_masks": np.zeros((7, P, F), dtype=bool)}  # 0 / -1 only: module doc
     labels = list(marker_labels) + list(angle_labels)
     c["parameters"]["POINT"]["LABELS"]["value"] = labels
     dof_desc = [", ".join(f"{ax}={d}" if angle_defined[j, k] else f"{ax}=0 (not defined by {method})"

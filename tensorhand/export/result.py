@@ -53,7 +53,8 @@ class ExportData:
         method, variant: of the angles.
         marker_ids: M IDs; markers: (F, M, 3) mm in the reference camera's frame, NaN where not measured, or
             None (no detections); marker_spread: (F, M) mm RMS of the cameras' estimates about the mean;
-            marker_cameras: (F, M) cameras averaged.
+            marker_cameras: bool (F, M, C) the cameras averaged (``camera_names`` order). Neither goes into the
+            C3D (its residual is 0 / −1 only: :mod:`tensorhand.export.c3d`).
         camera_names, reference_camera, handedness: the rig and the hand.
         processing: the filter / gap-filling report (:func:`tensorhand.filtering.filter_series`), or None.
     """
@@ -127,7 +128,7 @@ def markers_from_detections(det, rig, layout, device: str | torch.device = "cpu"
     """Marker centres of the layout's markers from detections and rig (module doc: the choice used).
 
     Returns:
-        centres (F, M, 3) mm float64, spread (F, M) mm, n_cameras (F, M) int, marker IDs (M).
+        centres (F, M, 3) mm float64, spread (F, M) mm, cameras bool (F, M, C) the entries averaged, marker IDs (M).
     """
     from ..engine import EngineOptions, prepare, selected
 
@@ -136,8 +137,8 @@ def markers_from_detections(det, rig, layout, device: str | torch.device = "cpu"
         st, _ = prepare(det, rig, layout, EngineOptions(progress=False, device=device), source)
     _, t, _ = selected(st)
     valid = st.visible & st.registered[None, :, None]
-    c, sp, n = marker_centres(t, valid, st.R_cam, st.T_cam)
-    return c.cpu().numpy(), sp.cpu().numpy(), n.cpu().numpy(), list(st.marker_ids)
+    c, sp, _ = marker_centres(t, valid, st.R_cam, st.T_cam)
+    return c.cpu().numpy(), sp.cpu().numpy(), valid.permute(0, 2, 1).cpu().numpy(), list(st.marker_ids)
 
 
 def _angles_block(df: pd.DataFrame, method: str, joints: Sequence[str], F: int, src: str) \
@@ -274,7 +275,7 @@ def write_exports(data: ExportData, out_dir: str | os.PathLike, formats: Sequenc
     with output_dir(out_dir, command, tuple(names.values())) as oset:
         if "c3d" in formats:
             write_c3d(oset.path(names["c3d"]), fps=data.fps, marker_xyz=data.markers, marker_labels=labels,
-                      marker_residual=data.marker_spread, angles=data.angles,
+                      angles=data.angles,
                       angle_labels=[f"{data.prefix}{j}Angles" for j in data.joints], angle_defined=data.defined,
                       handedness=data.handedness, prefix=data.prefix, camera_names=data.camera_names,
                       reference_camera=data.reference_camera, method=data.method, variant=data.variant,

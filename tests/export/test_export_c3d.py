@@ -24,7 +24,7 @@ def read_c3d_package(path):
     with open(path, "rb") as h, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "No analog data found in file."
         r = c3d.Reader(h)
-        frames = [p[:, :4].copy() for _, p, _ in r.read_frames()]
+        frames = [p[:, :5].copy() for _, p, _ in r.read_frames()]
         labels = [s.strip() for s in r.point_labels]
         meta = {"rate": r.point_rate, "first": r.first_frame, "last": r.last_frame,
                 "units": r.get("POINT:UNITS").string_value.strip(),
@@ -33,7 +33,8 @@ def read_c3d_package(path):
                 "cameras": r.get("TENSORHAND:CAMERAS").int16_value,
                 "subjects": [s.strip() for s in r.get("SUBJECTS:NAMES").string_array],
                 "prefixes": [s.strip() for s in r.get("SUBJECTS:LABEL_PREFIXES").string_array]}
-    A = np.stack(frames)  # (F, P, 4)
+    A = np.stack(frames)  # (F, P, 5): x, y, z, residual, camera mask
+    meta["camera_mask"] = A[..., 4].astype(int)
     return meta, labels, A[..., :3], A[..., 3]
 
 
@@ -86,6 +87,8 @@ def test_c3d_reads_back_with_the_c3d_package(exported):
     seen = np.isfinite(det["corners"]).all((-1, -2)).any(1)  # (F, M)
     np.testing.assert_array_equal(resid[:, :M] >= 0, seen)
     assert (~seen).any()
+    # only 0 (measured) and -1 (gap) are written: ezc3d and c3d disagree on the bytes of any other value
+    assert set(np.unique(resid)) == {-1.0, 0.0} and (meta["camera_mask"][resid >= 0] == 0).all()
 
 
 def test_c3d_markers_match_the_simulator_truth(exported):
@@ -117,6 +120,10 @@ def test_c3d_reads_back_with_ezc3d(exported):
     ang = pts[:3, M:].transpose(2, 1, 0)  # (F, J, 3)
     gap = np.isnan(np.where(defined[None], A, 0.0)).any(-1)
     np.testing.assert_array_equal(r[M:].T < 0, gap)
+    seen = np.isfinite(det["corners"]).all((-1, -2)).any(1)
+    np.testing.assert_array_equal(r[:M].T < 0, ~seen)
+    assert set(np.unique(r)) == {-1.0, 0.0}
+    np.testing.assert_array_equal(np.isnan(pts[0, :M]).T, ~seen)  # ezc3d reads a gap as NaN
     ok = np.broadcast_to(~gap[..., None] & defined[None], ang.shape)
     assert np.abs(ang - np.nan_to_num(A))[ok].max() < 1e-3
 
@@ -132,7 +139,7 @@ def test_left_hand_and_undefined_dofs_named(tmp_path):
     ang[3, 0, 1] = np.nan  # a defined DOF missing → the point is a gap in that frame
     ang[:, ~defined] = np.nan
     p = write_c3d(tmp_path / "left.c3d", fps=60.0, marker_xyz=xyz, marker_labels=["L_M00", "L_M01"],
-                  marker_residual=None, angles=ang, angle_labels=["L_index_PIPJAngles", "L_wristAngles"],
+                  angles=ang, angle_labels=["L_index_PIPJAngles", "L_wristAngles"],
                   angle_defined=defined, handedness="left", prefix="L_", camera_names=["a", "b"],
                   reference_camera="a", method="pos", variant="paper")
     meta, labels, X, resid = read_c3d_package(p)
