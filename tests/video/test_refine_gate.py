@@ -1,5 +1,7 @@
 """The gate that keeps a board bundle adjustment only when no camera gets worse (pure function on a report)."""
 
+import numpy as np
+
 from tensorhand.pipeline.board_refine import refinement_regressions
 
 
@@ -26,3 +28,29 @@ def test_each_regression_names_the_camera():
         assert [c for c, _ in bad] == ["cam0"] and what in bad[0][1], (kw, bad)
     bad = refinement_regressions(_report(success=False))
     assert bad and bad[0][0] is None and "did not converge" in bad[0][1]
+
+
+def test_process_board_stage_uses_the_verdict(monkeypatch):
+    """refine_board_rig keeps the closed-form rig when the verdict rejects the refinement, with the reasons,
+    the likely causes and the verdict in the report (the same function ``tensorhand refine`` uses)."""
+    import types
+
+    import tensorhand.ba as ba
+    from tensorhand.io.rig import CameraModel, Rig
+    from tensorhand.pipeline.board_refine import refine_board_rig
+
+    eye = np.eye(3)
+    cams = {n: CameraModel(n, np.diag([1000.0, 1000.0, 1.0]), np.zeros(5), 640, 480, eye, np.zeros(3), 9.0)
+            for n in ("cam0", "cam1", "cam2")}
+    rig_cf = Rig("cam1", 9.0, cams)
+    refined = Rig("cam1", 9.0, dict(cams))
+    for success, accepted in ((True, True), (False, False)):
+        rep = _report(success=success)
+        monkeypatch.setattr(ba, "refine_board_session",
+                            lambda *a, **k: types.SimpleNamespace(report=rep, rig=refined))
+        det = types.SimpleNamespace(camera_names=["cam0", "cam1", "cam2"])
+        rig, report, problems = refine_board_rig(det, rig_cf, board=None)
+        assert report["accepted"] is accepted and report["verdict"]["accepted"] is accepted
+        assert rig is (refined if accepted else rig_cf)
+        if not accepted:
+            assert any("legacy pattern" in m and "closed-form rig" in m for c, m in problems if c is None), problems
