@@ -35,7 +35,7 @@ from ..errors import InputError
 from ..filtering import FilterSpec, filter_series, parse_filter
 
 __all__ = ["FORMATS", "ExportData", "marker_centres", "markers_from_detections", "load_export_data",
-           "write_exports", "export_result", "parse_formats"]
+           "output_names", "write_export_files", "write_exports", "export_result", "parse_formats"]
 
 #: Export formats (``all`` = every one).
 FORMATS = ("c3d", "mot", "trc")
@@ -256,13 +256,16 @@ def output_names(data: ExportData, formats: Sequence[str]) -> dict[str, str]:
     return {f: names[f] for f in formats}
 
 
-def write_exports(data: ExportData, out_dir: str | os.PathLike, formats: Sequence[str],
-                  command: str = "tensorhand export") -> list[Path]:
-    """Write ``formats`` of ``data`` into ``out_dir`` as one output set; returns the final paths."""
-    from ..io.outputs import output_dir
+def write_export_files(data: ExportData, out_dir: str | os.PathLike, formats: Sequence[str]) -> list[Path]:
+    """Write ``formats`` of ``data`` into ``out_dir`` (each file atomically; names: :func:`output_names`).
+
+    No lock or output set: for a caller that stages its own set (``process`` writing into its staging folder,
+    its set then managing :func:`output_names`); otherwise use :func:`write_exports`.
+    """
     from .c3d import write_c3d
     from .opensim import write_mot, write_trc
 
+    out = Path(out_dir)
     names = output_names(data, formats)
     if ("c3d" in formats or "trc" in formats) and data.markers is None:
         raise InputError("--format: c3d and trc need marker trajectories (detections and rig)")
@@ -272,24 +275,35 @@ def write_exports(data: ExportData, out_dir: str | os.PathLike, formats: Sequenc
     g = (data.processing or {}).get("fill_gaps", {}).get("max_frames", 0)
     if g:
         filt_txt += f"; gaps up to {g} frames filled ({data.processing['fill_gaps']['method']})"
-    with output_dir(out_dir, command, tuple(names.values())) as oset:
-        if "c3d" in formats:
-            write_c3d(oset.path(names["c3d"]), fps=data.fps, marker_xyz=data.markers, marker_labels=labels,
-                      angles=data.angles,
-                      angle_labels=[f"{data.prefix}{j}Angles" for j in data.joints], angle_defined=data.defined,
-                      handedness=data.handedness, prefix=data.prefix, camera_names=data.camera_names,
-                      reference_camera=data.reference_camera, method=data.method, variant=data.variant,
-                      filter_text=filt_txt)
-        if "mot" in formats:
-            ji, di = np.nonzero(data.defined)
-            cols = [f"{data.joints[j]}_{DOFS[d]}" for j, d in zip(ji, di)]
-            write_mot(oset.path(names["mot"]), data.time_s, data.angles[:, ji, di], cols,
-                      name=f"tensorhand {data.handedness} hand, {data.method}/{data.variant}, filter: {filt_txt}")
-        if "trc" in formats:
-            write_trc(oset.path(names["trc"]), data.time_s, data.markers, labels, data.fps,
-                      first_frame=int(data.frames[0]) + 1 if len(data.frames) else 1)
-        paths = oset.commit()
+    paths = []
+    if "c3d" in formats:
+        paths.append(write_c3d(
+            out / names["c3d"], fps=data.fps, marker_xyz=data.markers, marker_labels=labels, angles=data.angles,
+            angle_labels=[f"{data.prefix}{j}Angles" for j in data.joints], angle_defined=data.defined,
+            handedness=data.handedness, prefix=data.prefix, camera_names=data.camera_names,
+            reference_camera=data.reference_camera, method=data.method, variant=data.variant, filter_text=filt_txt))
+    if "mot" in formats:
+        ji, di = np.nonzero(data.defined)
+        cols = [f"{data.joints[j]}_{DOFS[d]}" for j, d in zip(ji, di)]
+        paths.append(write_mot(out / names["mot"], data.time_s, data.angles[:, ji, di], cols,
+                               name=f"tensorhand {data.handedness} hand, {data.method}/{data.variant}, "
+                                    f"filter: {filt_txt}"))
+    if "trc" in formats:
+        paths.append(write_trc(out / names["trc"], data.time_s, data.markers, labels, data.fps,
+                               first_frame=int(data.frames[0]) + 1 if len(data.frames) else 1))
     return paths
+
+
+def write_exports(data: ExportData, out_dir: str | os.PathLike, formats: Sequence[str],
+                  command: str = "tensorhand export") -> list[Path]:
+    """Write ``formats`` of ``data`` into ``out_dir`` as one output set (locked, staged); returns the final paths."""
+    from ..io.outputs import output_dir
+
+    if ("c3d" in formats or "trc" in formats) and data.markers is None:
+        raise InputError("--format: c3d and trc need marker trajectories (detections and rig)")
+    with output_dir(out_dir, command, tuple(output_names(data, formats).values())) as oset:
+        write_export_files(data, oset.staging, formats)
+        return oset.commit()
 
 
 def export_result(result_dir: str | os.PathLike, formats: str | Sequence[str] = "all", method: str = "fused",

@@ -46,3 +46,19 @@ def test_angles_filter_adds_a_filtered_column(sim_result, tmp_path, capsys):
     np.testing.assert_allclose(df["angle_filtered_deg"], want["angle_filtered_deg"], equal_nan=True)
     rep = json.loads((out / "selection.json").read_text())["filter"]
     assert rep["filter"]["cutoff_hz"] == 6.0 and rep["fill_gaps"]["max_frames"] == 2
+
+
+def test_export_defaults_into_the_result_folder(sim_result, tmp_path):
+    """No --out: the files land in RESULT_DIR beside the result, which stays as it was; a later export of another
+    format leaves the first one's files."""
+    import shutil
+
+    sim, res = sim_result
+    mine = tmp_path / "res"
+    shutil.copytree(res, mine)
+    before = (mine / "angles.parquet").read_bytes()
+    assert main(["export", str(mine), "--format", "mot"]) == 0
+    assert main(["export", str(mine), "--format", "trc", "--filter", "butterworth:5:2"]) == 0
+    names = sorted(p.name for p in mine.iterdir() if not p.name.startswith("."))
+    assert {"fused.mot", "markers_butter5hz_o2.trc"} <= set(names)
+    assert (mine / "angles.parquet").read_bytes() == before
