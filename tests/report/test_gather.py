@@ -1,0 +1,202 @@
+"""The report's data gathering: numbers equal to the result files (read here with json/numpy/pandas), absent
+files as absent sections, bad files as InputErrors naming them; the marker centres of the 3-D view against
+points projected with OpenCV; the command line."""
+
+import json
+import math
+import shutil
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from tensorhand.cli import main
+from tensorhand.errors import InputError
+from tensorhand.report import build_report, gather_report, render_html
+from tensorhand.report.cloud import marker_centres_ref
+
+
+def _close(a, b):
+    return (a is None and (b is None or not math.isfinite(b))) or math.isclose(a, b, rel_tol=0, abs_tol=1e-12)
+
+
+def test_sync_board_selection_numbers_equal_the_files(rendered_result):
+    g = gather_report(rendered_result)
+    sync = json.loads((rendered_result / "sync.json").read_text())
+    for kind in ("hand", "board"):
+        assert g["sync"]["kinds"][kind]["min_confidence"] == sync[kind]["min_confidence"]
+        for cam, c in sync[kind]["cameras"].items():
+            got = g["sync"]["kinds"][kind]["cameras"][cam]
+            assert got["offset_frames"] == c["offset_frames"] and got["reference"] == bool(c.get("reference"))
+            for k in ("offset_exact_frames", "lag_s", "confidence"):
+                if k in c:
+                    assert _close(got[k], c[k]), (kind, cam, k)
+    board = json.loads((rendered_result / "board_report.json").read_text())
+    rows = {r["camera"]: r for r in g["board"]["rows"]}
+    assert set(rows) == set(board["cameras"])
+    for cam, c in board["cameras"].items():
+        assert rows[cam]["size_factor"] == c["size_factor"] and rows[cam]["path"] == c["path"]
+        assert rows[cam]["pair_observations"] == c["pair_observations"]
+        assert (rows[cam]["residuals"] is None) == (c["residuals"] is None)
+        if c["residuals"]:
+            assert rows[cam]["residuals"] == c["residuals"]
+    sel = json.loads((rendered_result / "selection.json").read_text())
+    assert g["selection"]["decided"] == sel["decided"] and g["selection"]["n_visible"] == sel["n_visible"]
+    assert g["selection"]["undecided_ranges"] == sel["undecided_ranges"]
+    rep = json.loads((rendered_result / "process_report.json").read_text())
+    assert sum(len(v) for v in g["process"]["problems_by_stage"].values()) == len(rep["problems"])
+    assert g["process"]["cameras"] == rep["cameras"]
+
+
+def test_rig_and_intrinsics_equal_the_files(rendered_result):
+    g = gather_report(rendered_result)
+    rig = json.loads((rendered_result / "rig.json").read_text())
+    for cam, c in rig["cameras"].items():
+        got = g["rig"]["cameras"][cam]
+        if cam == rig["reference_camera"]:
+            assert got["center_mm"] == [0.0, 0.0, 0.0] or np.allclose(got["center_mm"], 0)
+        elif "T_to_ref" in c:  # P_ref = R p - T: the camera centre (p = 0) is -T, the optical axis R's 3rd column
+            np.testing.assert_allclose(got["center_mm"], -np.asarray(c["T_to_ref"]), atol=1e-12)
+            np.testing.assert_allclose(got["axis"], np.asarray(c["R_to_ref"])[:, 2], atol=1e-12)
+        it = g["intrinsics"]["cameras"][cam]
+        assert it["fx"] == c["K"][0][0] and it["cy"] == c["K"][1][2] and it["dist"] == c["dist"]
+    fs = cv2.FileStorage(str(rendered_result / "intrinsics" / "cam0.yaml"), cv2.FILE_STORAGE_READ)
+    assert g["intrinsics"]["cameras"]["cam0"]["rms_px"] == fs.getNode("rms").real()
+    assert g["intrinsics"]["cameras"]["cam0"]["n_views"] == int(fs.getNode("n_views").real())
+    fs.release()
+    assert g["intrinsics"]["cameras"]["cam1"]["rms_px"] is None  # given, not calibrated here
+
+
+def test_marker_counts_and_angles_equal_the_files(rendered_result):
+    g = gather_report(rendered_result, max_points=7)
+    z = np.load(rendered_result / "detections.npz")
+    counts = np.isfinite(z["corners"]).all(axis=(-1, -2)).sum(-1)  # (F, C)
+    m = g["marker_counts"]
+    F = counts.shape[0]
+    assert m["stride"] == math.ceil(F / 7) and m["frames"] == list(range(0, F, m["stride"]))
+    for j, cam in enumerate(z["camera_names"]):
+        k = np.asarray(m["frames"]) + z["frame_offsets"][j]
+        rec = (k >= 0) & (k < z["camera_frames"][j])
+        expect = [int(n) if r else None for n, r in zip(counts[m["frames"], j], rec)]
+        assert m["cameras"][str(cam)] == expect
+    df = pd.read_parquet(rendered_result / "angles.parquet")
+    a = g["angles"]
+    frames = np.sort(df["frame"].unique())
+    keep = frames[:: a["stride"]]
+    assert a["stride"] == math.ceil(len(frames) / 7) and len(keep) <= 7
+    assert set(a["methods"]) == set(df["method"].astype(str))
+    n_series = 0
+    for (j, d, meth), s in df.groupby(["joint", "dof", "method"], observed=True):
+        s = s[s["frame"].isin(keep)].sort_values("frame")
+        got = a["dofs"][d][j][meth]
+        assert got["frame"] == s["frame"].tolist()
+        want = s["angle_deg"].tolist()
+        assert all((x is None and math.isnan(y)) or x == y for x, y in zip(got["angle_deg"], want))
+        n_series += 1
+    assert n_series == sum(len(ms) for per in a["dofs"].values() for ms in per.values())
+
+
+def test_long_series_are_thinned(tmp_path):
+    F = 6001
+    frames = np.repeat(np.arange(F), 2)
+    df = pd.DataFrame({"frame": frames, "time_s": frames / 30.0, "joint": "index_PIPJ",
+                       "dof": np.tile(["flex_ext", "self_rot"], F), "method": "orient_mat", "variant": "mean",
+                       "angle_deg": np.sin(frames / 50.0), "n_cameras": 2})
+    df.to_parquet(tmp_path / "angles.parquet")
+    a = gather_report(tmp_path, max_points=1500)["angles"]
+    assert a["stride"] == 5 and a["n_frames"] == F and a["fps"] == pytest.approx(30.0)
+    s = a["dofs"]["flex_ext"]["index_PIPJ"]["orient_mat"]
+    assert len(s["frame"]) == 1201 and s["frame"][:3] == [0, 5, 10]
+    assert s["angle_deg"][1] == pytest.approx(math.sin(5 / 50.0))
+
+
+def test_angles_only_result_has_no_process_sections(angles_result):
+    g = gather_report(angles_result)
+    for k in ("sync", "rig", "board", "intrinsics", "cloud", "marker_counts", "process"):
+        assert g[k] is None, k
+    assert g["selection"] is not None and g["angles"]["dofs"]
+    html = render_html(g)
+    for sid in ("sync", "intrinsics", "rig", "markers", "problems"):
+        sec = html.split(f'<section id="{sid}"', 1)[1].split("</section>", 1)[0]
+        assert "Not available" in sec, sid
+
+
+def test_bad_result_directories_are_input_errors(angles_result, tmp_path, capsys):
+    with pytest.raises(InputError, match="not a folder"):
+        gather_report(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="not a tensorhand result directory"):
+        gather_report(tmp_path / "empty")
+    bad = tmp_path / "bad"
+    shutil.copytree(angles_result, bad)
+    raw = (bad / "angles.parquet").read_bytes()
+    (bad / "angles.parquet").write_bytes(raw[: len(raw) // 3])
+    with pytest.raises(InputError, match="angles.parquet"):
+        gather_report(bad)
+    assert main(["report", str(bad)]) == 2
+    assert "angles.parquet" in capsys.readouterr().err and not (bad / "report.html").exists()
+    (bad / "angles.parquet").write_bytes(raw)
+    (bad / "selection.json").write_text('{"n_visible": 3')
+    with pytest.raises(InputError, match="selection.json"):
+        gather_report(bad)
+    (bad / "selection.json").write_text('{"n_visible": 3}')
+    with pytest.raises(InputError, match=r"selection.json.*'decided'"):
+        gather_report(bad)
+    (bad / "selection.json").unlink()
+    (bad / "process_report.json").write_text('{"problems": [{"stage": "hand"}]}')
+    with pytest.raises(InputError, match=r"process_report.json.*problems\[0\]"):
+        gather_report(bad)
+
+
+def test_cli_writes_report(angles_result, tmp_path, capsys):
+    out = tmp_path / "sub" / "r.html"
+    assert main(["report", str(angles_result), "--out", str(out), "--max-points", "50"]) == 0
+    text = out.read_text(encoding="utf-8")
+    assert text.startswith("<!DOCTYPE html>") and "Plotly" in text and "<script src=" not in text
+    assert str(out) in capsys.readouterr().out
+    assert main(["report", str(tmp_path / "nope")]) == 2
+
+
+def _square(size: float) -> np.ndarray:
+    h = size / 2  # ArUco order TL, TR, BR, BL in the marker's frame (x right, y down, z into the marker)
+    return np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], float)
+
+
+def test_marker_centres_against_opencv_projection():
+    """Markers at known points in the reference frame, projected into three cameras with OpenCV (distortion
+    included): the centres come back; an unregistered camera does not count, an unseen marker is NaN."""
+    rng = np.random.default_rng(0)
+    F, M, s = 4, 3, 10.0
+    K = np.array([[900.0, 0, 480], [0, 900, 270], [0, 0, 1]])
+    dist = np.array([-0.12, 0.05, 0.0, 0.0, 0.0])
+    R = [np.eye(3), cv2.Rodrigues(np.array([0.0, 0.35, 0.0]))[0], cv2.Rodrigues(np.array([-0.3, 0.0, 0.1]))[0]]
+    T = [np.zeros(3), np.array([-90.0, 5.0, 20.0]), np.array([10.0, 80.0, 25.0])]
+    P = rng.uniform([-30, -20, 260], [30, 20, 300], size=(F, M, 3))  # marker centres, reference frame
+    corners = np.full((F, 3, M, 4, 2), np.nan)
+    for f in range(F):
+        for m in range(M):
+            Rm = cv2.Rodrigues(rng.normal(0, 0.3, 3))[0]  # marker orientation (reference frame), facing the rig
+            X = P[f, m] + _square(s) @ Rm.T
+            for c in range(3):  # p_cam = R^T (P_ref + T)
+                Xc = (X + T[c]) @ R[c]
+                corners[f, c, m] = cv2.projectPoints(Xc, np.zeros(3), np.zeros(3), K, dist)[0][:, 0]
+    corners[1, :, 2] = np.nan  # marker 2 unseen in frame 1
+    corners[2, 1:, 0] = np.nan  # marker 0 in frame 2: reference camera only
+    tt = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float64)  # noqa: E731
+    T_bad = [T[0], T[1], T[2] + 500.0]
+    out = marker_centres_ref(tt(corners), tt([K] * 3), tt([dist] * 3), tt(R), tt(T_bad),
+                             torch.tensor([True, True, False]), torch.ones(3, dtype=torch.float64), s)
+    assert out.shape == (F, M, 3)
+    assert torch.isnan(out[1, 2]).all() and torch.isfinite(out[2, 0]).all()
+    ok = torch.isfinite(out).all(-1)
+    err = (out[ok] - tt(P)[ok]).norm(dim=-1)
+    assert ok.sum() == F * M - 1 and float(err.max()) < 0.05  # mm, noise-free projections
+
+
+def test_build_report_writes_into_the_result_dir(angles_result, tmp_path):
+    d = tmp_path / "copy"
+    shutil.copytree(angles_result, d)
+    p = build_report(d)
+    assert p == d / "report.html" and p.stat().st_size > 1e6  # plotly.js is inside
