@@ -20,7 +20,8 @@ the coordinate names of any OpenSim model — rename them to a model's coordinat
 ``.trc`` (Track Row Column, the format OpenSim's ``TRCFileAdapter`` reads and writes)::
 
     PathFileType<TAB>4<TAB>(X/Y/Z)<TAB><file name>
-    DataRate<TAB>CameraRate<TAB>NumFrames<TAB>NumMarkers<TAB>Units<TAB>OrigDataRate<TAB>OrigDataStartFrame<TAB>OrigNumFrames
+    DataRate<TAB>CameraRate<TAB>NumFrames<TAB>NumMarkers<TAB>Units<TAB>OrigDataRate<TAB>OrigDataStartFrame<TAB>
+        OrigNumFrames   (one line)
     <fps><TAB><fps><TAB><F><TAB><M><TAB>mm<TAB><fps><TAB><first frame><TAB><F>
     Frame#<TAB>Time<TAB><marker 1><TAB><TAB><TAB><marker 2>...
     <TAB><TAB>X1<TAB>Y1<TAB>Z1<TAB>X2...

@@ -8,7 +8,8 @@ writes ``detections.npz`` and ``rig.json`` there (for an ``angles`` result, pass
 Marker centres: every visible entry of a registered camera gives the marker's centre (the size-scaled IPPE
 translation, SPEC §4.3) mapped into the reference camera's frame (SPEC Eq. 2), averaged over cameras — pos's
 marker positions (:func:`tensorhand.angles.mean_marker_positions`). The two IPPE solutions of a marker share
-(nearly) the same translation, so the centre hardly depends on the solution choice; the choice used here is that
+nearly the same translation (0.13 mm apart in the median, 0.5 mm at most, on the default simulated session), so
+the centre hardly depends on the solution choice; the choice used here is that
 of Algorithms 1 and 2 (:func:`tensorhand.engine.prepare`, without the fused prediction stage the default engine adds
 for the entries they leave undecided, which would need the whole fused fit again), undecided entries taking
 solution 0.
@@ -312,8 +313,9 @@ def export_result(result_dir: str | os.PathLike, formats: str | Sequence[str] = 
                   rig: str | os.PathLike | None = None, device: str = "cpu") -> list[Path]:
     """Export a result folder: ``formats`` (``c3d``, ``mot``, ``trc``, ``all`` or a list) of ``method``.
 
-    Files go into ``result_dir`` unless ``out`` is given (names: :func:`output_names`). ``process --export``
-    calls this after its output set is committed, with the session's layout.
+    Files go into ``result_dir`` unless ``out`` is given (names: :func:`output_names`), as their own output set
+    under the folder's lock: ``process --export`` calls this after its own set is committed and its lock released
+    (with the session's layout), or writes into its staging folder with :func:`write_export_files`.
 
     Raises:
         InputError: bad format, method, filter spec, missing inputs (naming the option).
