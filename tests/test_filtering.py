@@ -163,3 +163,35 @@ def test_angles_table_keeps_raw_and_adds_filtered():
     assert rep["filter"]["cutoff_hz"] == 6.0 and rep["short_run_samples"] == 0
     out2, rep2 = filter_angles_table(df, fs, parse_filter("butterworth:6"), max_gap=3)
     assert out2["angle_filtered_deg"].notna().all() and rep2["filled_samples"] == 12
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 120), st.floats(0.0, 0.6), st.integers(0, 4))
+def test_property_gaps_kept_short_runs_raw_constants_kept(seed, n, p_nan, max_gap):
+    """Any NaN pattern: without filling the NaN mask is unchanged; with filling only interior gaps ≤ max_gap
+    close; samples of runs shorter than filtfilt's minimum are the raw ones; a constant stays constant."""
+    rng = np.random.default_rng(seed)
+    x = np.full((n, 3), 7.5)
+    x[:, 1] = rng.normal(size=n)
+    x[rng.random((n, 3)) < p_nan] = np.nan
+    spec = parse_filter("butterworth:4")
+    y, short = butterworth_filtfilt(x, 30.0, spec)
+    np.testing.assert_array_equal(np.isnan(y), np.isnan(x))
+    np.testing.assert_array_equal(y[short], x[short])
+    fin = np.isfinite(x[:, 0])
+    np.testing.assert_allclose(y[fin, 0], 7.5, atol=1e-9)  # DC gain 1, odd padding keeps a constant
+    s, e, c = contiguous_runs(np.isfinite(x))
+    long_run = np.zeros(x.shape, bool)
+    for a, b, k in zip(s, e, c):
+        long_run[a:b, k] = (b - a) >= min_run_length(butterworth_sos(spec, 30.0))
+    np.testing.assert_array_equal(short, np.isfinite(x) & ~long_run)
+    z, filled = fill_gaps(x, max_gap)
+    assert not (filled & np.isfinite(x)).any()
+    np.testing.assert_array_equal(z[~filled], x[~filled])
+    gs, ge, gc = contiguous_runs(np.isnan(x))
+    for a, b, k in zip(gs, ge, gc):
+        expect = a > 0 and b < n and b - a <= max_gap
+        assert filled[a:b, k].all() == expect and filled[a:b, k].any() == expect
