@@ -33,7 +33,7 @@ import torch
 
 from .._checks import check_shape
 from ..errors import InputError
-from ..filtering import FilterSpec, filter_series, parse_filter
+from ..filtering import FilterSpec, butterworth_sos, filter_series, parse_filter
 
 __all__ = ["FORMATS", "ExportData", "marker_centres", "markers_from_detections", "load_export_data",
            "output_names", "write_export_files", "write_exports", "export_result", "parse_formats"]
@@ -218,6 +218,8 @@ def load_export_data(result_dir: str | os.PathLike, method: str = "fused", layou
         f, t = df["frame"].to_numpy(), df["time_s"].to_numpy()
         fps = float(np.median(f[f > 0] / t[f > 0])) if (f > 0).any() else float("nan")
     angles, defined, variant = _angles_block(df, method, joints, n_frames, str(ap))
+    if spec is not None:
+        butterworth_sos(spec, fps)  # a cut-off at or above Nyquist fails before the marker centres are computed
     frames = np.arange(n_frames)
     data = ExportData(fps=fps, frames=frames, time_s=frames / fps, joints=joints, angles=angles, defined=defined,
                       method=method, variant=variant, handedness=lay.handedness)
