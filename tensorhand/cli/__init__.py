@@ -38,6 +38,7 @@ SUBCOMMAND_MODULES = [
     "tensorhand.cli.render",
     "tensorhand.cli.report",
     "tensorhand.cli.compare",
+    "tensorhand.cli.export",
 ]
 
 
