@@ -104,12 +104,11 @@ def _sync(result_dir: Path) -> dict | None:
     return {"kinds": kinds, "offsets": d.get("offsets", {})}
 
 
-def _intrinsics(result_dir: Path, rig: dict | None) -> dict | None:
+def _intrinsics(idir: Path, rig: dict | None) -> dict | None:
     """Per camera: K, distortion and image size of the rig used, and the calibration's RMS where it was
     calibrated here (``intrinsics/<camera>.yaml``)."""
     from ..video.intrinsics import load_intrinsics
 
-    idir = result_dir / "intrinsics"
     calibrated = {p.stem: p for p in sorted(idir.glob("*.yaml"))} if idir.is_dir() else {}
     if rig is None and not calibrated:
         return None
@@ -348,13 +347,16 @@ def _angles(result_dir: Path, max_points: int) -> dict | None:
 
 
 def gather_report(result_dir: str | os.PathLike, max_points: int = DEFAULT_MAX_POINTS,
-                  cloud_frames: int = DEFAULT_CLOUD_FRAMES) -> dict[str, Any]:
+                  cloud_frames: int = DEFAULT_CLOUD_FRAMES,
+                  intrinsics_dir: str | os.PathLike | None = None) -> dict[str, Any]:
     """Everything the session report shows, read from a result directory into a plain dict.
 
     Args:
         result_dir: a ``tensorhand process`` or ``tensorhand angles`` output folder.
         max_points: most frames per displayed series; longer ones are thinned (``stride`` in the section).
         cloud_frames: most frames whose marker centres enter the 3-D rig view.
+        intrinsics_dir: where the calibrations of this session are (default ``result_dir/intrinsics``; it is a
+            cache outside the output set, so a report built in the staging folder names the final one).
 
     Returns:
         A dict of sections: ``sync``, ``intrinsics``, ``rig``, ``rig_closed_form``, ``board``, ``cloud``,
@@ -386,7 +388,7 @@ def gather_report(result_dir: str | os.PathLike, max_points: int = DEFAULT_MAX_P
         "files": files,
         "process": _process(d),
         "sync": _sync(d),
-        "intrinsics": _intrinsics(d, rig),
+        "intrinsics": _intrinsics(Path(intrinsics_dir) if intrinsics_dir is not None else d / "intrinsics", rig),
         "rig": rig,
         "rig_closed_form": rig_cf,
         "board": _board(d),

@@ -455,11 +455,14 @@ def render_html(data: dict[str, Any], title: str | None = None) -> str:
             f"{_e(__version__)}</p></header><nav>{nav}</nav><main>{''.join(parts)}</main></body></html>\n")
 
 
-def build_report(result_dir: str | os.PathLike, out: str | os.PathLike | None = None, **gather_kw) -> Path:
+def build_report(result_dir: str | os.PathLike, out: str | os.PathLike | None = None, *, label: str | None = None,
+                 **gather_kw) -> Path:
     """Write the session report of a finished result directory: ``result_dir/report.html`` unless ``out``.
 
     Reads the result files (:func:`~tensorhand.report.gather.gather_report`; ``gather_kw`` goes there:
-    ``max_points``, ``cloud_frames``), renders them (:func:`render_html`) and writes the file atomically.
+    ``max_points``, ``cloud_frames``, ``intrinsics_dir``), renders them (:func:`render_html`) and writes the
+    file atomically. ``label``: the directory the page names (default ``result_dir``; e.g. the final folder
+    when the report is built from a staging folder before the output set is committed).
 
     Raises:
         InputError: the folder is not a result directory, or one of its files is unreadable or malformed
@@ -469,6 +472,8 @@ def build_report(result_dir: str | os.PathLike, out: str | os.PathLike | None = 
     from .gather import gather_report
 
     data = gather_report(result_dir, **gather_kw)
+    if label is not None:
+        data["result_dir"] = str(label)
     text = render_html(data)
     path = Path(out) if out is not None else Path(result_dir) / "report.html"
     try:

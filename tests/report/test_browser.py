@@ -5,6 +5,7 @@ and each section's screenshot is not blank."""
 
 import io
 import json
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -84,10 +85,15 @@ def test_rendered_session_report_in_chromium(browser, rendered_result, tmp_path)
     assert browser.execute_script(
         "return [...document.querySelectorAll('#plot-rig-3d canvas')].some(c => c.width > 100 && c.height > 100)")
 
+    shots = os.environ.get("TENSORHAND_REPORT_SHOTS")  # a folder to keep the section screenshots in
     for sid in SECTIONS:
         el = browser.find_element("id", sid)
         browser.execute_script("arguments[0].scrollIntoView()", el)
-        assert _not_blank(el.screenshot_as_png) > 5, sid
+        png = el.screenshot_as_png
+        if shots:
+            Path(shots).mkdir(parents=True, exist_ok=True)
+            (Path(shots) / f"{sid}.png").write_bytes(png)
+        assert _not_blank(png) > 5, sid
         assert "Not available" not in _text(browser, sid), sid  # a process result has every section
 
     # the numbers of the result files, read here independently

@@ -200,3 +200,17 @@ def test_build_report_writes_into_the_result_dir(angles_result, tmp_path):
     shutil.copytree(angles_result, d)
     p = build_report(d)
     assert p == d / "report.html" and p.stat().st_size > 1e6  # plotly.js is inside
+
+
+def test_report_from_a_staging_folder_names_the_final_one(rendered_result, tmp_path):
+    """As ``process`` can build it before committing its output set: from the staged files, with the
+    calibrations in the final folder's intrinsics/ cache."""
+    staging = tmp_path / ".tensorhand-staging"
+    shutil.copytree(rendered_result, staging, ignore=shutil.ignore_patterns("intrinsics", "work"))
+    p = build_report(staging, staging / "report.html", label="/final/results",
+                     intrinsics_dir=rendered_result / "intrinsics")
+    text = p.read_text(encoding="utf-8")
+    assert "/final/results" in text and ".tensorhand-staging" not in text
+    fs = cv2.FileStorage(str(rendered_result / "intrinsics" / "cam0.yaml"), cv2.FILE_STORAGE_READ)
+    assert f"{fs.getNode('rms').real():.3f}" in text.split('id="intrinsics"', 1)[1].split("</section>", 1)[0]
+    fs.release()
