@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import os
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
@@ -191,9 +191,9 @@ def layout_residual_px(
         corners: (F, C, M, 4, 2) detected corners (px) in the board's marker order (``board.marker_ids``),
             NaN where not seen.
         board: the board; ``legacy`` (None: ``board.legacy``) picks the layout.
-        K, dist: (C, 3, 3), (C, D) intrinsics: the corners are undistorted first and the residual is in
-            pixels of an ideal pinhole camera with the same focal length (None: raw pixels, lens
-            distortion counts as residual).
+        K, dist: (C, 3, 3) camera matrices and C distortion vectors (each of 4, 5, 8, 12 or 14 terms):
+            the corners are undistorted first and the residual is in pixels of an ideal pinhole camera
+            with the same focal length (None: raw pixels, lens distortion counts as residual).
         min_markers: views with fewer fully seen markers give NaN.
 
     Returns:
@@ -211,9 +211,11 @@ def layout_residual_px(
     if K is not None:
         from .geometry.camera import undistort_to_normalized
 
-        Kt = torch.as_tensor(np.asarray(K, np.float64))
+        Kt = torch.as_tensor(np.stack([np.asarray(k, np.float64) for k in K]))
         check_shape(Kt, "C 3 3", "K", {"C": C})
-        dt = torch.as_tensor(np.asarray(dist, np.float64).reshape(C, -1))
+        ds = [np.asarray(d, np.float64).reshape(-1) for d in dist]
+        n = max(5, max(len(d) for d in ds))
+        dt = torch.as_tensor(np.stack([np.pad(d, (0, n - len(d))) for d in ds]))        # (C, D), zero-padded
         px = undistort_to_normalized(px, Kt, dt) * Kt[:, 0, 0, None, None]
     px = px.reshape(C, F, M * 4, 2).transpose(0, 1).reshape(F * C, M * 4, 2)      # (B, N, 2), view = (f, c)
     seen = torch.isfinite(px).all(-1).reshape(F * C, M, 4).all(-1)                 # (B, M) whole markers
@@ -247,8 +249,10 @@ class BoardPattern:
         decided: the videos tell the layouts apart (or they are the same); False: the declared one kept.
         residual_px: median over views of the homography residual (px) of each layout, ``{"new", "legacy"}``.
         camera_residual_px: per camera, the same (NaN: the camera saw no usable view).
-        n_views: views (frame, camera) with at least 4 whole markers.
+        n_views: views (frame, camera) with at least 4 whole markers, of the cameras that fit a layout.
         marker_side_px: median detected marker side (px).
+        misfit_cameras: cameras whose views fit neither layout (their board video shows something
+            else); left out of the choice.
     """
 
     legacy: bool
@@ -259,6 +263,7 @@ class BoardPattern:
     camera_residual_px: dict
     n_views: int
     marker_side_px: float
+    misfit_cameras: list = field(default_factory=list)
 
     @property
     def changed(self) -> bool:
@@ -266,7 +271,14 @@ class BoardPattern:
         return self.legacy != self.declared
 
     def message(self, source: str = "session.yaml") -> str:
-        """One line for the run's output: the pattern used and why."""
+        """One line for the run's output: the pattern used and why (and the cameras that fit no layout)."""
+        msg = self._message(source)
+        if self.misfit_cameras:
+            msg += (f"; the board views of {', '.join(map(repr, self.misfit_cameras))} fit neither layout (another "
+                    "board or no board in those videos?) and were left out of this choice")
+        return msg
+
+    def _message(self, source: str) -> str:
         name = "legacy" if self.legacy else "new (OpenCV >= 4.6)"
         r = self.residual_px
         fit = f"homography residual new {r['new']:.2f} px, legacy {r['legacy']:.2f} px over {self.n_views} views"
@@ -299,8 +311,8 @@ def detect_board_pattern(
     Args:
         corners: (F, C, M, 4, 2) board-marker corners (px), ``board.marker_ids`` order, NaN where not seen.
         board: the declared board.
-        K, dist: (C, 3, 3), (C, D) intrinsics (recommended: the residual of the right layout is then
-            the corner noise, not the lens distortion).
+        K, dist: intrinsics as :func:`layout_residual_px` (recommended: the residual of the right layout
+            is then the corner noise, not the lens distortion).
         camera_names: C names for the per-camera residuals.
         source: where the board spec comes from (for messages).
         ratio, max_rel_residual: see :data:`PATTERN_RATIO`, :data:`MAX_REL_RESIDUAL`.
@@ -309,8 +321,9 @@ def detect_board_pattern(
         the :class:`BoardPattern`.
 
     Raises:
-        InputError: neither layout fits (residual above ``max_rel_residual`` marker sides): names the
-            board keys of ``source`` to check.
+        InputError: neither layout fits (median residual above ``max_rel_residual`` marker sides) in any
+            camera: names the board keys of ``source`` to check. Cameras that fit no layout while others
+            do are listed in ``misfit_cameras`` instead.
     """
     s = check_shape(corners, "F C M 4 2", "corners", {"M": len(board.marker_ids)})
     names = list(camera_names) if camera_names is not None else [f"camera {j}" for j in range(s["C"])]
@@ -325,26 +338,33 @@ def detect_board_pattern(
         c = np.asarray(corners, np.float64)
         side = float(np.nanmedian(np.linalg.norm(np.roll(c, -1, axis=-2) - c, axis=-1))) \
             if np.isfinite(c).any() else float("nan")
-    n_views = int(np.isfinite(res["new"]).sum())
     declared = bool(board.legacy)
+    # cameras whose views fit a layout at all (a camera filming something else must not decide, nor fail the run)
+    fit_cam = np.array([min(cam["new"][n], cam["legacy"][n]) <= max_rel_residual * side for n in names])
+    misfit = [n for n, ok, v in zip(names, fit_cam, cam["new"].values()) if not ok and np.isfinite(v)]
+    use = {k: v[:, fit_cam] for k, v in res.items()}
+    n_views = int(np.isfinite(use["new"]).sum())
+    if n_views == 0 and not misfit:
+        return BoardPattern(declared, declared, differ, False, med, cam, 0, side, [])
     if n_views == 0:
-        return BoardPattern(declared, declared, differ, False, med, cam, 0, side)
-    best = min(med, key=med.get)
-    if med[best] > max_rel_residual * side:
         layouts = "neither the new nor the legacy layout" if differ else "the layout"
         raise InputError(
             f"{source}: the board spec does not match what the board videos show: the detected markers fit "
             f"{layouts} of a {board.squares_x}x{board.squares_y}-square board with {board.square_mm:g} mm squares "
-            f"and {board.marker_mm:g} mm markers ({board.dictionary}): median homography residual "
-            f"{med[best]:.1f} px = {100 * med[best] / side:.0f}% of a marker side ({side:.0f} px) over {n_views} "
-            "views; check the board keys squares_x, squares_y (squares, not markers or inner corners), "
-            "square_mm and marker_mm against the printed board")
+            f"and {board.marker_mm:g} mm markers ({board.dictionary}) in any camera: median homography residual "
+            f"{min(med.values()):.1f} px = {100 * min(med.values()) / side:.0f}% of a marker side ({side:.0f} px) "
+            f"over {int(np.isfinite(res['new']).sum())} views; check the board keys squares_x, squares_y "
+            "(squares, not markers or inner corners), square_mm and marker_mm against the printed board")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = {k: float(np.nanmedian(v)) for k, v in use.items()}
+    best = min(med, key=med.get)
     if not differ:
-        return BoardPattern(declared, declared, False, True, med, cam, n_views, side)
+        return BoardPattern(declared, declared, False, True, med, cam, n_views, side, misfit)
     other = "legacy" if best == "new" else "new"
     decided = med[other] >= ratio * med[best]
     legacy = (best == "legacy") if decided else declared
-    return BoardPattern(legacy, declared, True, decided, med, cam, n_views, side)
+    return BoardPattern(legacy, declared, True, decided, med, cam, n_views, side, misfit)
 
 
 def _detect_ids(gray: np.ndarray, dictionary: str) -> np.ndarray:

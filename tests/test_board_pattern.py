@@ -79,6 +79,17 @@ def test_the_wrong_legacy_value_is_detected_and_said(printed_legacy, legacy_vide
     assert ok.legacy is printed_legacy and not ok.changed and "confirmed" in ok.message()
 
 
+def test_a_camera_filming_something_else_is_left_out(legacy_video):
+    _, frames = legacy_video
+    c = _corners(frames, BOARD)
+    other = c[:, :, np.random.default_rng(0).permutation(40)]       # markers where the board has none
+    pat = detect_board_pattern(np.concatenate([c, other, other], 1), BOARD, [K] * 3, [DIST] * 3, ["a", "b", "c"])
+    assert pat.legacy and pat.decided and pat.misfit_cameras == ["b", "c"]
+    assert "'b', 'c'" in pat.message() and pat.n_views == 6
+    with pytest.raises(InputError, match="in any camera"):
+        detect_board_pattern(other, BOARD, [K], [DIST])
+
+
 def test_raw_pixels_still_tell_the_layouts_apart(legacy_video):
     _, frames = legacy_video
     pat = detect_board_pattern(_corners(frames, BOARD), BOARD)          # no intrinsics: distortion stays in

@@ -13,9 +13,10 @@ calibration (:func:`calibration_coverage`, kept in :attr:`Intrinsics.coverage`):
 * **distortion terms chosen on held-out views**: k1k2, k1k2k3, k1k2p1p2 and
   k1k2p1p2k3 (OpenCV's default five) are each fitted on all but one fold of
   the views and scored by the RMS reprojection of the held-out views (their
-  pose by ``cv2.solvePnP`` with the fitted model); the fewest terms within
-  ``HELDOUT_TOLERANCE`` of the best held-out RMS win. A k3 fitted to central
-  views only does not generalise and is dropped;
+  pose by ``cv2.solvePnP`` with the fitted model); a model with more terms is
+  kept only when its held-out RMS is ``HELDOUT_TOLERANCE`` below that of every
+  simpler one. A k3 fitted to central views only does not generalise and is
+  dropped; a true k3 is kept (simulated k3 = 0.02: held-out 0.139 vs 0.777 px);
 * **coverage**: checkerboard corners per image region (a ``grid`` of regions);
 * **uncertainty where the board was not**: bootstrap over views (resample the
   views with replacement, refit with the chosen terms); the spread (RMS, px) of
@@ -69,7 +70,9 @@ __all__ = ["Intrinsics", "CalibrationCoverage", "find_chessboard", "select_views
 #: RMS reprojection error (px) above which calibration warns.
 DEFAULT_RMS_WARN_PX = 1.0
 
-#: Bootstrap spread (px) at an image corner or edge midpoint above which calibration warns.
+#: Bootstrap spread (px) at an image corner or edge midpoint above which calibration warns. Half the 2 px that
+#: matter: on simulated views the spread at the image corners was 0.7-9x the true error there (1.3-6.5x on
+#: central views; ``experiments/calib_video.py --coverage``).
 DEFAULT_SPREAD_WARN_PX = 1.0
 
 #: Distortion models tried by held-out validation, fewest terms first: name → ``cv2.calibrateCamera`` flags.
