@@ -12,7 +12,8 @@ nearly the same translation (0.13 mm apart in the median, 0.5 mm at most, on the
 the centre hardly depends on the solution choice; the choice used here is that
 of Algorithms 1 and 2 (:func:`tensorhand.engine.prepare`, without the fused prediction stage the default engine adds
 for the entries they leave undecided, which would need the whole fused fit again), undecided entries taking
-solution 0.
+solution 0. With the engine's result in memory (``process``), :func:`export_data_from_engine` uses the engine's
+final choices instead.
 
 Files (``STEM`` = the method, plus ``_butter6hz`` etc. with a filter): ``STEM.c3d`` (markers and angles),
 ``STEM.mot`` (angles), ``markers[_butter6hz].trc`` (markers); written as one output set
@@ -36,6 +37,7 @@ from ..errors import InputError
 from ..filtering import FilterSpec, butterworth_sos, filter_series, parse_filter
 
 __all__ = ["FORMATS", "ExportData", "marker_centres", "markers_from_detections", "load_export_data",
+           "export_data_from_engine",
            "output_names", "write_export_files", "write_exports", "export_result", "parse_formats"]
 
 #: Export formats (``all`` = every one).
@@ -232,16 +234,54 @@ def load_export_data(result_dir: str | os.PathLike, method: str = "fused", layou
         if rig_p.exists():
             r = load_rig(rig_p)
             data.camera_names, data.reference_camera = list(r.cameras), r.reference_camera
-    if spec is not None or fill_gaps:
-        data.angles, rep = filter_series(data.angles, fps, spec, fill_gaps, fill_method)
-        data.angles = np.where(data.defined[None], data.angles, np.nan)
-        if data.markers is not None:
-            data.markers, rep_m = filter_series(data.markers, fps, spec, fill_gaps, fill_method)
-            spread_ok = np.isfinite(data.markers).all(-1)
-            data.marker_spread = np.where(spread_ok, np.nan_to_num(data.marker_spread), np.nan)
-            rep = {**rep, "markers": {k: rep_m[k] for k in ("filled_samples", "short_run_samples")}}
-        data.processing = rep
+    return _process(data, spec, fill_gaps, fill_method)
+
+
+def _process(data: ExportData, spec: FilterSpec | None, fill_gaps: int, fill_method: str) -> ExportData:
+    """Gap filling and filtering of the angles and markers (in place; the report in ``data.processing``)."""
+    if spec is None and not fill_gaps:
+        return data
+    data.angles, rep = filter_series(data.angles, data.fps, spec, fill_gaps, fill_method)
+    data.angles = np.where(data.defined[None], data.angles, np.nan)
+    if data.markers is not None:
+        data.markers, rep_m = filter_series(data.markers, data.fps, spec, fill_gaps, fill_method)
+        spread_ok = np.isfinite(data.markers).all(-1)
+        data.marker_spread = np.where(spread_ok, np.nan_to_num(data.marker_spread), np.nan)
+        rep = {**rep, "markers": {k: rep_m[k] for k in ("filled_samples", "short_run_samples")}}
+    data.processing = rep
     return data
+
+
+def export_data_from_engine(result: Any, reference_camera: str, method: str = "fused",
+                            filter_spec: str | FilterSpec | None = None, fill_gaps: int = 0,
+                            fill_method: str = "pchip") -> ExportData:
+    """:class:`ExportData` from an in-memory :class:`~tensorhand.engine.EngineResult` (what ``process`` has).
+
+    The marker centres use the engine's final solution choices (``result.session``; with the fused prediction
+    stage when it ran), so nothing is recomputed; the angles are ``result.angles`` (raw ``angle_deg``).
+
+    Raises:
+        InputError: ``method`` not in the result, bad filter spec (naming the option).
+    """
+    from ..engine import selected
+
+    spec = parse_filter(filter_spec) if filter_spec is not None else None
+    st, lay = result.session, result.layout
+    F = int(st.corners.shape[0])
+    joints = [j.name for j in lay.joints]
+    angles, defined, variant = _angles_block(result.angles, method, joints, F, "the engine's result")
+    if spec is not None:
+        butterworth_sos(spec, st.fps)
+    _, t, _ = selected(st)
+    valid = st.visible & st.registered[None, :, None]
+    c, sp, _ = marker_centres(t, valid, st.R_cam, st.T_cam)
+    frames = np.arange(F)
+    data = ExportData(fps=float(st.fps), frames=frames, time_s=frames / float(st.fps), joints=joints, angles=angles,
+                      defined=defined, method=method, variant=variant, handedness=lay.handedness,
+                      marker_ids=list(st.marker_ids), markers=c.cpu().numpy(), marker_spread=sp.cpu().numpy(),
+                      marker_cameras=valid.permute(0, 2, 1).cpu().numpy(), camera_names=list(st.camera_names),
+                      reference_camera=str(reference_camera))
+    return _process(data, spec, fill_gaps, fill_method)
 
 
 def _stem(data: ExportData) -> str:

@@ -117,3 +117,24 @@ def test_markers_need_detections(sim_result, tmp_path):
     assert [p.name for p in export_result(only, "mot")] == ["fused.mot"]  # angles alone need no detections
     with pytest.raises(InputError, match="RESULT_DIR"):
         export_result(tmp_path / "missing", "mot")
+
+
+def test_from_the_engine_in_memory_equals_the_result_folder(sim_result, tmp_path):
+    """export_data_from_engine (process's path: the engine's final choices) against load_export_data (the result
+    folder, Algorithms 1-2 choices recomputed): same angles; marker centres equal up to the solution choice."""
+    from tensorhand.engine import EngineOptions, run_engine
+    from tensorhand.export import export_data_from_engine, load_export_data, write_export_files
+    from tensorhand.io import load_detections, load_rig
+    from tensorhand.layout import load_layout
+
+    sim, res = sim_result
+    det, rig = load_detections(res / "detections.npz"), load_rig(res / "rig.json")
+    eng = run_engine(det, rig, load_layout("right_hand"), EngineOptions(progress=False))
+    a = export_data_from_engine(eng, rig.reference_camera, "fused", "butterworth:6")
+    b = load_export_data(res, "fused", filter_spec="butterworth:6")
+    np.testing.assert_allclose(a.angles, b.angles, atol=1e-9, equal_nan=True)
+    np.testing.assert_array_equal(np.isnan(a.markers), np.isnan(b.markers))
+    assert np.nanmax(np.abs(a.markers - b.markers)) < 0.5  # the two IPPE solutions' translations differ < 0.5 mm
+    assert a.camera_names == b.camera_names and a.reference_camera == b.reference_camera
+    paths = write_export_files(a, tmp_path, ["mot", "trc"])
+    assert [p.name for p in paths] == ["fused_butter6hz.mot", "markers_butter6hz.trc"]
