@@ -214,3 +214,25 @@ def test_report_from_a_staging_folder_names_the_final_one(rendered_result, tmp_p
     fs = cv2.FileStorage(str(rendered_result / "intrinsics" / "cam0.yaml"), cv2.FILE_STORAGE_READ)
     assert f"{fs.getNode('rms').real():.3f}" in text.split('id="intrinsics"', 1)[1].split("</section>", 1)[0]
     fs.release()
+
+
+def test_optional_correlation_curve_and_checkerboard_coverage(rendered_result, tmp_path):
+    """Inputs the report shows when a result has them: a cross-correlation curve per camera in sync.json
+    (``correlation: {lag_s, value}``) and the checkerboard corners of a calibration
+    (``intrinsics/<camera>.coverage.json``: ``{"corners_px": [[x, y], ...]}``)."""
+    d = tmp_path / "r"
+    shutil.copytree(rendered_result, d, ignore=shutil.ignore_patterns("work"))
+    html0 = render_html(gather_report(d))
+    assert 'id="plot-sync-correlation"' not in html0 and 'id="plot-intrinsics-coverage"' not in html0
+    sync = json.loads((d / "sync.json").read_text())
+    lag = np.linspace(-0.5, 0.5, 101)
+    sync["hand"]["cameras"]["cam0"]["correlation"] = {"lag_s": lag.tolist(), "value": np.exp(-lag ** 2).tolist()}
+    (d / "sync.json").write_text(json.dumps(sync))
+    pts = [[10.0, 20.0], [900.0, 500.0], [480.5, 270.25]]
+    (d / "intrinsics" / "cam0.coverage.json").write_text(json.dumps({"corners_px": pts}))
+    g = gather_report(d)
+    assert g["sync"]["kinds"]["hand"]["cameras"]["cam0"]["correlation"]["lag_s"] == lag.tolist()
+    assert g["sync"]["kinds"]["hand"]["cameras"]["cam2"]["correlation"] is None
+    assert g["intrinsics"]["cameras"]["cam0"]["coverage"] == pts
+    html = render_html(g)
+    assert 'id="plot-sync-correlation"' in html and 'id="plot-intrinsics-coverage"' in html
