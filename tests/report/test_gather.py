@@ -236,3 +236,23 @@ def test_optional_correlation_curve_and_checkerboard_coverage(rendered_result, t
     assert g["intrinsics"]["cameras"]["cam0"]["coverage"] == pts
     html = render_html(g)
     assert 'id="plot-sync-correlation"' in html and 'id="plot-intrinsics-coverage"' in html
+
+
+def test_problems_grouped_by_stage(rendered_result, tmp_path):
+    d = tmp_path / "r"
+    shutil.copytree(rendered_result, d, ignore=shutil.ignore_patterns("work"))
+    rep = json.loads((d / "process_report.json").read_text())
+    rep["problems"] = [
+        {"stage": "sync-hand", "message": "camera 'cam2': low confidence 1.15 < 2", "camera": "cam2",
+         "file": "videos/cam2_hand.mp4", "fatal": False},
+        {"stage": "outcome", "message": "method pos: 61.3 % NaN", "camera": None, "file": None, "fatal": True},
+        {"stage": "sync-hand", "message": "camera 'cam0': low confidence 1.01 < 2", "camera": "cam0",
+         "file": None, "fatal": False}]
+    rep["partial"] = True
+    (d / "process_report.json").write_text(json.dumps(rep))
+    g = gather_report(d)
+    assert [p["camera"] for p in g["process"]["problems_by_stage"]["sync-hand"]] == ["cam2", "cam0"]
+    assert g["process"]["problems_by_stage"]["outcome"][0]["fatal"] and g["process"]["partial"]
+    sec = render_html(g).split('<section id="problems"', 1)[1].split("</section>", 1)[0]
+    assert "sync-hand (2)" in sec and "outcome (1, 1 fatal)" in sec and '<tr class="fatal">' in sec
+    assert "camera &#x27;cam2&#x27;: low confidence 1.15 &lt; 2" in sec  # escaped, not raw HTML
