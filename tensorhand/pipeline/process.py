@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from ..board import check_board_video, detect_board_pattern
 from ..errors import InputError
 from ..io import CameraModel, Rig, save_detections, save_rig
 from ..io.outputs import PROCESS_FILES, OutputSet, describe_os_error, output_dir, write_json
@@ -63,6 +64,7 @@ from ..problems import (
     OutcomeError, Problem, Problems, check_angles, check_cameras_left, check_detections, check_registration,
     check_zero_window,
 )
+from ..video.intrinsics import intrinsics_coverage_warnings
 from ..video.media import probe_video
 from ..video.session import Session, load_session
 from .board_refine import jax_compilation_cache, refine_board_rig
@@ -206,6 +208,8 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
     det_b = None
     subframe: dict[str, Any] = {}
     if off_b:
+        for n in off_b:  # the board spec against a few raw frames (IDs, dictionary): InputError naming the key
+            check_board_video(board_videos[n], sess.board, n, source=str(sess.source))
         det_b = detect_videos("board", board_videos, off_b, sess.board.marker_ids, sess.board.dictionary, sess,
                               out, opt, problems)
         subframe["board"] = resample_subframe(det_b, rep_b, opt)
@@ -225,6 +229,8 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
 
         eopt = dataclasses.replace(eopt, overrides=load_overrides(
             opt.overrides_file, det_h.camera_names, det_h.marker_ids.tolist(), det_h.shape[0]))
+    for j, n in enumerate(det_h.camera_names):  # hand markers where the checkerboard never reached
+        problems.extend(intrinsics_coverage_warnings(intr[n], det_h.corners[:, j].reshape(-1, 2), n))
     subframe["hand"] = resample_subframe(det_h, rep_h, opt)
     save_detections(stage("detections.npz"), det_h)
     timings["detection_s"] = time.perf_counter() - t2
@@ -233,24 +239,33 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
     t3 = time.perf_counter()
     board_report: dict[str, Any] = {}
     rig = rig0
+    board = sess.board
     if det_b is not None:
         bfiles = {n: str(sess.cameras[n].board_video) for n in det_b.camera_names}
+        pattern = detect_board_pattern(det_b.corners, sess.board, [rig0.cameras[n].K for n in det_b.camera_names],
+                                       [rig0.cameras[n].dist for n in det_b.camera_names], det_b.camera_names,
+                                       str(sess.source))
+        board = dataclasses.replace(sess.board, legacy=pattern.legacy)  # the layout the board videos show
+        log(opt.progress, pattern.message(str(sess.source)))
+        if pattern.changed or not pattern.decided or pattern.misfit_cameras:
+            problems.add("board", None, pattern.message(str(sess.source)))
         try:
             with problems.capture("board", det_b.camera_names, bfiles, file_label="board video"):
-                rig, board_report = calibrate_rig_from_board(det_b, rig0, sess.board)
+                rig, board_report = calibrate_rig_from_board(det_b, rig0, board)
+            board_report["pattern"] = pattern.to_dict()
         except InputError as e:  # e.g. no camera saw the board at all: the outcome check below decides
             problems.add("board", None, f"{e}; no camera registered")
             det_b, rig, board_report = None, rig0, {"error": str(e), "rig_used": None}
     if det_b is not None:
         save_rig(stage("rig_closed_form.json"), rig)
-        write_json(stage("board.json"), dataclasses.asdict(sess.board))
+        write_json(stage("board.json"), dataclasses.asdict(board))
         timings["board_closed_form_s"] = time.perf_counter() - t3
         board_report["rig_used"] = "closed_form"
         if opt.refine:
             log(opt.progress, "board bundle adjustment")
             jax_compilation_cache(out / "work" / "jax_cache")
             with problems.capture("board-refine", det_b.camera_names, bfiles):
-                rig, board_report["bundle_adjustment"], found = refine_board_rig(det_b, rig, sess.board,
+                rig, board_report["bundle_adjustment"], found = refine_board_rig(det_b, rig, board,
                                                                                 max_steps=opt.refine_max_steps)
             for cam, msg in found:
                 problems.add("board-refine", cam, msg, bfiles.get(cam) if cam else None)
