@@ -42,10 +42,12 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_
 
 from ._checks import check_shape
 from .errors import InputError
-from .intercalib import kabsch, to_reference
+from .geometry.rotations import kabsch
+from .intercalib import to_reference
 from .io.detections import Detections
 from .io.rig import CameraModel, Rig
 from .pose import solve_visible_poses
+from .rig_tensors import rig_tensors
 
 __all__ = ["RigCheck", "marker_positions", "camera_estimates", "check_rig", "check_rig_on_detections",
            "recalibrated_rig", "ROTATION_FLOOR_DEG", "TRANSLATION_FLOOR_MM"]
@@ -321,7 +323,7 @@ def check_rig_on_detections(det: Detections, rig: Rig, marker_ids: Sequence[int]
     if marker_ids is not None:
         slot = {int(m): i for i, m in enumerate(det.marker_ids)}
         corners = corners[:, :, [slot[int(m)] for m in marker_ids if int(m) in slot]]
-    rt = rig.tensors(names)
+    rt = rig_tensors(rig, names)
     pos, vis = marker_positions(corners, rt.K.to(dev), rt.dist.to(dev), rt.size_factor.to(dev), rig.marker_size_mm)
     return check_rig(pos, vis, rt.R.to(dev), rt.T.to(dev), rt.has_extrinsics.to(dev), int(rt.reference), names,
                      **kwargs)
@@ -345,9 +347,12 @@ def recalibrated_rig(rig: Rig, check: RigCheck, cameras: Sequence[str] | None = 
 
     def put(n, Rn, Tn):
         c = cams[n]
+        before = {"R_to_ref": np.asarray(c.R_to_ref).tolist(), "T_to_ref": np.asarray(c.T_to_ref).tolist()} \
+            if c.has_extrinsics else None
         cams[n] = CameraModel(n, c.K, c.dist, c.width, c.height, np.asarray(Rn, np.float64),
                               np.asarray(Tn, np.float64), c.marker_size_mm,
-                              {**c.extra, "extrinsics_from": "hand session (tensorhand.rigcheck)"})
+                              {**c.extra, "extrinsics_from": "hand session (tensorhand.rigcheck)",
+                               "extrinsics_before_recalibration": before})
 
     for n in todo:
         if n not in idx or not np.isfinite(check.R_est[idx[n]].cpu().numpy()).all():

@@ -16,6 +16,7 @@ from tensorhand.engine import EngineOptions, run_engine
 from tensorhand.errors import InputError
 from tensorhand.io.rig import CameraModel, Rig
 from tensorhand.rigcheck import check_rig, check_rig_on_detections, marker_positions, recalibrated_rig
+from tensorhand.rig_tensors import rig_tensors
 from tensorhand.synth import SimConfig, simulate_session
 
 AXIS = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
@@ -23,7 +24,7 @@ AXIS = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
 
 @pytest.fixture(scope="module")
 def sim():
-    return simulate_session(SimConfig(n_frames=150, seed=1))
+    return simulate_session(SimConfig(n_frames=100, seed=1))
 
 
 def bumped(rig: Rig, name: str, deg: float = 3.0, shift_mm=(0.0, 0.0, 0.0)) -> Rig:
@@ -121,7 +122,7 @@ def test_recalibrated_reference_re_expresses_the_others(sim):
 
 def test_degenerate_inputs_give_nan_not_errors(sim):
     """A camera that shares nothing with the others has no estimate (NaN) and is never flagged."""
-    rt = sim.rig.tensors(sim.detections.camera_names)
+    rt = rig_tensors(sim.rig, sim.detections.camera_names)
     pos, vis = marker_positions(torch.as_tensor(sim.detections.corners[:20]), rt.K, rt.dist, rt.size_factor,
                                 sim.rig.marker_size_mm)
     vis = vis.clone()
@@ -130,3 +131,54 @@ def test_degenerate_inputs_give_nan_not_errors(sim):
     assert int(chk.n_frames[0]) == 0 and torch.isnan(chk.R_est[0]).all() and not bool(chk.flagged[0])
     with pytest.raises(InputError, match="cam0"):
         recalibrated_rig(sim.rig, chk, ["cam0"])
+
+
+def test_angles_cli_reports_and_recalibrates(sim, tmp_path, capsys):
+    import json
+
+    from tensorhand.cli import main
+    from tensorhand.io import save_detections, save_rig
+
+    save_detections(tmp_path / "det.npz", sim.detections)
+    save_rig(tmp_path / "bumped.json", bumped(sim.rig, "cam1", 3.0))
+    args = ["angles", str(tmp_path / "det.npz"), "--rig", str(tmp_path / "bumped.json"), "--paper", "--methods",
+            "orient_mat"]   # the cheapest engine run: the check and the rerun are what is tested here
+    assert main(args + ["--out", str(tmp_path / "plain")]) == 0
+    out = capsys.readouterr().out
+    assert "problem [rig-check]: camera 'cam1'" in out and "--recalibrate-from-hand" in out
+    plain = json.loads((tmp_path / "plain" / "selection.json").read_text())["rig_check"]
+    assert plain["flagged"] == ["cam1"] and plain["recalibrated"] == []
+    assert main(args + ["--out", str(tmp_path / "fixed"), "--recalibrate-from-hand"]) == 0
+    fixed = json.loads((tmp_path / "fixed" / "selection.json").read_text())["rig_check"]
+    assert fixed["recalibrated"] == ["cam1"] and fixed["after_recalibration"]["flagged"] == []
+    R = np.asarray(fixed["rig"]["cameras"]["cam1"]["R_to_ref"])
+    assert rot_err_deg(R, sim.rig.cameras["cam1"].R_to_ref) < 0.5
+
+
+def test_camera_summary_table():
+    from tensorhand.pipeline.camera_checks import camera_summary_table
+
+    check = {"cameras": {"cam0": {"flagged": False, "rotation_change_deg": 0.12, "translation_change_mm": 0.4,
+                                  "n_frames": 90},
+                         "cam1": {"flagged": True, "rotation_change_deg": 2.98, "translation_change_mm": 0.3,
+                                  "n_frames": 150}},
+             "recalibrated": []}
+    txt = camera_summary_table(
+        ["cam0", "cam1"], "cam0",
+        intrinsics={"cam0": {"rms_px": 0.091, "n_views": 40, "coverage_fraction": 0.25,
+                            "uncertainty_corners_px": 514.0}, "cam1": {"rms_px": 0.0, "n_views": 0}},
+        board={"cam1": {"mean_mm": 1.44, "sd_mm": 0.82, "mean_deg": 1.85, "sd_deg": 1.59}},
+        sync={"cam0": {"offset_frames": 0.0, "reference": True}, "cam1": {"offset_frames": 12.37, "confidence": 8.2}},
+        rig_check=check,
+        problems=[{"stage": "rig-check", "camera": "cam1", "message": "moved"},
+                  {"stage": "board", "camera": None, "message": "pattern"}])
+    lines = txt.splitlines()
+    assert lines[0].split()[0] == "camera" and len(lines) == 4
+    assert "0.091" in lines[1] and "25" in lines[1] and "5.1e+02" in lines[1] and "ref" in lines[1]
+    assert lines[2].split()[1] == "given"
+    assert "1.44 ± 0.82" in lines[2] and "1.85 ± 1.59" in lines[2] and "12.37" in lines[2] and "8.2" in lines[2]
+    assert "2.98" in lines[2] and "MOVED?" in lines[2] and lines[2].rstrip().endswith("1")
+    assert lines[3].startswith("problems found: 2 (rig-check: 1, board: 1)")
+    check["recalibrated"] = ["cam1"]
+    assert "RECALIBRATED" in camera_summary_table(["cam0", "cam1"], "cam0", rig_check=check)
+    assert camera_summary_table(["cam0"], "cam0").endswith("problems found: none")

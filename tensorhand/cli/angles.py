@@ -118,6 +118,10 @@ def add_engine_options(p: argparse.ArgumentParser, layout: bool = True, chunks: 
                         "compile of ~30-60 s, cached)")
     p.add_argument("--threads", type=int_range(0), default=0,
                    help="torch CPU threads (default: torch's, = cores); 1 is faster on a busy shared machine")
+    p.add_argument("--recalibrate-from-hand", action="store_true",
+                   help="re-estimate from the hand markers (the other cameras fixed) the extrinsics of every camera "
+                        "whose rig disagrees with the others beyond its noise, and rerun the engine with them "
+                        "(default: such cameras are only reported)")
     p.add_argument("--allow-partial", action="store_true",
                    help="write the outputs even when the result is mostly unusable (no marker detected, no camera "
                         "beyond the reference registered, a method more than half NaN); default: exit with 2 and "
@@ -187,6 +191,17 @@ def run(args: argparse.Namespace) -> int:
             problems.add("output", None, note)
         with problems.capture("engine", det.camera_names):
             res = run_engine(det, rig, layout, eopt, source=src)
+        if not fatal and len(det.camera_names) > 2:  # the rig against the hand session (tensorhand.rigcheck)
+            from ..pipeline.camera_checks import hand_rig_check
+
+            check, recal = hand_rig_check(det, rig, layout.marker_ids, problems, args.recalibrate_from_hand)
+            if recal is not None:
+                with problems.capture("engine", det.camera_names):
+                    res = run_engine(det, recal, layout, eopt, source=src)
+                from ..io.rig import rig_to_dict
+
+                check["rig"] = rig_to_dict(recal)  # the recalibrated rig, in selection.json (rig.json format)
+            res.selection_report["rig_check"] = check
         if spec is not None or getattr(args, "fill_gaps", 0):  # raw angle_deg kept, angle_filtered_deg added
             res.angles, res.selection_report["filter"] = filter_angles_table(res.angles, det.fps, spec,
                                                                              args.fill_gaps)

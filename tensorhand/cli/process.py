@@ -63,11 +63,13 @@ def run(args: argparse.Namespace) -> int:
                                                    relative_window=args.subpix_window,
                                                    corner_refinement=corners),
                          refine=args.refine, subframe=args.subframe, allow_partial=args.allow_partial,
-                         overrides_file=args.overrides)
+                         overrides_file=args.overrides, recalibrate_from_hand=args.recalibrate_from_hand)
     rep = process_session(args.session, args.out, opt)
     print(f"tensorhand process: {rep['n_frames']} frames, cameras {rep['cameras']}, "
           f"offsets {json.dumps(rep['offsets'])}")
     print_problems("process", rep["problems"])
+    if rep.get("camera_table"):
+        print(rep["camera_table"])
     if rep.get("partial"):
         print("tensorhand process: wrote a partial result (--allow-partial): see the errors above")
     print(f"tensorhand process: rig from the board: {rep.get('rig_used') or 'none'}")

@@ -39,6 +39,9 @@ class ProcessOptions:
             in the report's problems with ``fatal: true``.
         max_nan_fraction: the largest fraction of NaN (joint, dof, frame) values a
             method may have before the outcome check fails.
+        recalibrate_from_hand: re-estimate the extrinsics of every camera the hand-session check
+            flags (:mod:`tensorhand.rigcheck`; the other cameras fixed) and rerun the engine with them;
+            ``rig.json`` is then that rig. Off: flagged cameras are only reported.
         overrides_file: the manual-override CSV ``engine.overrides`` was read from: read
             again once the detections are known, so that its cameras, markers and
             frames are checked against them (errors name the file and line).
@@ -60,6 +63,7 @@ class ProcessOptions:
     allow_partial: bool = False
     max_nan_fraction: float = MAX_NAN_FRACTION
     overrides_file: str | os.PathLike | None = None
+    recalibrate_from_hand: bool = False
 
     def validate(self) -> None:
         """InputError naming the option for values no run can use."""

@@ -68,6 +68,7 @@ from ..video.intrinsics import intrinsics_coverage_warnings
 from ..video.media import probe_video
 from ..video.session import Session, load_session
 from .board_refine import jax_compilation_cache, refine_board_rig
+from .camera_checks import board_residuals, camera_summary_table, hand_rig_check, intrinsics_table, sync_summary
 from .frontend import check_videos, detect_videos, log, resample_subframe, session_intrinsics, sync_videos
 from .options import ProcessOptions
 
@@ -287,10 +288,19 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
 
     # 5. engine
     t4 = time.perf_counter()
+    engine_rig = Rig(rig.reference_camera, rig.marker_size_mm, {n: rig.cameras[n] for n in hand_cams}, rig.extra)
     with problems.capture("engine", hand_cams):
-        result = run_engine(det_h, Rig(rig.reference_camera, rig.marker_size_mm,
-                                       {n: rig.cameras[n] for n in hand_cams}, rig.extra), layout, eopt,
-                            source=str(out / "detections.npz"))
+        result = run_engine(det_h, engine_rig, layout, eopt, source=str(out / "detections.npz"))
+    rig_check: dict[str, Any] = {}
+    if not fatal and len(hand_cams) > 2:  # 5b. the rig against the hand session (rigcheck, issue 15 item 4)
+        rig_check, recal = hand_rig_check(det_h, engine_rig, layout.marker_ids, problems, opt.recalibrate_from_hand)
+        if recal is not None:
+            log(opt.progress, f"engine again with {rig_check['recalibrated']} re-estimated from the hand session")
+            rig = Rig(rig.reference_camera, rig.marker_size_mm, {**rig.cameras, **recal.cameras},
+                      {**rig.extra, **recal.extra})
+            save_rig(stage("rig.json"), rig)
+            with problems.capture("engine", hand_cams):
+                result = run_engine(det_h, recal, layout, eopt, source=str(out / "detections.npz"))
     if not fatal:  # (with nothing detected, every method is NaN: said once already)
         outcome += check_angles(result.angles, opt.max_nan_fraction,
                                 result.selection_report.get("undecided_fraction"))
@@ -317,8 +327,12 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
         "rig_used": board_report.get("rig_used"),
         "detected_entries_per_camera": {n: int(vis[:, j].sum()) for j, n in enumerate(det_h.camera_names)},
         "problems": problems.as_dicts(), "suppressed_library_warnings": problems.suppressed,
-        "partial": bool(outcome), "timings": timings, "files": files,
+        "partial": bool(outcome), "timings": timings, "files": files, "rig_check": rig_check,
     }
+    report["camera_table"] = camera_summary_table(
+        det_h.camera_names, ref, intrinsics=intrinsics_table(intr),
+        board=board_residuals(board_report), sync=sync_summary(rep_h, off_h), rig_check=rig_check,
+        problems=report["problems"])
     write_json(stage("process_report.json"), report)
     oset.commit()
     return report
