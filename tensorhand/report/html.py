@@ -120,6 +120,10 @@ def _summary(d: dict) -> str:
         rows.append(("fps", fmt(a.get("fps"), 3)))
         rows.append(("methods", ", ".join(a["methods"])))
     body = _table(("", "value"), rows, left=2)
+    if p and p.get("partial"):
+        n_fatal = sum(i["fatal"] for items in p["problems_by_stage"].values() for i in items)
+        body = (f'<p class="bad">Partial result (written with --allow-partial): {n_fatal} failed outcome '
+                f'check{"" if n_fatal == 1 else "s"}, see <a href="#problems">Problems by stage</a>.</p>') + body
     found = [n for n, ok in d["files"].items() if ok]
     missing = [n for n, ok in d["files"].items() if not ok]
     body += f'<p class="note">Files read: {_e(", ".join(found))}'

@@ -253,6 +253,8 @@ def test_problems_grouped_by_stage(rendered_result, tmp_path):
     g = gather_report(d)
     assert [p["camera"] for p in g["process"]["problems_by_stage"]["sync-hand"]] == ["cam2", "cam0"]
     assert g["process"]["problems_by_stage"]["outcome"][0]["fatal"] and g["process"]["partial"]
-    sec = render_html(g).split('<section id="problems"', 1)[1].split("</section>", 1)[0]
+    html = render_html(g)
+    assert "Partial result (written with --allow-partial): 1 failed outcome check," in html
+    sec = html.split('<section id="problems"', 1)[1].split("</section>", 1)[0]
     assert "sync-hand (2)" in sec and "outcome (1, 1 fatal)" in sec and '<tr class="fatal">' in sec
     assert "camera &#x27;cam2&#x27;: low confidence 1.15 &lt; 2" in sec  # escaped, not raw HTML
