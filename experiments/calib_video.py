@@ -8,7 +8,8 @@ Usage: python experiments/calib_video.py RENDER_DIR [--out DIR] [--reuse]
 + 0.1 px noise; 40 views) for two cameras (960x540 f 1000 k1 -0.15 k2 0.04; 2560x1440 f 900 k1 -0.3 k2 0.1)
 and two view sets (``central``: every corner in the middle half of the image; ``spread``: board centres over
 the middle half, 35-70 % of the width): the held-out RMS of each distortion model, the chosen one, the error
-against the true model at the image corners and edge midpoints (px) of the chosen and of every model, the
+against the true model at the image corners and edge midpoints (px) of the chosen (also after the rotation that
+best aligns it with the truth over the covered regions) and of every model, the
 bootstrap spread there, the coverage fraction and the calibration's warning.
 
 Runs ``tensorhand process`` (defaults, but ``subframe=False`` so that the raw
@@ -127,6 +128,8 @@ def coverage_experiment(out: Path | None) -> dict:
             res[key] = {"views": len(pts), "wall_s": wall, "chosen": cov.distortion_model,
                         "heldout_rms_px": cov.heldout_rms, "rms_px": intr.rms,
                         "error_px": model_error_px(pr, K, d, intr.K, intr.dist).round(2).tolist(),
+                        "error_aligned_px": model_error_px(pr, K, d, intr.K, intr.dist, _probes((W, H), (8, 8))[8:][
+                            cov.counts.reshape(-1) > 0]).round(2).tolist(),
                         "error_px_per_model": per_model, "spread_px": np.round(cov.spread_px, 2).tolist(),
                         "coverage_fraction": cov.fraction, "warning": coverage_warning(cov)}
             print(key, json.dumps({k: v for k, v in res[key].items() if k != "warning"}, default=float),

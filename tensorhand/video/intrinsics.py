@@ -72,7 +72,8 @@ DEFAULT_RMS_WARN_PX = 1.0
 
 #: Bootstrap spread (px) at an image corner or edge midpoint above which calibration warns. Half the 2 px that
 #: matter: on simulated views the spread at the image corners was 0.7-9x the true error there (1.3-6.5x on
-#: central views; ``experiments/calib_video.py --coverage``).
+#: central views; ``experiments/calib_video.py --coverage``); on the renderer's checkerboard videos (30 views,
+#: 86-94 % covered) 0.10 px against a rotation-aligned true error of 0.01-0.24 px.
 DEFAULT_SPREAD_WARN_PX = 1.0
 
 #: Distortion models tried by held-out validation, fewest terms first: name → ``cv2.calibrateCamera`` flags.
@@ -356,15 +357,26 @@ def _rays(px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, 
 
 
 def model_error_px(px: np.ndarray, K_true: np.ndarray, dist_true: np.ndarray, K: np.ndarray,
-                   dist: np.ndarray) -> np.ndarray:
+                   dist: np.ndarray, align_px: np.ndarray | None = None) -> np.ndarray:
     """(P,) px: where (K, dist) puts the rays that (K_true, dist_true) sends to ``px`` (P, 2), distance from ``px``.
 
-    The error of a fitted model against a known one (renderer truth) at chosen pixels.
+    The error of a fitted model against a known one (renderer truth) at chosen pixels. With
+    ``align_px`` (Q, 2), the fitted model is first turned by the rotation that best maps its rays onto
+    the true ones at those pixels (as :func:`bootstrap_spread` does: a common rotation, ≈ a principal
+    point shift, is taken up by the extrinsics).
     """
     check_shape(px, "P 2", "px")
-    rays, _ = _rays(np.asarray(px, np.float64), np.asarray(K_true, np.float64), np.asarray(dist_true, np.float64))
-    p = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), np.asarray(K, np.float64),
-                          np.asarray(dist, np.float64))[0].reshape(-1, 2)
+    Kt, dt = np.asarray(K_true, np.float64), np.asarray(dist_true, np.float64)
+    K, dist = np.asarray(K, np.float64), np.asarray(dist, np.float64)
+    rays, _ = _rays(np.asarray(px, np.float64), Kt, dt)
+    rv = np.zeros(3)
+    if align_px is not None and len(align_px) >= 3:
+        a = np.asarray(align_px, np.float64)
+        rt, _ = _rays(a, Kt, dt)
+        rf, _ = _rays(a, K, dist)
+        rv = cv2.Rodrigues(_kabsch(rt / np.linalg.norm(rt, axis=1, keepdims=True),
+                                   rf / np.linalg.norm(rf, axis=1, keepdims=True)))[0].reshape(3)
+    p = cv2.projectPoints(rays, rv, np.zeros(3), K, dist)[0].reshape(-1, 2)
     return np.linalg.norm(p - px, axis=1)
 
 
