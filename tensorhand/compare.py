@@ -289,18 +289,20 @@ def compare_truth(angles: pd.DataFrame, truth: pd.DataFrame) -> pd.DataFrame:
     return _table(rows)
 
 
-def pair_points(angles: pd.DataFrame, a: str, b: str, truth: pd.DataFrame | None = None
+def pair_points(angles: pd.DataFrame, a: str, b: str, truth: pd.DataFrame | None = None,
+                wide: pd.DataFrame | None = None, truth_wide: pd.DataFrame | None = None
                 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Bland–Altman points per DOF, pooled over joints: ``{dof: (mean of a and b, a − b)}``.
 
     ``b`` is a series name, or ``truth:marker`` / ``truth:bone`` with ``truth`` given.
+    ``wide`` / ``truth_wide``: the tables' :func:`wide_angles` when the caller has them (many pairs).
     """
-    w = wide_angles(angles)
+    w = wide_angles(angles) if wide is None else wide
     A = _block(w, a)
     if b.startswith("truth:"):
-        if truth is None:
+        if truth is None and truth_wide is None:
             raise InputError(f"pair_points: {b} needs a truth table")
-        tw = wide_angles(truth, w.index.to_numpy())
+        tw = wide_angles(truth, w.index.to_numpy()) if truth_wide is None else truth_wide
         tn = series_names(tw)
         B = _block(tw, truth_series_for(a, tn) if b == "truth:marker" else "/".join(BONE))
     else:
@@ -328,8 +330,9 @@ def plot_bland_altman(points: dict[str, tuple[np.ndarray, np.ndarray]], path: st
     from .io._atomic import atomic_path
 
     dofs = list(points)
-    fig = Figure(figsize=(3.6 * max(len(dofs), 1), 3.2), layout="constrained")
+    fig = Figure(figsize=(3.6 * max(len(dofs), 1), 3.2))  # fixed margins: constrained layout doubles the cost
     axes = fig.subplots(1, max(len(dofs), 1), squeeze=False)[0]
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.15, top=0.82, wspace=0.3)
     for ax, d in zip(axes, dofs):
         m, diff = points[d]
         st = agreement(diff, np.zeros_like(diff))

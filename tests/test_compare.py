@@ -82,9 +82,9 @@ def angles_dir(sim_cli, tmp_path_factory) -> Path:
 def test_compare_truth_equals_an_independent_computation(sim_cli, angles_dir, tmp_path):
     out = tmp_path / "cmp"
     assert main(["compare", str(angles_dir), "--truth", str(sim_cli / "truth_angles.parquet"), "--out", str(out),
-                 "--quiet"]) == 0
+                 "--quiet", "--no-plots"]) == 0
     got = pd.read_csv(out / "compare_truth.csv")
-    assert (out / "compare.csv").is_file() and any((out / "compare_plots").glob("*.png"))
+    assert (out / "compare.csv").is_file() and (out / "compare.md").is_file()
     # independently: the engine's angles against the simulator's truth, relative to its frame 0
     est = pd.read_parquet(angles_dir / "angles.parquet")
     tr = pd.read_parquet(sim_cli / "truth_angles.parquet")
@@ -129,3 +129,13 @@ def test_compare_bad_inputs_name_the_file(tmp_path, angles_dir, capsys):
         load_truth(junk)
     assert main(["compare", str(angles_dir), "--truth", str(junk), "--out", str(tmp_path / "o")]) == 2
     assert "truth.npz" in capsys.readouterr().err
+
+
+def test_bland_altman_plot_is_written(angles_dir, tmp_path):
+    from tensorhand.compare import pair_points, plot_bland_altman
+
+    df = load_angles(angles_dir / "angles.parquet")
+    pts = pair_points(df, "orient_x/paper", "orient_mat/mean")
+    assert set(pts) == {"flex_ext", "rad_uln"} and all(len(m) == len(d) > 0 for m, d in pts.values())
+    p = plot_bland_altman(pts, tmp_path / "ba.png", "orient_x − orient_mat")
+    assert p.stat().st_size > 1000

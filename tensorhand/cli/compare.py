@@ -73,12 +73,14 @@ def run(args: argparse.Namespace) -> int:
         if not args.no_plots:
             pd_ = oset.path("compare_plots")
             pd_.mkdir()
-            names = CMP.series_names(CMP.wide_angles(angles))
+            wide = CMP.wide_angles(angles)
+            twide = CMP.wide_angles(truth, wide.index.to_numpy()) if truth is not None else None
+            names = CMP.series_names(wide)
             pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
             if truth is not None:
                 pairs += [(a, b) for a in names for b in ("truth:marker", "truth:bone")]
             for a, b in pairs:
-                pts = CMP.pair_points(angles, a, b, truth)
+                pts = CMP.pair_points(angles, a, b, truth, wide, twide)
                 if any(len(v[0]) for v in pts.values()):
                     CMP.plot_bland_altman(pts, pd_ / f"ba_{_safe(a)}_vs_{_safe(b)}.png", f"Bland–Altman: {a} − {b}")
         for n in oset.notes:
