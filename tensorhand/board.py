@@ -433,9 +433,14 @@ def check_board_images(images: "list[np.ndarray]", board: BoardSpec, source: str
     return {"frames": len(images), "markers_seen": inside, "ids_outside": outside, "dictionary": board.dictionary}
 
 
-def check_board_video(path: "str | os.PathLike", board: BoardSpec, camera: str | None = None, n_frames: int = 6,
-                      source: str = "session.yaml") -> dict:
-    """:func:`check_board_images` on ``n_frames`` evenly spaced frames of a board video (or one image file)."""
+def check_board_video(path: "str | os.PathLike", board: BoardSpec, camera: str | None = None, n_frames: int = 3,
+                      max_frames: int = 60, source: str = "session.yaml") -> dict:
+    """:func:`check_board_images` on ``n_frames`` evenly spaced frames among the first ``max_frames`` of a
+    board video (or on one image file).
+
+    The frames are decoded in order from the start: a seek in a video with few keyframes decodes from
+    the start anyway (measured: 7 s for frame 150 of a 2560×1440 rendered video on the loaded VM).
+    """
     from pathlib import Path
 
     p = Path(path)
@@ -448,14 +453,16 @@ def check_board_video(path: "str | os.PathLike", board: BoardSpec, camera: str |
     from .video.media import iter_gray_frames, probe_video
 
     info = probe_video(p, camera)
-    starts = np.unique(np.linspace(0, max(info.n_frames - 1, 0), max(1, n_frames)).round().astype(int))
+    last = max(0, min(info.n_frames, max_frames) - 1)
+    want = set(np.unique(np.linspace(0, last, max(1, n_frames)).round().astype(int)).tolist())
     frames = []
-    for s0 in starts:
-        it = iter_gray_frames(p, camera, start_frame=int(s0))
-        try:
-            frames.append(next(it)[1])
-        except StopIteration:
-            pass
-        finally:
-            it.close()
+    it = iter_gray_frames(p, camera)
+    try:
+        for i, img in it:
+            if i in want:
+                frames.append(img)
+            if i >= last:
+                break
+    finally:
+        it.close()
     return check_board_images(frames, board, source, who)

@@ -103,7 +103,7 @@ def test_wrong_squares_are_a_clear_error(legacy_video):
         detect_board_pattern(_corners(frames, swapped), swapped, K[None], DIST[None])
     fewer = BoardSpec(8, 9, 12.0, 9.0, "DICT_4X4_50")                 # 36 markers: IDs 36..39 are not its
     with pytest.raises(InputError, match=r"keys 'squares_x', 'squares_y'.*\[36, 37, 38, 39\].*8x9-square"):
-        check_board_video(path, fewer, "cam0")
+        check_board_video(path, fewer, "cam0", n_frames=6)
     assert check_board_video(path, dataclasses.replace(BOARD, legacy=True), "cam0")["ids_outside"] == []
 
 
@@ -111,8 +111,8 @@ def test_wrong_dictionary_is_a_clear_error(tmp_path):
     printed = BoardSpec(8, 10, 12.0, 9.0, "DICT_5X5_100")
     path, _ = _render(printed, tmp_path / "b5.mp4", n=3, seed=2)
     with pytest.raises(InputError, match=r"key 'dictionary'.*0 marker\(s\) of DICT_4X4_50.*DICT_5X5_50 fits"):
-        check_board_video(path, BOARD, "cam0", n_frames=3)
-    assert check_board_video(path, printed, "cam0", n_frames=3)["markers_seen"] >= 3 * 30
+        check_board_video(path, BOARD, "cam0")
+    assert check_board_video(path, printed, "cam0")["markers_seen"] >= 3 * 30
 
 
 def test_real_charuco_photo():
