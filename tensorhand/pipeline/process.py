@@ -209,8 +209,8 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
     det_b = None
     subframe: dict[str, Any] = {}
     if off_b:
-        for n in off_b:  # the board spec against a few raw frames (IDs, dictionary): InputError naming the key
-            check_board_video(board_videos[n], sess.board, n, source=str(sess.source))
+        first = ref if ref in off_b else next(iter(off_b))  # the board spec against a few raw frames of one
+        check_board_video(board_videos[first], sess.board, first, source=str(sess.source))  # camera (IDs, dictionary)
         det_b = detect_videos("board", board_videos, off_b, sess.board.marker_ids, sess.board.dictionary, sess,
                               out, opt, problems)
         subframe["board"] = resample_subframe(det_b, rep_b, opt)
