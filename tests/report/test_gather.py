@@ -258,3 +258,38 @@ def test_problems_grouped_by_stage(rendered_result, tmp_path):
     sec = html.split('<section id="problems"', 1)[1].split("</section>", 1)[0]
     assert "sync-hand (2)" in sec and "outcome (1, 1 fatal)" in sec and '<tr class="fatal">' in sec
     assert "camera &#x27;cam2&#x27;: low confidence 1.15 &lt; 2" in sec  # escaped, not raw HTML
+
+
+def test_correlation_window_keeps_the_peak():
+    from tensorhand.report.gather import correlation_window
+
+    sr, L = 8000, 16000  # lags -2 s ... 2 s
+    lag = np.arange(-L, L + 1)
+    rng = np.random.default_rng(1)
+    cc = 0.05 * rng.standard_normal(lag.size)
+    cc[L + 2345] = 1.0  # the peak at +2345 samples
+    cc[L + 2345 + 900] = 0.4  # a sidelobe inside the window
+    w = correlation_window(cc, sr, half_width_s=0.5, max_points=300)
+    assert len(w["lag_s"]) <= 300 and len(w["lag_s"]) == len(w["value"])
+    assert max(w["value"]) == 1.0 and w["lag_s"][int(np.argmax(w["value"]))] == 2345 / sr
+    assert 0.4 in w["value"]  # kept by the per-bin maximum
+    assert min(w["lag_s"]) >= 2345 / sr - 0.5 - 1e-12 and max(w["lag_s"]) <= 2345 / sr + 0.5 + 1e-12
+    assert w["lag_s"] == sorted(w["lag_s"])
+
+
+def test_correlation_of_the_rendered_audio_peaks_at_the_stored_lag(rendered_result):
+    """What the sync stage would store: GCC-PHAT of the rendered hand videos' audio, windowed; its peak is at
+    the lag sync.json holds (within a sample), and the report plots it."""
+    from tensorhand.report.gather import correlation_window
+    from tensorhand.video.media import read_audio_mono
+    from tensorhand.video.sync import gcc_phat
+
+    sync = json.loads((rendered_result / "sync.json").read_text())
+    videos = rendered_result.parent / "session" / "videos"
+    sr, ref = 8000, next(c for c, v in sync["hand"]["cameras"].items() if v.get("reference"))
+    cam = next(c for c, v in sync["hand"]["cameras"].items() if not v.get("reference"))
+    x, r = (read_audio_mono(videos / f"{c}_hand.mp4", sr) for c in (cam, ref))
+    _, _, cc = gcc_phat(x, r, max_lag=60 * sr, exclude=int(0.01 * sr))
+    w = correlation_window(cc, sr)
+    peak = w["lag_s"][int(np.argmax(w["value"]))]
+    assert abs(peak - sync["hand"]["cameras"][cam]["lag_s"]) <= 1.0 / sr
