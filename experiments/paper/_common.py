@@ -183,8 +183,9 @@ def vec_angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def flex_deg(R_prx: np.ndarray, R_dis: np.ndarray) -> np.ndarray:
-    """orient-mat flexion β of J = R_prxᵀ R_dis (tensorhand.angles.yzx_angles), degrees."""
-    from tensorhand.angles import relative_rotations, yzx_angles
+    """orient-mat flexion β of J = R_prxᵀ R_dis (tensorhand.geometry.rotations.yzx_angles), degrees."""
+    from tensorhand.angles import relative_rotations
+    from tensorhand.geometry.rotations import yzx_angles
 
     J = relative_rotations(torch.as_tensor(R_prx), torch.as_tensor(R_dis))
     return np.rad2deg(yzx_angles(J)[..., 0].numpy())
@@ -281,3 +282,16 @@ def measure_two_segments(size_mm: float, theta_deg: float, positions: np.ndarray
         out["orient_x" + name] = vec_angle_deg(Rs[:, 0, :, 0], Rs[:, 2, :, 0]).reshape(P, frames)
         out["orient_mat" + name] = flex_deg(Rs[:, 0], Rs[:, 2]).reshape(P, frames)
     return out
+
+
+def reuse_rows(path: Path, reuse: bool, **setup) -> list | None:
+    """The ``rows`` of an earlier run's JSON when ``reuse`` and its set-up keys equal ``setup``; else None."""
+    if not reuse or not path.is_file():
+        return None
+    d = json.loads(path.read_text())
+    have = {"sizes": [r["size_mm"] for r in d.get("rows", []) if "size_mm" in r],
+            "n_positions": len(d["positions"]) if "positions" in d else None}
+    have.update({k: v for k, v in d.items() if k != "rows"})
+    if any(have.get(k) != v for k, v in setup.items()):
+        return None
+    return d["rows"]

@@ -25,13 +25,17 @@ PAPER = "orient-x 90.20–92.92° (SD 1.26–2.36°); pos much worse"
 METHODS = ("pos", "orient_x", "orient_mat")
 
 
-def run(out: Path, quick: bool = False, sizes=None) -> dict:
+def run(out: Path, quick: bool = False, sizes=None, reuse: bool = False) -> dict:
+    """Measure (or, with ``reuse``, read the rows of an earlier run with the same set-up from
+    ``out/accuracy90.json``), then write the figure and the section."""
     t0 = time.perf_counter()
     sizes = sizes or ((5.0, 9.0) if quick else C.SIZES_MM)
     frames = 1 if quick else 3
     pos = C.envelope_positions(quick)
-    rows = []
-    for s in sizes:
+    rows = C.reuse_rows(out / "accuracy90.json", reuse, sizes=list(sizes), frames=frames, n_positions=len(pos))
+    todo = sizes if rows is None else ()
+    rows = [] if rows is None else rows
+    for s in todo:
         r = C.measure_two_segments(s, 90.0, pos, frames, seed=2)
         row = {"size_mm": s, "detected": float(r["detected"].mean()), "n": int(r["detected"].sum())}
         for m in METHODS:
@@ -41,7 +45,8 @@ def run(out: Path, quick: bool = False, sizes=None) -> dict:
                     if v.size else (float("nan"), float("nan"))
         rows.append(row)
     png = _plot(rows, C.png_path(out, "accuracy90"))
-    C.write_json(out / "accuracy90.json", {"rows": rows, "positions": pos, "frames": frames})
+    C.write_json(out / "accuracy90.json", {"rows": rows, "positions": pos, "frames": frames, "sizes": list(sizes),
+                                        "n_positions": len(pos)})
     return {"title": "Accuracy of a 90° angle between two marker sets", "markdown": _markdown(rows, len(pos), frames, png),
             "png": png, "rows": rows, "wall_s": time.perf_counter() - t0}
 

@@ -60,17 +60,38 @@ def measurable_range(tilts: np.ndarray, ok: np.ndarray) -> tuple[float, float]:
     return float(tilts[lo]), float(tilts[hi])
 
 
-def run(out: Path, quick: bool = False) -> dict:
+def _reuse(path: Path, tilts: np.ndarray, frames: int, sizes) -> dict | None:
+    """Per-(size, axis) measurements of an earlier run with the same tilts, frames and sizes."""
+    import json
+
+    if not path.is_file():
+        return None
+    d = json.loads(path.read_text())
+    keys = [f"{s:g}_{a}" for s in sizes for a in ("y", "x")]
+    if not np.array_equal(np.asarray(d.get("tilts_deg")), tilts) or any(k not in d for k in keys):
+        return None
+    res = {k: {kk: np.asarray(vv, float) for kk, vv in d[k].items()} for k in keys}
+    if any(v["detected"].shape != (len(tilts), frames) for v in res.values()):
+        return None
+    for v in res.values():
+        v["detected"] = v["detected"].astype(bool)
+    return res
+
+
+def run(out: Path, quick: bool = False, reuse: bool = False) -> dict:
+    """Measure (or, with ``reuse``, read an earlier run's measurements from ``out/range_tilt.json``), then
+    write the figure and the section."""
     t0 = time.perf_counter()
     step = 12.0 if quick else 4.0
     tilts = np.arange(-88.0, 88.0 + 1e-9, step)
     frames = 1 if quick else 3
     sizes = (9.0,) if quick else (5.0, 9.0, 13.0)
+    old = _reuse(out / "range_tilt.json", tilts, frames, sizes) if reuse else None
     res = {}
     rows = []
     for s in sizes:
         for axis in ("y", "x"):
-            m = measure(s, tilts, axis, frames)
+            m = old[f"{s:g}_{axis}"] if old is not None else measure(s, tilts, axis, frames)
             ok = m["detected"].all(1) & (np.nan_to_num(m["err_oracle"], nan=1e9) < MAX_ERR_DEG).all(1)
             lo, hi = measurable_range(tilts, ok)
             det_lo, det_hi = measurable_range(tilts, m["detected"].all(1))

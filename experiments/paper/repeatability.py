@@ -27,13 +27,17 @@ PAPER = {"orient_x": "mean 2.51–2.99°, SD 0.60–1.13°", "pos": "mean 4.45�
 METHODS = ("pos", "orient_x", "orient_mat")
 
 
-def run(out: Path, quick: bool = False, sizes=None) -> dict:
+def run(out: Path, quick: bool = False, sizes=None, reuse: bool = False) -> dict:
+    """Measure (or, with ``reuse``, read the rows of an earlier run with the same set-up from
+    ``out/repeatability.json``), then write the figure and the section."""
     t0 = time.perf_counter()
     sizes = sizes or ((5.0, 9.0) if quick else C.SIZES_MM)
     frames = 1 if quick else 3
     pos = C.envelope_positions(quick)
-    rows = []
-    for s in sizes:
+    rows = C.reuse_rows(out / "repeatability.json", reuse, sizes=list(sizes), frames=frames, n_positions=len(pos))
+    todo = sizes if rows is None else ()
+    rows = [] if rows is None else rows
+    for s in todo:
         r = C.measure_two_segments(s, 0.0, pos, frames, seed=1)
         row = {"size_mm": s, "detected": float(r["detected"].mean()), "n": int(r["detected"].sum())}
         for m in METHODS:
@@ -44,7 +48,8 @@ def run(out: Path, quick: bool = False, sizes=None) -> dict:
         rows.append(row)
     png = _plot(rows, C.png_path(out, "repeatability"))
     md = _markdown(rows, len(pos), frames, png)
-    C.write_json(out / "repeatability.json", {"rows": rows, "positions": pos, "frames": frames})
+    C.write_json(out / "repeatability.json", {"rows": rows, "positions": pos, "frames": frames, "sizes": list(sizes),
+                                        "n_positions": len(pos)})
     return {"title": "Repeatability vs marker size (one camera)", "markdown": md, "png": png,
             "rows": rows, "wall_s": time.perf_counter() - t0}
 

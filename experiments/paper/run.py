@@ -92,10 +92,11 @@ def _agree_range(rows) -> str:
     if not r9:
         return ""
     spans = [r["range"][1] - r["range"][0] for r in r9]
-    inside = all(128 <= s <= 147 for s in spans)
+    where = ("inside" if all(130 <= s <= 145 for s in spans) else
+             "within 5° of" if all(125 <= s <= 150 for s in spans) else "outside")
     allspans = [r["range"][1] - r["range"][0] for r in rows]
     return (f"Agreement: a 9 mm marker is measurable over {', '.join(C.fmt(s, 0) for s in spans)}° of tilt "
-            f"({'inside' if inside else 'outside'} the paper's 130–145° at our {4 if len(rows) > 2 else 12}° step); "
+            f"({where} the paper's 130–145° at our {4 if len(rows) > 2 else 12}° step); "
             f"over sizes the span goes {C.fmt(min(allspans), 0)}–{C.fmt(max(allspans), 0)}°, growing with the "
             "marker's size in pixels (the limit is where the foreshortened marker gets too thin to decode).")
 
@@ -123,12 +124,25 @@ def _agree_wooden(rows) -> str:
     om = [r for r in rows if r["method"] == "orient_mat"]
     within = all(abs(r["mean"] - r["set_deg"]) <= 1.0 for r in om)
     sds = {m: np.nanmean([r["sd"] for r in rows if r["method"] == m]) for m in ("pos", "orient_x", "orient_mat")}
-    best = min(sds, key=sds.get)
+    order = sorted(sds, key=sds.get)
+    best, second = order[0], order[1]
+    tie = sds[second] <= 1.1 * sds[best]
+    prec = (f"{best} and {second} are about equally precise (mean SD {C.fmt(sds[best])}° and {C.fmt(sds[second])}°; "
+            f"pos {C.fmt(sds['pos'])}°)" if tie and "pos" not in (best, second) else
+            f"the most precise of the paper's three methods is {best} (mean SD "
+            + ", ".join(f"{m} {C.fmt(v)}°" for m, v in sds.items()) + ")")
+    paper_like = best == "orient_mat" and not tie
     return (f"Agreement: orient-mat's means are {', '.join(C.fmt(r['mean']) for r in om)}° for the set "
             f"{', '.join(format(r['set_deg'], '+g') for r in om)}° — {'within' if within else 'not within'} 1° of the set angles "
-            f"(true errors {', '.join(C.fmt(r['true_err_mean']) for r in om)}°); the most precise of the paper's three "
-            f"methods (smallest mean SD) is {best} ({', '.join(f'{m} {C.fmt(v)}°' for m, v in sds.items())}), "
-            f"{'as in the paper' if best == 'orient_mat' else 'unlike the paper (orient-mat)'}.")
+            f"(true errors {', '.join(C.fmt(r['true_err_mean']) for r in om)}°); {prec}"
+            f"{', as in the paper' if paper_like else '; the paper found orient-mat the most precise (1.79° vs 2.84° at 32°), our rendered views leave orient-x as steady as orient-mat' if tie else ''}. "
+            f"{'pos is the least precise, as in the paper. ' if sds['pos'] == max(sds.values()) else ''}"
+            + ("".join(f"orient-x's mean at {r['set_deg']:+g}° ({C.fmt(r['mean'])}°) is near its own definition on the "
+                       f"true marker poses ({C.fmt(r['marker_truth_mean'])}°), not the set angle: Eq. 3 on the markers' "
+                       "x-axes is not the joint rotation once the markers sit with small mounting rotations (the "
+                       "resting angle is not 0 and magnitudes do not subtract). "
+                       for r in rows if r["method"] == "orient_x"
+                       and abs(r["mean"] - r["marker_truth_mean"]) < abs(r["mean"] - r["set_deg"]) - 1.0)))
 
 
 def _agree_continuous(res) -> str:
@@ -160,6 +174,9 @@ def main(argv=None) -> int:
                     help="a rendered session with tensorhand process outputs out_paper/ and out_default/")
     ap.add_argument("--work", type=Path, default=Path("/work/renders/paper"),
                     help="cache of rendered frames and sessions (default /work/renders/paper)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="static sections: reuse the measurements an earlier run with the same set-up left in --out "
+                         "(then only the figures and REPORT.md are rebuilt)")
     ap.add_argument("--only", nargs="*", default=None,
                     help="run only these sections (repeatability accuracy90 range intercalibration wooden_hand continuous)")
     a = ap.parse_args(argv)
@@ -188,9 +205,9 @@ def main(argv=None) -> int:
         print(f"{key}: {time.perf_counter() - t:.0f} s", file=sys.stderr)
         secs.append(r)
 
-    do("repeatability", lambda: repeatability.run(a.out, a.quick), _agree_repeatability)
-    do("accuracy90", lambda: accuracy90.run(a.out, a.quick), _agree_acc90)
-    do("range", lambda: range_tilt.run(a.out, a.quick), _agree_range)
+    do("repeatability", lambda: repeatability.run(a.out, a.quick, reuse=a.reuse), _agree_repeatability)
+    do("accuracy90", lambda: accuracy90.run(a.out, a.quick, reuse=a.reuse), _agree_acc90)
+    do("range", lambda: range_tilt.run(a.out, a.quick, reuse=a.reuse), _agree_range)
     if session is not None:
         do("intercalibration", lambda: intercalibration.run(a.out, session), _agree_intercal)
         do("wooden_hand", lambda: wooden_hand.run(a.out, session, session / "out_default" / "rig.json", a.quick,
@@ -214,6 +231,9 @@ def main(argv=None) -> int:
          "- the wooden hand: the simulator's hand held rigid with two joints set, rendered in the session's cameras and "
          "measured with the rig `tensorhand process` estimated from that session's calibration videos (no video "
          "encoding or audio sync for these frames).", ""]
+    if a.reuse:
+        L += ["With `--reuse`: the static sections' measurements were read from the JSON files an earlier full run "
+              "with the same set-up left in this folder (see the commit that added them); figures and text rebuilt.", ""]
     if a.quick:
         L += ["**Quick run (CI smoke test): reduced sizes, positions and steps; not the report's numbers.**", ""]
     for r in secs:
