@@ -31,20 +31,19 @@ from typing import NamedTuple
 import torch
 
 from ._checks import check_shape
+from .geometry.rotations import project_to_so3, yzx_angles
 from .layout import LayoutIndices
 
 __all__ = [
     "AngleIndices",
     "mean_marker_positions",
     "mean_x_axes",
-    "yzx_angles",
     "signed_vector_angle",
     "hand_frame",
     "segment_vector_angles",
     "vector_method_angles",
     "pos_angles",
     "orient_x_angles",
-    "project_to_so3",
     "relative_rotations",
     "combine_orient_mat",
     "orient_mat_angles",
@@ -131,23 +130,6 @@ def mean_x_axes(R_seg: torch.Tensor, valid: torch.Tensor, R_cam: torch.Tensor) -
 
 def _unit(v: torch.Tensor) -> torch.Tensor:
     return v / torch.linalg.norm(v, dim=-1, keepdim=True)
-
-
-def yzx_angles(J: torch.Tensor) -> torch.Tensor:
-    """Decompose ``J = R_y(β) R_z(γ) R_x(α)``.
-
-    Args:
-        J: (..., 3, 3) rotations.
-
-    Returns:
-        (..., 3) radians ``(β, γ, α)``: β = atan2(−J₂₀, J₀₀),
-        γ = asin(J₁₀), α = atan2(−J₁₂, J₁₁).
-    """
-    check_shape(J, "* 3 3", "J")
-    beta = torch.atan2(-J[..., 2, 0], J[..., 0, 0])
-    gamma = torch.asin(J[..., 1, 0].clamp(-1.0, 1.0))
-    alpha = torch.atan2(-J[..., 1, 2], J[..., 1, 1])
-    return torch.stack([beta, gamma, alpha], -1)
 
 
 def signed_vector_angle(
@@ -270,24 +252,6 @@ def orient_x_angles(x_axes: torch.Tensor, idx: LayoutIndices | AngleIndices, var
     """
     check_shape(x_axes, "F S 3", "x_axes")
     return vector_method_angles(x_axes, idx, variant)
-
-
-def project_to_so3(A: torch.Tensor) -> torch.Tensor:
-    """Nearest rotation (Frobenius) to each matrix: ``U diag(1, 1, det) Vᵀ``.
-
-    Args:
-        A: (..., 3, 3).
-
-    Returns:
-        (..., 3, 3) rotations (NaN in, NaN out).
-    """
-    finite = torch.isfinite(A).all(-1).all(-1)
-    A0 = torch.where(finite[..., None, None], A, torch.eye(3, dtype=A.dtype, device=A.device).expand_as(A))
-    U, _, Vh = torch.linalg.svd(A0)
-    d = torch.sign(torch.linalg.det(U @ Vh))
-    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1))
-    R = U @ D @ Vh
-    return torch.where(finite[..., None, None], R, torch.full_like(R, float("nan")))
 
 
 def relative_rotations(R_prx: torch.Tensor, R_dis: torch.Tensor) -> torch.Tensor:

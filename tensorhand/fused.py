@@ -34,7 +34,8 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from ._checks import check_shape
 from ._compile import CompiledOrEager
-from .angles import combine_orient_mat, project_to_so3
+from .angles import combine_orient_mat
+from .geometry.rotations import project_to_so3
 
 __all__ = [
     "FusedPoses",

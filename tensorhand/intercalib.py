@@ -2,9 +2,10 @@
 
 Pure tensor maths over the (frame, camera, marker) block of a rigid
 multi-marker object (the ChArUco board): the closed-form size factor, a
-batched weighted Kabsch fit for every camera pair at once, and chaining
-through the camera graph for cameras that never share a view with the
-reference. No rig, detections or files here: the board stage that strings
+batched weighted Kabsch fit for every camera pair at once
+(:func:`tensorhand.geometry.rotations.kabsch_from_moments`), and chaining
+through the camera graph (:func:`tensorhand.geometry.camera_graph.camera_paths`)
+for cameras that never share a view with the reference. No rig, detections or files here: the board stage that strings
 them together for a board session is
 :func:`tensorhand.pipeline.calibration.calibrate_rig_from_board`.
 
@@ -22,17 +23,17 @@ Convention: extrinsics map camera-j coordinates to the reference camera's,
 
 from __future__ import annotations
 
-import heapq
 from dataclasses import dataclass
 
 import torch
 
 from ._checks import check_shape
+from .geometry.camera_graph import camera_paths
+from .geometry.rotations import kabsch_from_moments
 from .errors import InputError
 
 __all__ = [
     "marker_size_factors",
-    "kabsch",
     "pairwise_kabsch",
     "Intercalibration",
     "intercalibrate",
@@ -75,60 +76,6 @@ def marker_size_factors(
     return true_spacing_mm / mean_d, n
 
 
-def _kabsch_from_moments(
-    sw: torch.Tensor, sp: torch.Tensor, sq: torch.Tensor, spq: torch.Tensor, min_points: int = 3
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Kabsch from weighted moments: Σw, Σw·p, Σw·q, Σw·p qᵀ of shapes (B,), (B, 3), (B, 3), (B, 3, 3)."""
-    pm = sp / sw[..., None]
-    qm = sq / sw[..., None]
-    H = spq - sw[..., None, None] * pm[..., :, None] * qm[..., None, :]  # Σ w (p - pm)(q - qm)^T
-    ok = sw >= min_points
-    H = torch.where(ok[..., None, None], H, torch.eye(3, dtype=H.dtype, device=H.device).expand_as(H))
-    U, S, Vh = torch.linalg.svd(H)
-    V = Vh.transpose(-1, -2)
-    d = torch.sign(torch.linalg.det(V @ U.transpose(-1, -2)))
-    d = torch.where(d == 0, torch.ones_like(d), d)
-    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1))
-    R = V @ D @ U.transpose(-1, -2)
-    # needs at least 3 non-collinear points: the second singular value must not vanish
-    ok = ok & (S[..., 1] > 1e-9 * S[..., 0].clamp(min=1e-300))
-    T = (R @ pm[..., None])[..., 0] - qm
-    nan = torch.tensor(float("nan"), dtype=R.dtype, device=R.device)
-    return torch.where(ok[..., None, None], R, nan), torch.where(ok[..., None], T, nan), ok
-
-
-def kabsch(
-    p: torch.Tensor, q: torch.Tensor, w: torch.Tensor | None = None, min_points: int = 3
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Weighted rigid fit without scale: ``argmin_{R,T} Σ w ‖(R p − T) − q‖²`` (SPEC Eq. 1).
-
-    Args:
-        p: (B, N, 3) source points (camera j).
-        q: (B, N, 3) target points (reference camera).
-        w: (B, N) non-negative weights (0 = ignore; NaN points must have 0).
-        min_points: fewer (total weight) gives NaN and ``ok = False``.
-
-    Returns:
-        R: (B, 3, 3) proper rotations, T: (B, 3) with ``q ≈ R p − T``,
-        ok: bool (B,); NaN where the fit is undetermined (too few or
-        collinear points).
-    """
-    s = check_shape(p, "B N 3", "p")
-    check_shape(q, "B N 3", "q", s)
-    if w is None:
-        w = torch.ones(p.shape[:2], dtype=p.dtype, device=p.device)
-    check_shape(w, "B N", "w", s)
-    w = w.to(p.dtype)
-    good = w > 0
-    p0 = torch.where(good[..., None], p, torch.zeros_like(p))
-    q0 = torch.where(good[..., None], q, torch.zeros_like(q))
-    sw = w.sum(-1)
-    sp = (w[..., None] * p0).sum(-2)
-    sq = (w[..., None] * q0).sum(-2)
-    spq = torch.einsum("bn,bni,bnj->bij", w, p0, q0)
-    return _kabsch_from_moments(sw, sp, sq, spq, min_points)
-
-
 def pairwise_kabsch(
     positions: torch.Tensor, visible: torch.Tensor, min_points: int = 3
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -153,7 +100,7 @@ def pairwise_kabsch(
     sp = torch.einsum("an,bn,ani->abi", v, v, x)  # Σ w p_a
     sq = torch.einsum("an,bn,bni->abi", v, v, x)  # Σ w p_b
     spq = torch.einsum("ani,bnj->abij", x * v[..., None], x * v[..., None])  # v is 0/1, so v_a v_b == v_a^2 v_b^2
-    R, T, ok = _kabsch_from_moments(sw, sp, sq, spq, min_points)
+    R, T, ok = kabsch_from_moments(sw, sp, sq, spq, min_points)
     return R, T, ok, sw.round().long()
 
 
@@ -203,21 +150,7 @@ def intercalibrate(
     Rp, Tp, okp, n = pairwise_kabsch(positions, visible)
     usable = (okp & (n >= min_shared)).cpu().numpy()
     n_np = n.cpu().numpy()
-    # Dijkstra from the reference over the (tiny) camera graph
-    cost = [float("inf")] * C
-    nxt = [-1] * C  # next camera towards the reference
-    cost[reference] = 0.0
-    heap = [(0.0, reference)]
-    while heap:
-        c, b = heapq.heappop(heap)
-        if c > cost[b]:
-            continue
-        for a in range(C):
-            if a != b and usable[a, b]:
-                ca = c + 1.0 / n_np[a, b]
-                if ca < cost[a]:
-                    cost[a], nxt[a] = ca, b
-                    heapq.heappush(heap, (ca, a))
+    graph = camera_paths(usable, n_np, reference)
     dt, dev = positions.dtype, positions.device
     R = torch.full((C, 3, 3), float("nan"), dtype=dt, device=dev)
     T = torch.full((C, 3), float("nan"), dtype=dt, device=dev)
@@ -228,12 +161,10 @@ def intercalibrate(
             R[a], T[a], ok[a] = torch.eye(3, dtype=dt, device=dev), 0.0, True
             paths.append([a])
             continue
-        if nxt[a] < 0:
+        path = graph[a]
+        if not path:
             paths.append([])
             continue
-        path = [a]
-        while path[-1] != reference:
-            path.append(nxt[path[-1]])
         # compose p_ref = R_k (... (R_1 p - T_1) ...) - T_k along the path
         Ra = torch.eye(3, dtype=dt, device=dev)
         Ta = torch.zeros(3, dtype=dt, device=dev)

@@ -38,12 +38,11 @@ import torch
 from ._checks import check_shape
 from ._compile import CompiledOrEager
 from .geometry.camera import UNDISTORT_ITERS, distort_normalized, undistort_components, undistort_to_normalized
+from .geometry.square import SQUARE_CORNER_SIGNS, square_homography_components, square_object_points
 
 __all__ = [
     "PoseSolutions",
     "PackedPoses",
-    "square_object_points",
-    "square_homography",
     "ippe_square",
     "reprojection_rmse",
     "solve_marker_poses",
@@ -100,48 +99,6 @@ def corners_visible(corners_px: torch.Tensor) -> torch.Tensor:
     return out.reshape(lead)
 
 
-def square_object_points(marker_size_mm: float, dtype=torch.float64, device=None) -> torch.Tensor:
-    """(4, 3) marker corners in the marker frame (SPEC §2 order), mm."""
-    h = marker_size_mm / 2.0
-    return torch.tensor([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]], dtype=dtype, device=device)
-
-
-def square_homography(xy: torch.Tensor, half_size: float = 1.0) -> torch.Tensor:
-    """Homography from the canonical square to four image points.
-
-    Args:
-        xy: (N, 4, 2) image points (normalised coordinates), SPEC §2 order.
-        half_size: half the side of the square (its corners at ±half_size).
-
-    Returns:
-        (N, 3, 3) H with ``H[2, 2] = 1`` mapping (x, y, 1) of the square's
-        plane to homogeneous image points (the projective square-to-quad map
-        of Heckbert 1989, composed with the affine map square → unit square).
-    """
-    check_shape(xy, "N 4 2", "xy")
-    x0, x1, x2, x3 = xy[..., 0].unbind(-1)
-    y0, y1, y2, y3 = xy[..., 1].unbind(-1)
-    dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
-    dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
-    den = dx1 * dy2 - dx2 * dy1
-    g = (dx3 * dy2 - dx2 * dy3) / den
-    h = (dx1 * dy3 - dx3 * dy1) / den
-    # unit square (s, t): p0 = (0,0), p1 = (1,0), p2 = (1,1), p3 = (0,1)
-    a, b, c = x1 - x0 + g * x1, x3 - x0 + h * x3, x0
-    d, e, f = y1 - y0 + g * y1, y3 - y0 + h * y3, y0
-    # model (x, y) -> (s, t) = ((x + hs) / 2hs, (hs - y) / 2hs)
-    k = 0.5 / half_size
-    H = torch.stack(
-        [
-            torch.stack([a * k, -b * k, 0.5 * (a + b) + c], -1),
-            torch.stack([d * k, -e * k, 0.5 * (d + e) + f], -1),
-            torch.stack([g * k, -h * k, 0.5 * (g + h) + 1.0], -1),
-        ],
-        -2,
-    )
-    return H / H[..., 2:3, 2:3]
-
-
 def _ippe_components(x: torch.Tensor, y: torch.Tensor, marker_size_mm: float):
     """IPPE-square on planar layout: x, y are the 4 corners' (n,) normalised coordinates (a (4, n) tensor or a
     sequence of four (n,) tensors — separate tensors let ``torch.compile`` fuse the whole kernel into one loop).
@@ -153,19 +110,8 @@ def _ippe_components(x: torch.Tensor, y: torch.Tensor, marker_size_mm: float):
     hs = marker_size_mm / 2.0
     x0, x1, x2, x3 = x
     y0, y1, y2, y3 = y
-    # homography canonical square -> image (square_homography, inlined on components)
-    dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
-    dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
-    den = dx1 * dy2 - dx2 * dy1
-    g = (dx3 * dy2 - dx2 * dy3) / den
-    h = (dx1 * dy3 - dx3 * dy1) / den
-    a, b = x1 - x0 + g * x1, x3 - x0 + h * x3
-    d, e = y1 - y0 + g * y1, y3 - y0 + h * y3
-    k = 0.5 / hs
-    w = 0.5 * (g + h) + 1.0  # H[2, 2] before normalisation
-    h00, h01, h02 = a * k / w, -b * k / w, (0.5 * (a + b) + x0) / w
-    h10, h11, h12 = d * k / w, -e * k / w, (0.5 * (d + e) + y0) / w
-    h20, h21 = g * k / w, -h * k / w
+    # homography canonical square -> image, on components
+    h00, h01, h02, h10, h11, h12, h20, h21, _ = square_homography_components(x, y, hs)
     v0, v1 = h02, h12
     j00, j01 = h00 - h20 * v0, h01 - h21 * v0
     j10, j11 = h10 - h20 * v1, h11 - h21 * v1
@@ -200,8 +146,8 @@ def _ippe_components(x: torch.Tensor, y: torch.Tensor, marker_size_mm: float):
     Rc = [[rv[i][0] * r00 + rv[i][1] * r10, rv[i][0] * r01 + rv[i][1] * r11, rv[i][2] * c2] for i in range(3)]
     Rs = [[rv[i][2] * bb0, rv[i][2] * bb1, rv[i][0] * c0 + rv[i][1] * c1] for i in range(3)]
     # translation: closed-form linear least squares over the corners, for both solutions
-    ox = (-hs, hs, hs, -hs)
-    oy = (hs, hs, -hs, -hs)
+    ox = tuple(sx * hs for sx, _ in SQUARE_CORNER_SIGNS)
+    oy = tuple(sy * hs for _, sy in SQUARE_CORNER_SIGNS)
     q2 = [x[i] * x[i] + y[i] * y[i] for i in range(4)]
     sux = sum(ox[i] * x[i] for i in range(4)); suy = sum(oy[i] * x[i] for i in range(4))
     svx = sum(ox[i] * y[i] for i in range(4)); svy = sum(oy[i] * y[i] for i in range(4))
@@ -224,7 +170,8 @@ def _reproj_components(R, t, x, y, fx, fy, marker_size_mm: float) -> torch.Tenso
     """RMS error (px, undistorted image) of one solution: projections vs the 4 corners' (n,) normalised coords."""
     hs = marker_size_mm / 2.0
     e2 = 0.0
-    for k, (ox, oy) in enumerate(((-hs, hs), (hs, hs), (hs, -hs), (-hs, -hs))):
+    for k, (sx, sy) in enumerate(SQUARE_CORNER_SIGNS):
+        ox, oy = sx * hs, sy * hs
         px = R[0][0] * ox + R[0][1] * oy + t[0]
         py = R[1][0] * ox + R[1][1] * oy + t[1]
         pz = R[2][0] * ox + R[2][1] * oy + t[2]

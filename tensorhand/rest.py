@@ -193,7 +193,7 @@ def rest_relative_rotations(
         (angles (F, J, 3) degrees relative to rest, :class:`RestReference` with ``value_deg`` the
         resting rotation's own angles).
     """
-    from .angles import project_to_so3, yzx_angles
+    from .geometry.rotations import project_to_so3, yzx_angles
 
     flip = torch.tensor([1.0, handedness_sign, handedness_sign], dtype=J.dtype, device=J.device)
     absolute = torch.rad2deg(yzx_angles(J)) * flip  # (F, J, 3)

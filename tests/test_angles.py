@@ -3,9 +3,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from tensorhand.angles import (
-    orient_mat_angles, project_to_so3, signed_vector_angle, vector_method_angles, yzx_angles, zero_reference,
-)
+from tensorhand.angles import orient_mat_angles, signed_vector_angle, vector_method_angles, zero_reference
+from tensorhand.geometry.rotations import project_to_so3, yzx_angles
 from tensorhand.layout import LayoutIndices
 
 MIRROR = np.diag([1.0, -1.0, 1.0])

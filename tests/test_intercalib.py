@@ -3,7 +3,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from tensorhand.intercalib import intercalibrate, kabsch, marker_size_factors, pairwise_kabsch, to_reference
+from tensorhand.geometry.rotations import kabsch
+from tensorhand.intercalib import intercalibrate, marker_size_factors, pairwise_kabsch, to_reference
 
 
 def _rt(seed):

@@ -5,9 +5,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from tensorhand.errors import ShapeError
-from tensorhand.pose import (
-    corners_visible, ippe_square, solve_marker_poses, solve_visible_poses, square_homography, square_object_points,
-)
+from tensorhand.geometry.square import square_homography, square_object_points
+from tensorhand.pose import corners_visible, ippe_square, solve_marker_poses, solve_visible_poses
 
 S = 9.0
 OBJ = square_object_points(S).numpy()

@@ -119,7 +119,7 @@ def test_rest_relative_rotations_remove_a_large_resting_rotation():
     """J = M_pᵀ B_rest B(θ) M_d: the angles of J_restᵀ J are θ (up to M_d), the Euler difference is not."""
     from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-    from tensorhand.angles import yzx_angles
+    from tensorhand.geometry.rotations import yzx_angles
 
     def R(aa):
         return axis_angle_to_rotation_matrix(torch.as_tensor(aa, dtype=torch.float64).reshape(-1, 3))

@@ -26,12 +26,14 @@ from .._checks import check_shape
 from ..board import BoardSpec
 from ..errors import InputError
 from ..geometry.camera import undistort_to_normalized
+from ..geometry.camera_graph import linked_cameras
+from ..geometry.rotations import project_to_so3
 from ..io.detections import Detections
 from ..io.rig import Rig
 from .hand import hand_problem, refine_hand_session
 from .model import pad_dist
 from .problem import BAArrays, BAConfig
-from .session import (BARefinement, camera_arrays, camera_extrinsics, camera_status, connected, finite_or_raise,
+from .session import (BARefinement, camera_arrays, camera_extrinsics, camera_status, finite_or_raise,
                       object_poses_np, rig_from_theta, session_report)
 from .solver import solve
 
@@ -72,10 +74,7 @@ def planar_poses(xy: np.ndarray, X: np.ndarray, w: np.ndarray) -> tuple[np.ndarr
     lam = np.where(h3[:, 2] < 0, -lam, lam)
     r1, r2 = lam[:, None] * h1, lam[:, None] * h2
     M = np.stack([r1, r2, np.cross(r1, r2)], -1)
-    U, _, Vt = np.linalg.svd(M)
-    D = np.ones((B, 3))
-    D[:, 2] = np.sign(np.linalg.det(U @ Vt))
-    R = (U * D[:, None, :]) @ Vt
+    R = project_to_so3(torch.from_numpy(M)).numpy()
     t = lam[:, None] * h3
     bad = (w > 0).sum(1) < 4
     R[bad], t[bad] = np.nan, np.nan
@@ -141,7 +140,7 @@ def board_problem(det: Detections, rig: Rig, board: BoardSpec, *, refine_sizes: 
     count = vis.sum(2)                                                 # (F, C)
     seen = count >= min_markers
     covis = np.einsum("fi,fj->ij", seen.astype(np.int64), seen.astype(np.int64))
-    linked = connected(covis, ref, min_shared_frames) & usable
+    linked = linked_cameras(covis, ref, min_shared_frames) & usable
     for j, n in enumerate(names):
         if usable[j] and not linked[j]:
             warn.append(f"camera {n!r} shares fewer than {min_shared_frames} board frames (≥ {min_markers} markers) "

@@ -33,12 +33,14 @@ import torch
 
 from .._checks import check_shape
 from ..errors import InputError
+from ..geometry.camera_graph import linked_cameras
+from ..geometry.square import square_object_points
 from ..io.detections import Detections
 from ..io.rig import Rig
 from ..layout import HandLayout
 from .model import pad_dist, project_opencv
 from .problem import BAArrays, BAConfig, PriorTerm, prior_residuals
-from .session import (BARefinement, camera_arrays, camera_extrinsics, camera_status, connected, finite_or_raise,
+from .session import (BARefinement, camera_arrays, camera_extrinsics, camera_status, finite_or_raise,
                       object_poses_np, rig_from_theta, session_report)
 from .solver import solve
 
@@ -46,12 +48,6 @@ __all__ = ["hand_problem", "refine_hand_session", "hand_start_poses"]
 
 #: Squared-error clip (px²) per corner when scoring the starting-pose candidates.
 _SCORE_CLIP_PX2 = 2500.0
-
-
-def _marker_square(size_mm: float) -> np.ndarray:
-    """(4, 3) marker corners in the marker frame (SPEC §2 order)."""
-    h = size_mm / 2.0
-    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
 
 
 def hand_start_poses(corners: np.ndarray, vis: np.ndarray, K: np.ndarray, dist: np.ndarray, R_to: np.ndarray,
@@ -85,7 +81,7 @@ def hand_start_poses(corners: np.ndarray, vis: np.ndarray, K: np.ndarray, dist: 
     Rcand = np.einsum("cij,fcmujk->fmcuik", R_to, Rm).reshape(F, M, 2 * C, 3, 3)
     tcand = (np.einsum("cij,fcmuj->fmcui", R_to, tm) - T_to[None, None, :, None]).reshape(F, M, 2 * C, 3)
     # score every candidate in every camera (robustly clipped squared error)
-    sq = _marker_square(s_true)
+    sq = square_object_points(s_true).numpy()
     Xc = (np.einsum("fmkij,cpj->fmkcpi", np.nan_to_num(Rcand), rho[:, None, None] * sq)
           + np.nan_to_num(tcand)[..., None, None, :])                  # each camera's apparent square
     Rc0 = np.swapaxes(R_to, 1, 2)
@@ -162,7 +158,7 @@ def hand_problem(det: Detections, rig: Rig, layout: HandLayout | None = None, *,
 
     # camera graph over shared (frame, marker) observations
     v2 = vis.transpose(1, 0, 2).reshape(C, -1).astype(np.int64)
-    linked = connected(v2 @ v2.T, ref, min_shared) & has_ext & vis.any((0, 2))
+    linked = linked_cameras(v2 @ v2.T, ref, min_shared) & has_ext & vis.any((0, 2))
     for j, n in enumerate(names):
         if has_ext[j] and j != ref and vis[:, j].any() and not linked[j]:
             warn.append(f"camera {n!r} shares fewer than {min_shared} marker observations with the reference's "
@@ -207,7 +203,7 @@ def hand_problem(det: Detections, rig: Rig, layout: HandLayout | None = None, *,
     uvs = corners[f_idx, c_idx, m_idx]
     G, P = Ro0.shape[:2]
     o_flat = g_idx * P + o_idx
-    sq = _marker_square(s_true)
+    sq = square_object_points(s_true).numpy()
     a = BAArrays(
         obs_group=jnp.asarray(g_idx), obs_obj=jnp.asarray(o_idx), obs_cam=jnp.asarray(c_idx),
         obs_part=jnp.zeros_like(jnp.asarray(g_idx)), obs_uv=jnp.asarray(np.transpose(uvs, (2, 1, 0))),

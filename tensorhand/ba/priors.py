@@ -40,6 +40,10 @@ def orient_mat_angles(R_prx: jnp.ndarray, R_dis: jnp.ndarray, handedness_sign: f
     (flex_ext), γ = asin(J₁₀) (rad_uln), α = atan2(−J₁₂, J₁₁) (self_rot);
     a left hand (``handedness_sign = −1``) flips γ and α.
 
+    A deliberate JAX copy of :func:`tensorhand.geometry.rotations.yzx_angles`: the solver differentiates
+    the prior in ``jax.numpy`` (forward mode), which the torch function cannot take part in; the asin
+    argument is clipped just inside ±1 so that its derivative stays finite.
+
     Args:
         R_prx, R_dis: (..., 3, 3) marker→(any common frame) rotations of the
             proximal markers of the joint's proximal and distal segments.

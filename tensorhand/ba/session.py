@@ -18,7 +18,7 @@ from ..io.rig import CameraModel, Rig
 from .problem import BAArrays, BAConfig, cameras, object_poses, raw_errors
 from .solver import BASolution, _compiled
 
-__all__ = ["BARefinement", "camera_arrays", "camera_extrinsics", "rig_from_theta", "connected", "camera_status",
+__all__ = ["BARefinement", "camera_arrays", "camera_extrinsics", "rig_from_theta", "camera_status",
            "finite_or_raise", "object_poses_np", "reprojection_table", "session_report"]
 
 
@@ -74,16 +74,6 @@ def rig_from_theta(rig: Rig, names: Sequence[str], theta: np.ndarray, a: BAArray
             s = float(sigma[j] * rig.marker_size_mm)
         cams[n] = CameraModel(n, c.K, c.dist, c.width, c.height, R, T, s, dict(c.extra))
     return Rig(rig.reference_camera, rig.marker_size_mm, cams, dict(rig.extra))
-
-
-def connected(covis: np.ndarray, ref: int, min_shared: int) -> np.ndarray:
-    """bool (C,): cameras linked to ``ref`` through pairs with ``covis[i, j] ≥ min_shared`` (covis (C, C))."""
-    from scipy.sparse.csgraph import breadth_first_order
-
-    adj = (np.asarray(covis) >= min_shared).astype(np.int8)
-    seen = np.zeros(adj.shape[0], bool)
-    seen[breadth_first_order(adj, ref, directed=False, return_predecessors=False)] = True
-    return seen
 
 
 def camera_status(names: Sequence[str], ref: int, has_ext: np.ndarray, saw: np.ndarray, linked: np.ndarray,

@@ -9,6 +9,13 @@ the engine against these numbers.
   ``rig_true``, ``layout``, ``truth``, ``config``).
 - :func:`simulate_board_session` → :class:`SimBoardSession` (same rig).
 - :func:`write_session` — interchange files plus ground truth.
+- :mod:`tensorhand.synth.render` (images and videos of markers, boards and
+  checkerboards) and :mod:`tensorhand.synth.rendered` (whole rendered
+  sessions: videos, audio, intrinsics, ``session.yaml``, truth), imported on demand.
+
+The marker geometry here (corners, projections, the orient-mat decomposition
+in :mod:`tensorhand.synth.truth`) is deliberately an independent copy of
+:mod:`tensorhand.geometry`: the engine is checked against it.
 """
 
 from .cameras import SimCameras, make_cameras, project_points

@@ -1,8 +1,9 @@
 """Accuracy of an engine run against a simulator's ground truth.
 
 The truth comes from :mod:`tensorhand.synth` (its own implementation of the
-SPEC §4.6 definitions on the *true* marker poses), never from the engine.
-Used by ``tensorhand demo``, ``experiments/accuracy.py`` and the tests.
+SPEC §4.6 definitions on the *true* marker poses), never from the engine. The numpy decompositions and the SVD projection
+here are deliberately independent of :mod:`tensorhand.geometry.rotations`
+(the code under test). Used by ``tensorhand demo``, ``experiments/accuracy.py`` and the tests.
 """
 
 from __future__ import annotations
