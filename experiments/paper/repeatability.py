@@ -92,7 +92,11 @@ def _markdown(rows, n_pos, frames, png: Path) -> str:
         cells = [f"{C.fmt(r[k][0])} ± {C.fmt(r[k][1])}" for k in
                  ("pos", "orient_x", "orient_mat", "pos_oracle", "orient_x_oracle", "orient_mat_oracle")]
         L.append(f"| {r['size_mm']:g} | {100 * r['detected']:.0f} | " + " | ".join(cells) + " |")
-    L += ["", f"Paper: orient-x {PAPER['orient_x']}; pos {PAPER['pos']} (over its 7 sizes).", "",
+    L += ["", "Detected %: frames with all four markers found. At 11–17 mm the object (8 marker sides long) reaches past "
+          "the 5K frame at the envelope's near lateral positions (x = ±250 mm at 200 mm depth; for 17 mm the outer "
+          "marker of 6 of the 27 positions lies outside the frame), and the smallest markers are missed at some "
+          "positions; angles are over the frames where all four were found.",
+          "", f"Paper: orient-x {PAPER['orient_x']}; pos {PAPER['pos']} (over its 7 sizes).", "",
           f"![repeatability]({png.name})", ""]
     return "\n".join(L) + "\n"
 

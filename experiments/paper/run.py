@@ -237,7 +237,8 @@ def main(argv=None) -> int:
     if a.quick:
         L += ["**Quick run (CI smoke test): reduced sizes, positions and steps; not the report's numbers.**", ""]
     for r in secs:
-        L += [f"## {r['title']}", "", r["markdown"], r["agreement"], "", f"({r['wall_s']:.0f} s)", ""]
+        L += [f"## {r['title']}", "", r["markdown"], r["agreement"], "",
+              f"(section: {r['wall_s']:.0f} s{', measurements reused' if a.reuse and r['key'] in ('repeatability', 'accuracy90', 'range') else ''})", ""]
     if session is None:
         L += ["The multi-camera sections (intercalibration, wooden hand, continuous movement) need a rendered session "
               "(`--session`, or a full run that renders one).", ""]
