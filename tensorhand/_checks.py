@@ -7,14 +7,15 @@ any number of leading dimensions. Letters seen twice in a call must agree.
 
 from __future__ import annotations
 
-from typing import Mapping
-
-import numpy as np
-import torch
+from typing import TYPE_CHECKING, Mapping
 
 from .errors import ShapeError
 
-__all__ = ["check_shape", "check_same_device"]
+if TYPE_CHECKING:  # only for the annotations: the check reads ``.shape``, so io/ and the workers stay torch-free
+    import numpy as np
+    import torch
+
+__all__ = ["check_shape"]
 
 
 def check_shape(
@@ -64,10 +65,3 @@ def check_shape(
             sizes[tok] = n
     return sizes
 
-
-def check_same_device(*tensors: torch.Tensor) -> torch.device:
-    """Return the common device of ``tensors`` or raise ``ShapeError``."""
-    devs = {t.device for t in tensors if isinstance(t, torch.Tensor)}
-    if len(devs) > 1:
-        raise ShapeError(f"tensors on different devices: {sorted(map(str, devs))}")
-    return devs.pop() if devs else torch.device("cpu")

@@ -31,14 +31,16 @@ from ._compile import CompiledOrEager
 from .errors import InputError
 from .geometry.camera import undistort_to_normalized
 from .io.detections import Detections
+from .io.overrides import Override
 from .io.rig import Rig
 from .layout import DOFS, HandLayout, LayoutIndices
 from .rest import (REST_MIN_CAMERAS, REST_WINDOW, RestReference, rest_reference, rest_relative_rotations,
                    zero_series)
 from .pose import PackedPoses, PoseSolutions, _one_thread, corners_visible, solve_visible_poses
+from .rig_tensors import rig_tensors
 from .screen import REASONS, screen_corners
 from .selection import (
-    STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_PREDICTED, STAGE_TIME, Override, across_cameras_from_normals,
+    STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_PREDICTED, STAGE_TIME, across_cameras_from_normals,
     apply_overrides, select_along_time, select_from_predicted, selection_report,
 )
 
@@ -282,7 +284,7 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
         corners[:, :, have] = torch.from_numpy(det.corners[:, :, [slots[i] for i in have]])
         corners = corners.to(dev)
         visible = corners_visible(corners)
-    rt = rig.tensors(det.camera_names, device=dev, source=source)
+    rt = rig_tensors(rig, det.camera_names, device=dev, source=source)
 
     pk = solve_visible_poses(corners, rt.K, rt.dist, rt.marker_size_mm, opt.undistort_iters, compile=opt.compile,
                              visible=visible, progress=opt.progress)

@@ -11,7 +11,8 @@
 * :func:`select_from_predicted` — beyond the paper (SPEC §8): an entry still
   undecided takes the solution closer to a rotation predicted for it by
   other evidence (the multi-view fused segment pose, :mod:`tensorhand.fused`).
-* :func:`apply_overrides` — the paper's manual step, from a CSV.
+* :func:`apply_overrides` — the paper's manual step (rows of
+  :func:`tensorhand.io.overrides.load_overrides`).
 * :func:`selection_report` — counts per stage and undecided ranges.
 
 Convention: ``choice`` is int8 (F, C, M): 0 or 1 = the selected solution u
@@ -27,11 +28,6 @@ references from the next. The result does not depend on frame order.
 
 from __future__ import annotations
 
-import csv
-import io
-import os
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Sequence
 
 import torch
@@ -39,6 +35,7 @@ import torch
 from ._checks import check_shape
 from ._compile import CompiledOrEager
 from .errors import InputError
+from .io.overrides import Override
 
 __all__ = [
     "STAGE_NONE", "STAGE_ACROSS", "STAGE_TIME", "STAGE_OVERRIDE", "STAGE_PREDICTED",
@@ -47,8 +44,6 @@ __all__ = [
     "across_cameras_from_normals",
     "select_along_time",
     "select_from_predicted",
-    "Override",
-    "load_overrides",
     "apply_overrides",
     "selection_report",
 ]
@@ -86,6 +81,16 @@ def select_across_cameras(
         int8 (F, C, M) choice, −1 where the marker is seen by fewer than two
         registered cameras (the set K2 of the paper) or not visible.
         Ties (identical solutions) go to u = 0.
+
+    Examples:
+        Two cameras see one marker whose true normal is z; camera 0's better-reprojecting solution (u = 0)
+        is the flipped one, camera 1's is right. Each camera keeps the solution closest to the other's:
+
+        >>> import torch
+        >>> n = torch.tensor([[[0.6, 0.0, 0.8], [0.0, 0.0, 1.0]],       # camera 0: u = 0, u = 1
+        ...                   [[0.0, 0.1, 0.995], [-0.6, 0.0, 0.8]]])   # camera 1
+        >>> select_across_cameras(n[None, :, None], torch.ones(1, 2, 1, dtype=torch.bool)).tolist()
+        [[[1], [0]]]
     """
     s = check_shape(normals, "F C M 2 3", "normals")
     check_shape(visible, "F C M", "visible", s)
@@ -117,8 +122,9 @@ def _across_cameras_dense(normals: torch.Tensor, R_cam: torch.Tensor, visible: t
     Same result as ``select_across_cameras(<normals in the reference frame>, visible, registered)``. The
     camera and solution axes are unrolled into 2·C separate (F, M) planes *at trace time* (the Python loops
     run once, while compiling), so that the kernel is one elementwise loop over (frame, marker) with every
-    dot product and running maximum in registers — 3× faster than a max-reduction over a (F, 2C, 2C, M)
-    table. In eager mode it would be 2C·2(C−1) separate tensor ops: use the Gram-matrix pair there.
+    dot product and running maximum in registers instead of a max-reduction over a (F, 2C, 2C, M) table
+    (docs/DESIGN.md, "Selection"). In eager mode it would be 2C·2(C−1) separate tensor ops: use the
+    Gram-matrix pair there.
     """
     F, C, M = visible.shape
     v = visible & registered[None, :, None]  # (F, C, M)
@@ -199,8 +205,8 @@ def select_along_time(
         choice: int8 (F, C, M) current choice (−1 undecided).
         delta: half window in frames (paper: 15 ≈ 0.5 s at 30 fps).
         max_iters: safety cap on the iterations.
-        batch: entries processed per gather: cache-sized temporaries (262,144 was 1.5–3x slower on 100,000
-            frames: every op then faulted in fresh memory).
+        batch: entries processed per gather, sized so that the temporaries stay in cache
+            (docs/DESIGN.md, "Selection").
 
     Returns:
         (new choice, number of iterations that changed something).
@@ -281,84 +287,6 @@ def select_from_predicted(
     best = torch.minimum(ang[:, 0], ang[:, 1])
     ok = (best <= max_angle_deg) & ((ang[:, 0] - ang[:, 1]).abs() >= min_margin_deg)  # False where NaN
     return torch.where(ok, u, torch.full_like(u, -1))
-
-
-@dataclass(frozen=True)
-class Override:
-    """A manual choice for one marker in one camera over a frame range (inclusive)."""
-
-    camera: str
-    marker: int
-    first_frame: int
-    last_frame: int
-    u: int
-
-
-_OVERRIDE_HEADER = ("camera", "marker", "first_frame", "last_frame", "u")
-
-
-def load_overrides(
-    path: str | os.PathLike,
-    camera_names: Sequence[str] | None = None,
-    marker_ids: Sequence[int] | None = None,
-    n_frames: int | None = None,
-) -> list[Override]:
-    """Read a manual-override CSV with header ``camera,marker,first_frame,last_frame,u``.
-
-    Excel's CSV (a UTF-8 byte-order mark, CRLF line ends, blank lines,
-    spaces around values) is accepted. Errors name the file and the line
-    (``overrides.csv:3: ...``). Given the detections' ``camera_names``,
-    ``marker_ids`` and ``n_frames``, rows naming an unknown camera or marker or
-    starting beyond the session are errors at that line too.
-    """
-    from .io._files import read_text
-
-    path = Path(path)
-    text = read_text(path, "override file")
-    need = list(_OVERRIDE_HEADER)
-    rd = csv.reader(io.StringIO(text, newline=""))
-    out = []
-    header = None
-    cams = None if camera_names is None else [str(c) for c in camera_names]
-    ids = None if marker_ids is None else {int(m) for m in marker_ids}
-    try:
-        for row in rd:
-            line = rd.line_num
-            cells = [c.strip() for c in row]
-            if not any(cells):
-                continue  # blank line (Excel writes ",,,," rows too)
-            if header is None:
-                header = cells
-                if header != need:
-                    delim = " (the file seems to use ';': save it as comma-separated CSV)" \
-                        if len(header) == 1 and ";" in header[0] else ""
-                    raise InputError(f"{path}:{line}: header must be {','.join(need)}, got {','.join(header)}{delim}")
-                continue
-            if len(cells) != len(need):
-                raise InputError(f"{path}:{line}: expected {len(need)} values ({','.join(need)}), got {len(cells)}: "
-                                 f"{','.join(cells)}")
-            try:
-                o = Override(cells[0], *(int(c) for c in cells[1:]))
-            except ValueError:
-                raise InputError(f"{path}:{line}: expected camera,int,int,int,int; got {','.join(cells)}") from None
-            if not o.camera:
-                raise InputError(f"{path}:{line}: empty camera name")
-            if o.u not in (0, 1) or o.first_frame > o.last_frame or o.first_frame < 0:
-                raise InputError(f"{path}:{line}: need u in {{0, 1}} and 0 <= first_frame <= last_frame; "
-                                 f"got {','.join(cells)}")
-            if cams is not None and o.camera not in cams:
-                raise InputError(f"{path}:{line}: camera {o.camera!r} is not in the detections (cameras: {cams})")
-            if ids is not None and o.marker not in ids:
-                raise InputError(f"{path}:{line}: marker {o.marker} is not in the detections' marker_ids")
-            if n_frames is not None and o.first_frame >= n_frames:
-                raise InputError(f"{path}:{line}: first_frame {o.first_frame} is beyond the session's "
-                                 f"{n_frames} frames")
-            out.append(o)
-    except csv.Error as e:
-        raise InputError(f"{path}:{rd.line_num}: not a readable CSV ({e})") from None
-    if header is None:
-        raise InputError(f"{path}: empty override file; the header must be {','.join(need)}")
-    return out
 
 
 def apply_overrides(

@@ -5,6 +5,7 @@ from scipy.spatial.transform import Rotation
 
 from tensorhand.geometry.rotations import kabsch
 from tensorhand.intercalib import intercalibrate, marker_size_factors, pairwise_kabsch, to_reference
+from tensorhand.rig_tensors import rig_tensors
 
 
 def _rt(seed):
@@ -177,7 +178,7 @@ def test_board_distance_spread_separates_board_from_hand(sim_pair):
     pairs = torch.as_tensor(b.adjacent_pairs())
     out = []
     for det in (board.detections, hand.detections):
-        rt = board.rig.tensors(det.camera_names)
+        rt = rig_tensors(board.rig, det.camera_names)
         ids = [int(m) for m in b.marker_ids]
         cols = [list(det.marker_ids).index(m) if m in det.marker_ids else None for m in ids]
         corners = np.full(det.corners.shape[:2] + (len(ids), 4, 2), np.nan)

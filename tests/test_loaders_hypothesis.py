@@ -28,9 +28,10 @@ from hypothesis.extra import numpy as hnp
 from tensorhand.board import load_board
 from tensorhand.errors import InputError
 from tensorhand.io import Detections, load_detections, load_rig, save_detections
+from tensorhand.io.overrides import load_overrides
 from tensorhand.layout import DOFS, LAYOUT_DIR, load_layout
 from tensorhand.screen import screen_corners
-from tensorhand.selection import load_overrides
+from tensorhand.rig_tensors import rig_tensors
 from tensorhand.video.intrinsics import load_intrinsics
 from tensorhand.video.session import load_session
 
@@ -147,7 +148,7 @@ def _check_rig(rig):
         if c.has_extrinsics:
             np.testing.assert_allclose(c.R_to_ref.T @ c.R_to_ref, np.eye(3), atol=1e-4)
             assert np.isfinite(c.T_to_ref).all()
-    t = rig.tensors(names)
+    t = rig_tensors(rig, names)
     for x in (t.K, t.dist, t.R, t.T, t.size_factor):
         assert torch.isfinite(x).all()
     assert (t.size_factor > 0).all()

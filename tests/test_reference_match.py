@@ -23,7 +23,7 @@ from tensorhand.io.detections import Detections
 from tensorhand.io.rig import CameraModel, Rig
 from tensorhand.layout import load_layout
 from tensorhand.testing.reference import reference_angles
-from tensorhand.selection import Override
+from tensorhand.io.overrides import Override
 
 ANGLE_TOL_DEG = 1e-6
 TIE_RAD = 1e-9  # decision margins below this are numerical ties

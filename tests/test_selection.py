@@ -3,9 +3,10 @@ import pytest
 import torch
 
 from tensorhand.errors import InputError
+from tensorhand.io.overrides import Override, load_overrides
 from tensorhand.selection import (
-    Override, _across_cameras_dense, across_cameras_from_normals, apply_overrides, load_overrides,
-    select_across_cameras, select_along_time, selection_report,
+    _across_cameras_dense, across_cameras_from_normals, apply_overrides, select_across_cameras, select_along_time,
+    selection_report,
 )
 
 

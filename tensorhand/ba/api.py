@@ -30,6 +30,7 @@ from ..geometry.camera_graph import linked_cameras
 from ..geometry.rotations import project_to_so3
 from ..io.detections import Detections
 from ..io.rig import Rig
+from ..rig_tensors import rig_tensors
 from .hand import hand_problem, refine_hand_session
 from .model import pad_dist
 from .problem import BAArrays, BAConfig
@@ -211,7 +212,7 @@ def registration_table(det: Detections, rig: Rig, board: BoardSpec) -> list[dict
     names = list(det.camera_names)
     slot = {int(m): i for i, m in enumerate(det.marker_ids)}
     keep = [slot[int(m)] for m in board.marker_ids if int(m) in slot]
-    rt = rig.tensors(names)
+    rt = rig_tensors(rig, names)
     s_board = board.marker_mm * board.true_spacing_mm / (2.0 * board.square_mm)   # true printed side
     sol = solve_marker_poses(torch.as_tensor(det.corners[:, :, keep]), rt.K, rt.dist, s_board)
     u = select_board_solutions(sol.R, sol.visible)

@@ -46,16 +46,16 @@ class BARefinement:
 
 def camera_arrays(rig: Rig, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Intrinsics of ``names`` (that order): K (C, 3, 3), dist (C, D) zero-padded, σ (C,) = s_j / s0."""
-    rt = rig.tensors(names)
-    return rt.K.numpy(), rt.dist.numpy(), rt.size_factor.numpy()
+    a = rig.arrays(names)
+    return a.K, a.dist, a.size_factor
 
 
 def camera_extrinsics(rig: Rig, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Extrinsics of ``names`` (that order) as the rig holds them: has (C,) bool (the reference counts as
     registered), R_to_ref (C, 3, 3) and T_to_ref (C, 3) — identity / zero for the reference and for cameras
     without extrinsics (``P_ref = R p − T``, SPEC Eq. 2)."""
-    rt = rig.tensors(names)
-    return rt.has_extrinsics.numpy(), rt.R.numpy(), rt.T.numpy()
+    a = rig.arrays(names)
+    return a.has_extrinsics, a.R, a.T
 
 
 def rig_from_theta(rig: Rig, names: Sequence[str], theta: np.ndarray, a: BAArrays,

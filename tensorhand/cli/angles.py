@@ -14,7 +14,7 @@ from ..filtering import filter_angles_table
 from ..io import load_detections, load_rig
 from ..io.outputs import write_outputs
 from ..layout import load_layout
-from ..selection import load_overrides
+from ..io.overrides import load_overrides
 from ._args import device_type, int_range
 
 

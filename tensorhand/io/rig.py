@@ -38,17 +38,15 @@ import difflib
 import json
 import os
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-import torch
 
 from ..errors import InputError
 from ._atomic import write_text_atomic
 from ._files import as_int, as_number, read_json, type_name
 
-__all__ = ["CameraModel", "Rig", "load_rig", "save_rig", "RigTensors"]
+__all__ = ["CameraModel", "Rig", "load_rig", "save_rig", "RigArrays"]
 
 _DIST_LENGTHS = (4, 5, 8, 12, 14)
 
@@ -73,26 +71,30 @@ class CameraModel:
 
 
 @dataclass
-class RigTensors:
-    """A rig as stacked tensors in a given camera order (C cameras).
+class RigArrays:
+    """A rig as stacked NumPy arrays (float64) in a given camera order (C cameras).
+
+    Convention: ``P_ref = R @ p_cam − T`` (SPEC Eq. 2), millimetres.
+    :func:`tensorhand.rig_tensors.rig_tensors` makes torch tensors of them.
 
     Attributes:
         K: (C, 3, 3) camera matrices.
         dist: (C, D) distortion, zero-padded to a common OpenCV length D.
-        R: (C, 3, 3) camera→reference rotations (identity where unknown).
-        T: (C, 3) translations in mm (zero where unknown).
-        has_extrinsics: bool (C,).
+        R: (C, 3, 3) camera→reference rotations (identity where unknown and for the reference).
+        T: (C, 3) translations in mm (zero where unknown and for the reference).
+        has_extrinsics: bool (C,) (the reference counts as registered).
         size_factor: (C,) s_j / s0 (1 where not estimated).
         marker_size_mm: nominal s0.
         reference: index of the reference camera in this order.
+        names: the camera order.
     """
 
-    K: torch.Tensor
-    dist: torch.Tensor
-    R: torch.Tensor
-    T: torch.Tensor
-    has_extrinsics: torch.Tensor
-    size_factor: torch.Tensor
+    K: np.ndarray
+    dist: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+    has_extrinsics: np.ndarray
+    size_factor: np.ndarray
     marker_size_mm: float
     reference: int
     names: list[str]
@@ -128,14 +130,12 @@ class Rig:
             raise InputError(f"{source}: the reference camera {self.reference_camera!r} has no detections "
                              f"(reference of {rig_source}; the detections' cameras: {list(camera_names)})")
 
-    def tensors(
-        self,
-        camera_names: Sequence[str],
-        device: torch.device | str = "cpu",
-        dtype: torch.dtype = torch.float64,
-        source: str = "rig",
-    ) -> RigTensors:
-        """Stack the cameras named in ``camera_names`` (that order) as tensors."""
+    def arrays(self, camera_names: Sequence[str], source: str = "rig") -> RigArrays:
+        """Stack the cameras named in ``camera_names`` (that order) as float64 arrays.
+
+        Raises:
+            InputError: a camera not in the rig, or the reference camera not among ``camera_names``.
+        """
         cams = [self.camera(n, source) for n in camera_names]
         if self.reference_camera not in camera_names:
             raise InputError(
@@ -147,23 +147,16 @@ class Rig:
         for i, c in enumerate(cams):
             dist[i, : len(c.dist)] = c.dist
         ref = list(camera_names).index(self.reference_camera)
-        R = np.stack([c.R_to_ref if c.has_extrinsics else np.eye(3) for c in cams])
-        T = np.stack([c.T_to_ref if c.has_extrinsics else np.zeros(3) for c in cams])
-        has = np.array([c.has_extrinsics for c in cams])
+        R = np.stack([c.R_to_ref if c.has_extrinsics else np.eye(3) for c in cams]).astype(np.float64)
+        T = np.stack([c.T_to_ref if c.has_extrinsics else np.zeros(3) for c in cams]).astype(np.float64)
+        has = np.array([c.has_extrinsics for c in cams], dtype=bool)
         has[ref] = True
         R[ref], T[ref] = np.eye(3), np.zeros(3)
-        sf = np.array([(c.marker_size_mm or self.marker_size_mm) / self.marker_size_mm for c in cams])
-        kw = dict(device=device, dtype=dtype)
-        return RigTensors(
-            K=torch.as_tensor(np.stack([c.K for c in cams]), **kw),
-            dist=torch.as_tensor(dist, **kw),
-            R=torch.as_tensor(R, **kw),
-            T=torch.as_tensor(T, **kw),
-            has_extrinsics=torch.as_tensor(has, device=device),
-            size_factor=torch.as_tensor(sf, **kw),
-            marker_size_mm=float(self.marker_size_mm),
-            reference=ref,
-            names=list(camera_names),
+        return RigArrays(
+            K=np.stack([c.K for c in cams]).astype(np.float64), dist=dist, R=R, T=T, has_extrinsics=has,
+            size_factor=np.array([(c.marker_size_mm or self.marker_size_mm) / self.marker_size_mm for c in cams],
+                                 dtype=np.float64),
+            marker_size_mm=float(self.marker_size_mm), reference=ref, names=list(camera_names),
         )
 
 

@@ -27,6 +27,7 @@ from ..intercalib import (board_distance_spread, intercalibrate, marker_size_fac
 from ..io.detections import Detections
 from ..io.rig import CameraModel, Rig
 from ..pose import solve_marker_poses
+from ..rig_tensors import rig_tensors
 
 __all__ = ["calibrate_rig_from_board", "board_registration_residuals", "BOARD_MAX_DISTANCE_SPREAD",
            "BOARD_FACTOR_RANGE"]
@@ -99,7 +100,7 @@ def calibrate_rig_from_board(
     pos_in_kept = {board_idx[int(m)]: k for k, m in enumerate(kept_ids)}
     pairs = [(pos_in_kept[a], pos_in_kept[b]) for a, b in board.adjacent_pairs() if a in pos_in_kept and b in pos_in_kept]
 
-    rt = rig.tensors(det.camera_names, device=device, source="rig")
+    rt = rig_tensors(rig, det.camera_names, device=device, source="rig")
     corners = torch.as_tensor(det.corners[:, :, keep], device=device)
     # planar poses at the board markers' true side: the factor is then apparent / true side (module doc)
     s_board = board.marker_mm * board.true_spacing_mm / (2.0 * board.square_mm)
@@ -224,7 +225,7 @@ def board_registration_residuals(det: Detections, rig: Rig, board: BoardSpec,
     slot = {int(m): i for i, m in enumerate(det.marker_ids)}
     keep = [k for k, m in enumerate(ids) if int(m) in slot]
     names = list(det.camera_names)
-    rt = rig.tensors(names, source="rig")
+    rt = rig_tensors(rig, names, source="rig")
     corners = np.asarray(det.corners, np.float64)[:, :, [slot[int(ids[k])] for k in keep]]
     F, C, M = corners.shape[:3]
     px = torch.as_tensor(np.moveaxis(corners, 1, 0).reshape(C, -1, 2))

@@ -226,7 +226,7 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
         raise OutcomeError(fatal, problems.items)
     check_zero_window(eopt.zero, det_h.shape[0], "the hand videos")
     if opt.overrides_file is not None:
-        from ..selection import load_overrides
+        from ..io.overrides import load_overrides
 
         eopt = dataclasses.replace(eopt, overrides=load_overrides(
             opt.overrides_file, det_h.camera_names, det_h.marker_ids.tolist(), det_h.shape[0]))

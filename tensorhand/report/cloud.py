@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from .._checks import check_shape
+from ..rig_tensors import rig_tensors
 
 __all__ = ["marker_centres_ref", "marker_cloud"]
 
@@ -76,7 +77,7 @@ def marker_cloud(det, rig, max_frames: int, source: str = "detections") -> dict[
     F = det.shape[0]
     frames = np.unique(np.linspace(0, F - 1, min(F, max(1, max_frames))).round().astype(int))
     c = torch.from_numpy(np.ascontiguousarray(det.corners[frames][:, ci])).to(torch.float64)
-    rt = rig.tensors(names, source=source)
+    rt = rig_tensors(rig, names, source=source)
     vis = torch.isfinite(c).all(-1).all(-1)
     size = torch.tensor([[rig.cameras[n].width, rig.cameras[n].height] for n in names], dtype=torch.float64)
     keep = screen_corners(c, vis, size[:, 0], size[:, 1]).keep

@@ -30,34 +30,11 @@ import cv2
 import numpy as np
 
 from ..board import aruco_dictionary
+from ..io._atomic import atomic_path, write_text_atomic
 from .media import iter_gray_frames, probe_video
 
 __all__ = ["DetectorSettings", "make_detector", "detect_markers", "detect_video", "detect_cameras",
            "assemble_detections", "DetectionInterrupted"]
-
-
-def _atomic_write(path: Path, write) -> None:
-    """``write(tmp_path)`` then rename onto ``path``.
-
-    The same pattern as :mod:`tensorhand.io._atomic`, repeated here so that the
-    detection worker processes never import :mod:`tensorhand.io` (and torch with
-    it): a spawned worker then starts in well under a second.
-    """
-    import tempfile
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    _atomic_write(Path(path), lambda p: p.write_text(text))
 
 
 class DetectionInterrupted(RuntimeError):
@@ -274,7 +251,8 @@ def _detect_range(
         arr = np.full((n, M, 4, 2), np.nan, np.float32)
         for i, c in items:
             arr[i - c0] = c
-        _atomic_write(_chunk_path(cam_dir, c0), lambda p: np.savez(p, corners=arr, first=np.int64(c0)))
+        with atomic_path(_chunk_path(cam_dir, c0), suffix=".npz") as tmp:  # np.savez wants the .npz suffix
+            np.savez(tmp, corners=arr, first=np.int64(c0))
 
     n_seen = first
     for idx, img in iter_gray_frames(path, camera, start_frame=first, fps=fps, on_error=messages):

@@ -19,6 +19,7 @@ import tensorhand.ba as ba
 from tensorhand.pipeline.calibration import board_registration_residuals, calibrate_rig_from_board
 from tensorhand.io.detections import Detections
 from tensorhand.pose import solve_marker_poses
+from tensorhand.rig_tensors import rig_tensors
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _fixture import make_board_session, perturb_rig  # noqa: E402
@@ -70,7 +71,7 @@ def test_board_ba_recovers_extrinsics_and_the_shrink(shrunk):
 def test_engine_pnp_at_the_rig_size_gives_the_true_centres(shrunk):
     """The engine's translation model (PnP at s0, × σ_j) with the BA's rig lands on the true centres."""
     det, rig, board, centres, res = shrunk
-    rt = res.rig.tensors(det.camera_names)
+    rt = rig_tensors(res.rig, det.camera_names)
     sol = solve_marker_poses(torch.as_tensor(det.corners), rt.K, rt.dist, rt.marker_size_mm)
     t = sol.t[..., 0, :] * rt.size_factor[None, :, None, None]       # both solutions share the centre
     vis = sol.visible.numpy()

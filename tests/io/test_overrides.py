@@ -3,7 +3,7 @@
 import pytest
 
 from tensorhand.errors import InputError
-from tensorhand.selection import Override, load_overrides
+from tensorhand.io.overrides import Override, load_overrides
 
 HEADER = "camera,marker,first_frame,last_frame,u"
 

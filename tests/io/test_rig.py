@@ -7,6 +7,7 @@ import torch
 from tensorhand.errors import InputError
 from tensorhand.io import load_rig, save_rig
 from tensorhand.io.rig import rig_from_dict
+from tensorhand.rig_tensors import rig_tensors
 
 
 def _d():
@@ -19,15 +20,22 @@ def _d():
     }}
 
 
-def test_round_trip_and_tensors(tmp_path):
+def test_round_trip_and_arrays(tmp_path):
     rig = rig_from_dict(_d())
     save_rig(tmp_path / "r.json", rig)
     r2 = load_rig(tmp_path / "r.json")
-    t = r2.tensors(["c1", "c0"])
-    assert t.reference == 1 and t.dist.shape == (2, 5)  # padded to a common OpenCV length
-    assert t.has_extrinsics.tolist() == [True, True]
-    torch.testing.assert_close(t.size_factor, torch.tensor([9.1 / 9.0, 1.0], dtype=torch.float64))
-    torch.testing.assert_close(t.R[1], torch.eye(3, dtype=torch.float64))
+    a = r2.arrays(["c1", "c0"])
+    assert a.reference == 1 and a.dist.shape == (2, 5)  # padded to a common OpenCV length
+    assert a.has_extrinsics.tolist() == [True, True] and a.names == ["c1", "c0"]
+    np.testing.assert_allclose(a.size_factor, [9.1 / 9.0, 1.0])
+    np.testing.assert_allclose(a.R[1], np.eye(3))
+    c = np.cos(0.3); s = np.sin(0.3)
+    np.testing.assert_allclose(a.R[0], [[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    np.testing.assert_allclose(a.T[0], [10, 0, 5])
+    t = rig_tensors(r2, ["c1", "c0"], dtype=torch.float32)
+    assert t.K.dtype == torch.float32 and t.has_extrinsics.dtype == torch.bool and t.reference == 1
+    torch.testing.assert_close(t.size_factor, torch.tensor([9.1 / 9.0, 1.0]))
+    torch.testing.assert_close(t.T[0], torch.tensor([10.0, 0.0, 5.0]))
 
 
 @pytest.mark.parametrize("mutate,match", [
@@ -48,9 +56,9 @@ def test_bad_rig_names_key(mutate, match):
 def test_unknown_camera_and_missing_reference():
     rig = rig_from_dict(_d())
     with pytest.raises(InputError, match="camera 'c9' is not in the rig"):
-        rig.tensors(["c0", "c9"])
+        rig.arrays(["c0", "c9"])
     with pytest.raises(InputError, match="reference camera 'c0'"):
-        rig.tensors(["c1"])
+        rig_tensors(rig, ["c1"])
 
 
 def test_bad_json(tmp_path):
