@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from tensorhand.testing.demo import intrinsics_only, run_accuracy
+from tensorhand.testing.demo import run_accuracy
 from tensorhand.engine import _ANGLES_KERNEL, _UNDISTORT_KERNEL, EngineOptions, run_engine
 from tensorhand.fused import _LM_KERNEL
 from tensorhand.errors import InputError
@@ -161,12 +161,29 @@ def test_unknown_method_and_variant(small):
         run_engine(small.detections, small.rig, small.layout, EngineOptions(variants={"pos": "fancy"}))
 
 
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+    "engine gap: nothing decides the solution of a camera without extrinsics (Algorithm 1 and the fused "
+    "prediction need its extrinsics, Algorithm 2 a decided entry of the same camera), so orient_mat never uses "
+    "it although the engine's message says it does (12 simulated frames, 3 cameras: 0 of cam2's entries decided)"))
 def test_camera_without_extrinsics_still_feeds_orient_mat(small):
-    rig = intrinsics_only(small.rig)
+    """In the frames only the camera without extrinsics sees the hand, orient_mat comes from it: finite and
+    equal to the simulated truth (the marker rotations) within the noise."""
+    names = small.detections.camera_names
+    cam = next(n for n in names if n != small.rig.reference_camera)
+    j = names.index(cam)
+    cams = dict(small.rig.cameras)
+    cams[cam] = dataclasses.replace(cams[cam], R_to_ref=None, T_to_ref=None)
+    rig = dataclasses.replace(small.rig, cameras=cams)
+    c = small.detections.corners.copy()
+    alone = slice(6, None)
+    c[alone, [k for k in range(len(names)) if k != j]] = np.nan  # frames 6..: only `cam` sees the markers
     with pytest.warns(UserWarning, match="has no extrinsics"):
-        res = run_engine(small.detections, rig, small.layout)
-    # no registered pair: Algorithm 1 cannot decide anything, so nothing is decided at all
-    assert res.selection_report["decided"]["across_cameras"] == 0
+        res = run_engine(_det(small, corners=c), rig, small.layout, EngineOptions(zero="absolute"))
+    om = res.angle_tensors["orient_mat"].numpy()[alone]
+    e = angle_errors(om, truth_angles(small.truth, "orient_mat", "mean")[alone], None)
+    measured = np.isfinite(small.truth["angles_orient_mat"][alone]) & ~np.isnan(e)
+    assert measured[..., 0].mean() > 0.2  # with its extrinsics: 35 % of them, 0.37 deg RMSE
+    assert np.sqrt(np.nanmean(e[..., 0] ** 2)) < 2.5
 
 
 @pytest.mark.cuda
