@@ -164,13 +164,35 @@ def _intrinsics(idir: Path, rig: dict | None) -> dict | None:
             if side.exists():
                 s = read_json(side, "intrinsics source record")
                 row["source"] = s if isinstance(s, dict) else None
-            cov = idir / f"{n}.coverage.json"  # optional: {"corners_px": [[x, y], ...]} of the views used
-            if cov.exists():
-                cv = read_json(cov, "checkerboard coverage record")
-                if isinstance(cv, dict) and isinstance(cv.get("corners_px"), list):
-                    row["coverage"] = cv["corners_px"]
+            row["coverage"] = _coverage(getattr(intr, "coverage", None))
         cams[n] = row
     return {"cameras": cams}
+
+
+def _spread(v: float) -> float | str | None:
+    """A bootstrap spread: the number, ``"inf"`` where the fit cannot be inverted, None where not computed."""
+    v = float(v)
+    return v if math.isfinite(v) else ("inf" if v > 0 else None)
+
+
+def _coverage(cov) -> dict | None:
+    """Where the checkerboard covered the image (:class:`~tensorhand.video.intrinsics.CalibrationCoverage`,
+    kept in the calibration's YAML): corners per region of a GY×GX grid (row 0 at the image top) and the
+    bootstrap spread (px) of the model at the image corners/edges and region centres."""
+    if cov is None:
+        return None
+    from ..video.intrinsics import PROBE_NAMES
+
+    counts = np.asarray(cov.counts)
+    grid = getattr(cov, "spread_grid_px", None)
+    return {
+        "counts": counts.astype(int).tolist(),
+        "fraction": float((counts > 0).mean()),
+        "width": int(cov.width), "height": int(cov.height),
+        "distortion_model": str(getattr(cov, "distortion_model", "")),
+        "spread_px": {k: _spread(v) for k, v in zip(PROBE_NAMES, np.asarray(cov.spread_px).reshape(-1))},
+        "spread_grid_px": None if grid is None else [[_spread(v) for v in r] for r in np.asarray(grid)],
+    }
 
 
 def _rig_json(result_dir: Path, name: str) -> tuple[dict | None, Any]:

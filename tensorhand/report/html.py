@@ -203,21 +203,55 @@ def _intrinsics(d: dict) -> str:
                      fmt(c.get("n_views")) if c["calibrated_here"] else "",
                      os.path.basename(str(src.get("video", ""))) if src else ""))
     body = _table(("camera", "image (px)", "fx", "fy", "cx", "cy", "distortion", "RMS (px)", "views",
-                   "checkerboard video"), rows, left=1)
+                   "checkerboard video", "image covered", "model spread at the image corners (px, max)"),
+                  [r + _coverage_cells(it["cameras"][r[0]].get("coverage")) for r in rows], left=1)
     cov = {cam: c["coverage"] for cam, c in it["cameras"].items() if c.get("coverage")}
+    for cam, cv in cov.items():
+        body += _fig_html(_coverage_figure(cam, cv), f"plot-intrinsics-coverage-{cam}")
     if cov:
-        fig = go.Figure()
-        for cam, pts in cov.items():
-            fig.add_scatter(x=[p[0] for p in pts], y=[p[1] for p in pts], mode="markers", name=cam,
-                            marker=dict(size=3))
-        fig.update_yaxes(autorange="reversed", scaleanchor="x")
-        fig.update_layout(title="checkerboard corners of the views used (image coordinates, px)", height=380)
-        body += _fig_html(fig, "plot-intrinsics-coverage")
+        body += ('<p class="note">Left: checkerboard corners of the calibration views per image region; right: '
+                 "bootstrap spread of the fitted model (px) at the region centres — large where the board was "
+                 "not.</p>")
     else:
-        body += ('<p class="note">Where the checkerboard covered the image: not stored in the result directory '
-                 "(the calibration keeps RMS and the number of views in intrinsics/&lt;camera&gt;.yaml, not the "
-                 "corners of its views).</p>")
+        body += ('<p class="note">Where the checkerboard covered the image: not recorded (no calibration with '
+                 "coverage in intrinsics/; intrinsics given in the session are not calibrated here).</p>")
     return _section("intrinsics", body)
+
+
+def _coverage_cells(cv: dict | None) -> tuple[str, str]:
+    if not cv:
+        return ("n/a", "n/a")
+    corners = [v for k, v in cv["spread_px"].items() if k.endswith("corner") and v is not None]
+    if not corners:
+        worst = "n/a"
+    elif "inf" in corners:
+        worst = "∞ (the model folds back)"
+    else:
+        worst = fmt(max(corners), 2)
+    return (f"{100 * cv['fraction']:.0f} %", worst)
+
+
+def _coverage_figure(cam: str, cv: dict):
+    from plotly.subplots import make_subplots
+
+    counts = cv["counts"]
+    gy, gx = len(counts), len(counts[0])
+    xs = [(i + 0.5) * cv["width"] / gx for i in range(gx)]
+    ys = [(i + 0.5) * cv["height"] / gy for i in range(gy)]
+    two = cv.get("spread_grid_px") is not None
+    fig = make_subplots(rows=1, cols=2 if two else 1, horizontal_spacing=0.12,
+                        subplot_titles=("checkerboard corners per region", "model spread (px)")[: 2 if two else 1])
+    fig.add_heatmap(z=counts, x=xs, y=ys, colorscale="Blues", colorbar=dict(x=0.44 if two else 1.0, len=0.9),
+                    hovertemplate="x %{x:.0f} px, y %{y:.0f} px: %{z} corners<extra></extra>", row=1, col=1)
+    if two:
+        z = [[None if v in (None, "inf") else v for v in r] for r in cv["spread_grid_px"]]  # inf: not invertible
+        fig.add_heatmap(z=z, x=xs, y=ys, colorscale="Reds",
+                        hovertemplate="x %{x:.0f} px, y %{y:.0f} px: %{z:.3f} px<extra></extra>", row=1, col=2)
+    fig.update_yaxes(autorange="reversed", range=None)
+    fig.update_layout(title=f"{cam}: where the checkerboard covered the image ({100 * cv['fraction']:.0f} % of "
+                      f"the regions; model {cv.get('distortion_model') or 'n/a'})", height=330,
+                      margin=dict(l=50, r=20, t=70, b=40))
+    return fig
 
 
 def _rig_table(b: dict) -> str:

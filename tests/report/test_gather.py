@@ -216,26 +216,37 @@ def test_report_from_a_staging_folder_names_the_final_one(rendered_result, tmp_p
     fs.release()
 
 
-def test_optional_correlation_curve_and_checkerboard_coverage(rendered_result, tmp_path):
-    """Inputs the report shows when a result has them: a cross-correlation curve per camera in sync.json
-    (``correlation: {lag_s, value}``) and the checkerboard corners of a calibration
-    (``intrinsics/<camera>.coverage.json``: ``{"corners_px": [[x, y], ...]}``)."""
+def test_optional_correlation_curve(rendered_result, tmp_path):
+    """A cross-correlation curve per camera in sync.json (``correlation: {lag_s, value}``, see
+    correlation_window) is gathered as written and plotted; without it the report says so."""
     d = tmp_path / "r"
     shutil.copytree(rendered_result, d, ignore=shutil.ignore_patterns("work"))
     html0 = render_html(gather_report(d))
-    assert 'id="plot-sync-correlation"' not in html0 and 'id="plot-intrinsics-coverage"' not in html0
+    assert 'id="plot-sync-correlation"' not in html0 and "stores no cross-correlation curve" in html0
     sync = json.loads((d / "sync.json").read_text())
     lag = np.linspace(-0.5, 0.5, 101)
     sync["hand"]["cameras"]["cam0"]["correlation"] = {"lag_s": lag.tolist(), "value": np.exp(-lag ** 2).tolist()}
     (d / "sync.json").write_text(json.dumps(sync))
-    pts = [[10.0, 20.0], [900.0, 500.0], [480.5, 270.25]]
-    (d / "intrinsics" / "cam0.coverage.json").write_text(json.dumps({"corners_px": pts}))
     g = gather_report(d)
     assert g["sync"]["kinds"]["hand"]["cameras"]["cam0"]["correlation"]["lag_s"] == lag.tolist()
     assert g["sync"]["kinds"]["hand"]["cameras"]["cam2"]["correlation"] is None
-    assert g["intrinsics"]["cameras"]["cam0"]["coverage"] == pts
-    html = render_html(g)
-    assert 'id="plot-sync-correlation"' in html and 'id="plot-intrinsics-coverage"' in html
+    assert 'id="plot-sync-correlation"' in render_html(g)
+
+
+def test_checkerboard_coverage_equals_the_calibration_file(rendered_result):
+    """Where the checkerboard covered cam0's image: the calibration's coverage_counts and uncertainty_px,
+    read here with OpenCV's FileStorage."""
+    fs = cv2.FileStorage(str(rendered_result / "intrinsics" / "cam0.yaml"), cv2.FILE_STORAGE_READ)
+    counts, spread = fs.getNode("coverage_counts").mat(), fs.getNode("uncertainty_px").mat()
+    fs.release()
+    assert counts is not None  # every checkerboard calibration records its coverage
+    cv = gather_report(rendered_result)["intrinsics"]["cameras"]["cam0"]["coverage"]
+    assert cv["counts"] == counts.astype(int).tolist() and cv["fraction"] == float((counts > 0).mean())
+    corners = list(cv["spread_px"].values())[:4]  # TL, TR, BR, BL
+    for got, want in zip(corners, spread.reshape(-1)[:4]):
+        assert got == (float(want) if np.isfinite(want) else ("inf" if want > 0 else None))
+    sec = render_html(gather_report(rendered_result)).split('<section id="intrinsics"', 1)[1].split("</section>")[0]
+    assert 'id="plot-intrinsics-coverage-cam0"' in sec and f"{100 * cv['fraction']:.0f} %" in sec
 
 
 def test_problems_grouped_by_stage(rendered_result, tmp_path):
