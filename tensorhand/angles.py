@@ -147,6 +147,12 @@ def signed_vector_angle(
     Returns:
         (...) radians. Note: with ``projected=False`` the magnitude is the full
         3-D angle between the vectors whatever the DOF (the paper's method).
+
+    Examples:
+        >>> import torch
+        >>> x, y, z = torch.eye(3, dtype=torch.float64)
+        >>> round(float(signed_vector_angle(x, y, z)), 4), round(float(signed_vector_angle(x, y, -z)), 4)
+        (1.5708, -1.5708)
     """
     check_shape(v_prx, "* 3", "v_prx")
     if projected:
@@ -282,6 +288,18 @@ def combine_orient_mat(
     Returns:
         angles: (F, J, 3) degrees, NaN where no camera sees both markers;
         n_cameras: int (F, J).
+
+    Examples:
+        Two cameras see a joint flexed by 0.2 and 0.4 rad about its y axis; the paper's mean:
+
+        >>> import math, torch
+        >>> def Ry(b):
+        ...     c, s = math.cos(b), math.sin(b)
+        ...     return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float64)
+        >>> J = torch.stack([Ry(0.2), Ry(0.4)])[None, :, None]  # (F=1, C=2, J=1, 3, 3)
+        >>> ang, n = combine_orient_mat(J, torch.ones(1, 2, 1, dtype=torch.bool))
+        >>> [round(a, 4) + 0.0 for a in ang[0, 0].tolist()], n.tolist()
+        ([17.1887, 0.0, 0.0], [[2]])
     """
     s = check_shape(J, "F C J 3 3", "J")
     check_shape(ok, "F C J", "ok", s)

@@ -8,8 +8,8 @@ temporaries would grow with the session (Algorithm 1, the angle stage). No
 Python loop over frames, cameras or markers.
 
 Poses are kept packed, one float64 row per *visible* entry
-(:class:`~tensorhand.pose.PackedPoses`; 42 % of a simulated session's
-entries): a dense NaN-padded (F, C, M, 2, …) table costs more to allocate
+(:class:`~tensorhand.pose.PackedPoses`; under half of a simulated session's
+entries, docs/DESIGN.md "Poses"): a dense NaN-padded (F, C, M, 2, …) table costs more to allocate
 and scatter into than the poses cost to solve. Algorithms 1 and 2 read a
 dense (F, C, M, 2, 3) table of the solutions' normals; the angle stage
 gathers the selected solutions from the packed rows.

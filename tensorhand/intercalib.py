@@ -142,6 +142,18 @@ def intercalibrate(
 
     Returns:
         :class:`Intercalibration`; unreachable cameras get NaN and ``ok = False``.
+
+    Examples:
+        Camera 1 sees the reference's points through ``P_ref = R p − T``:
+
+        >>> import torch
+        >>> P = 50.0 * torch.randn(20, 1, 6, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+        >>> R = torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]], dtype=torch.float64)
+        >>> T = torch.tensor([10.0, 0.0, -5.0], dtype=torch.float64)
+        >>> p1 = (P + T) @ R  # p = Rᵀ (P_ref + T), row vectors
+        >>> ic = intercalibrate(torch.cat([P, p1], 1), torch.ones(20, 2, 6, dtype=torch.bool), reference=0)
+        >>> bool(torch.allclose(ic.R[1], R)), [round(v, 6) + 0.0 for v in ic.T[1].tolist()], ic.path
+        (True, [10.0, 0.0, -5.0], [[0], [1, 0]])
     """
     s = check_shape(positions, "F C M 3", "positions")
     C = s["C"]

@@ -85,9 +85,9 @@ def corners_visible(corners_px: torch.Tensor) -> torch.Tensor:
 
     Returns:
         bool (...). (Computed as "the sum of 0 × each coordinate is not NaN" — exact: 0 × x is 0 for finite
-        x and NaN for ±inf and NaN — and ~2.5× faster than ``isfinite(...).all(...)`` over the two small
-        trailing axes; in blocks of 2¹⁸ entries, so that the temporaries stay cache-sized: 2.7–5× faster on a
-        100,000-frame session than one pass.)
+        x and NaN for ±inf and NaN — which is faster than ``isfinite(...).all(...)`` over the two small
+        trailing axes; in blocks of 2¹⁸ entries, so that the temporaries stay cache-sized. Figures:
+        docs/DESIGN.md, "Poses".)
     """
     check_shape(corners_px, "* 4 2", "corners_px")
     lead = corners_px.shape[:-2]
@@ -257,9 +257,10 @@ def _solve_block(px: torch.Tensor, cp: torch.Tensor, marker_size_mm: float) -> t
         (n, 26) as :func:`_sorted_solutions`.
 
     Only contiguous (n,) rows in, only elementwise arithmetic: under ``torch.compile`` (with a large
-    ``max_fusion_size``) this is one loop with every intermediate in registers — 3.4× faster per block than
-    (n, 4, 2) corners with the camera parameters gathered inside the kernel (indirect loads), which inductor's
-    default ``max_fusion_size`` of 64 also split into ~15 loops with ~70 intermediate (n,) buffers in memory.
+    ``max_fusion_size``) this is one loop with every intermediate in registers, unlike (n, 4, 2) corners with
+    the camera parameters gathered inside the kernel (indirect loads), which inductor's default
+    ``max_fusion_size`` of 64 also splits into many loops with their intermediates in memory (the measured
+    difference: docs/DESIGN.md, "Poses").
     """
     fx, fy, cx, cy, k1, k2, p1, p2, k3 = cp.unbind(0)
     und = [undistort_components((px[2 * k] - cx) / fx, (px[2 * k + 1] - cy) / fy, k1, k2, p1, p2, k3)
@@ -310,7 +311,7 @@ class PackedPoses:
     def slots(self, f0: int = 0, f1: int | None = None) -> torch.Tensor:
         """int64 (f1 − f0, C, M): the entries' rows in the packed tensors for frames f0…f1−1, −1 where not visible.
 
-        (Per chunk of frames this stays cache-sized; one whole-session pass costs 1.2 s on 100,000 frames.)
+        (Per chunk of frames this stays cache-sized, unlike one whole-session table: docs/DESIGN.md, "Poses".)
         """
         F, C, M = self.visible.shape
         f1 = F if f1 is None else f1
@@ -416,8 +417,8 @@ def solve_marker_poses(
             Default: 8192 on the CPU (each operation then stays below torch's
             parallel grain size and in cache), 2**21 on accelerators.
         compile: run the per-block arithmetic through ``torch.compile``
-            (fused kernels; about 5× faster on the CPU after a one-off
-            compilation of ~30–60 s, cached on disk by torch). Falls back to
+            (fused kernels; faster on the CPU after a one-off compilation,
+            cached on disk by torch: docs/DESIGN.md, "Poses"). Falls back to
             eager with a warning if compilation is not possible.
         visible: optional bool (F, C, M) = :func:`corners_visible` of the
             corners, when the caller has it already.
@@ -427,6 +428,19 @@ def solve_marker_poses(
         reproj_err (F, C, M, 2), visible (F, C, M); float64; sorted so that
         u = 0 has the lower reprojection error; NaN where not visible.
         (:func:`solve_visible_poses` gives the same without the NaN entries.)
+
+    Examples:
+        A 10 mm marker 200 mm in front of a distortion-free camera, facing it:
+
+        >>> import torch
+        >>> K = torch.tensor([[[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]]], dtype=torch.float64)
+        >>> dist = torch.zeros(1, 5, dtype=torch.float64)
+        >>> px = torch.tensor([[615.0, 385], [665, 385], [665, 335], [615, 335]], dtype=torch.float64)
+        >>> sol = solve_marker_poses(px.reshape(1, 1, 1, 4, 2), K, dist, marker_size_mm=10.0)
+        >>> [round(v, 6) + 0.0 for v in sol.t[0, 0, 0, 0].tolist()], bool(sol.visible.all())
+        ([0.0, 0.0, 200.0], True)
+        >>> bool(torch.allclose(sol.R[0, 0, 0, 0], torch.eye(3, dtype=torch.float64), atol=1e-9))
+        True
     """
     return solve_visible_poses(corners_px, K, dist, marker_size_mm, num_iters, block, compile, visible).dense()
 

@@ -67,8 +67,7 @@ def _reason_codes(p: torch.Tensor, W: torch.Tensor, H: torch.Tensor, margin_px: 
 
     The corners are taken apart into component rows (x (4, N), y (4, N)), so that every check is elementwise
     over N with small reductions across rows — no reductions over the tiny trailing axes (slow in eager
-    torch). (Measured at 10,000 frames, quiet VM: 0.14 s eager; through ``torch.compile`` 0.19 s, so it is
-    not compiled.)
+    torch). It is not compiled: through ``torch.compile`` it was slower (docs/DESIGN.md, "Corner screening").
     """
     c = p.reshape(-1, 8).T.contiguous()  # (8, N): x0 y0 x1 y1 x2 y2 x3 y3 (rows contiguous: vectorised)
     finite = (c * 0).sum(0) == 0  # 0·x is NaN for ±inf and NaN

@@ -95,6 +95,15 @@ def undistort_to_normalized(
 
     Returns:
         (B, N, 2) normalised coordinates; NaN in, NaN out.
+
+    Examples:
+        >>> import torch
+        >>> K = torch.tensor([[[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]]], dtype=torch.float64)
+        >>> dist = torch.tensor([[-0.2, 0.05, 0.0, 0.0, 0.0]], dtype=torch.float64)
+        >>> xy = torch.tensor([[[0.3, -0.2]]], dtype=torch.float64)
+        >>> px = distort_normalized(xy, K, dist)  # the forward model ...
+        >>> [round(v, 9) for v in undistort_to_normalized(px, K, dist)[0, 0].tolist()]  # ... inverted
+        [0.3, -0.2]
     """
     s = check_shape(points_px, "B N 2", "points_px")
     check_shape(K, "B 3 3", "K", s)
@@ -135,6 +144,13 @@ def project_points(points_cam: torch.Tensor, K: torch.Tensor, dist: torch.Tensor
 
     Returns:
         (B, N, 2) pixels (NaN-free but meaningless where z <= 0).
+
+    Examples:
+        >>> import torch
+        >>> K = torch.tensor([[[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]]], dtype=torch.float64)
+        >>> dist = torch.zeros(1, 5, dtype=torch.float64)
+        >>> project_points(torch.tensor([[[10.0, -5.0, 200.0]]], dtype=torch.float64), K, dist).tolist()
+        [[[690.0, 335.0]]]
     """
     check_shape(points_cam, "B N 3", "points_cam")
     xy = points_cam[..., :2] / points_cam[..., 2:3]
