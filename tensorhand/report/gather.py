@@ -317,7 +317,23 @@ def _process(result_dir: Path) -> dict | None:
         "problems_by_stage": by_stage,
         "n_problems": len(problems),
         "suppressed_library_warnings": d.get("suppressed_library_warnings", {}),
+        "camera_table": d.get("camera_table") if isinstance(d.get("camera_table"), str) else None,
+        "rig_check": _rig_check(d.get("rig_check"), src),
     }
+
+
+def _rig_check(rc: Any, src: str) -> dict | None:
+    """The rig checked against the hand session (``process_report.json``'s ``rig_check``), per camera."""
+    if not isinstance(rc, dict) or not rc.get("cameras"):
+        return None
+    if not isinstance(rc["cameras"], dict):
+        raise InputError(f"{src}: rig_check.cameras: expected an object")
+    keys = ("flagged", "reference", "rotation_change_deg", "rotation_se_deg", "translation_change_mm",
+            "translation_se_mm", "threshold_deg", "threshold_mm", "n_frames")
+    return {"method": rc.get("method"), "flagged": list(rc.get("flagged", [])),
+            "recalibrated": list(rc.get("recalibrated", [])),
+            "cameras": {n: {k: (c.get(k) if isinstance(c, dict) else None) for k in keys}
+                        for n, c in rc["cameras"].items()}}
 
 
 def _detections(result_dir: Path):

@@ -47,7 +47,7 @@ padding:8px 18px 14px}h2{font-size:18px;border-bottom:1px solid #eee;padding-bot
 table{border-collapse:collapse;font-size:12.5px;margin:6px 0 10px}th,td{border:1px solid #ddd;padding:3px 7px;
 text-align:right}th{background:#f5f5f5}td.l,th.l{text-align:left}.na{color:#888;font-style:italic}
 .note{color:#555;font-size:12.5px}.bad{color:#b71c1c;font-weight:600}.ok{color:#1b5e20}
-.fatal{background:#ffebee}details{margin:6px 0}
+.fatal{background:#ffebee}details{margin:6px 0}pre{font-size:12px;background:#f7f7f7;padding:6px;overflow-x:auto}
 """
 
 
@@ -130,6 +130,9 @@ def _summary(d: dict) -> str:
     if missing:
         body += f'; absent: {_e(", ".join(missing))}'
     body += ".</p>"
+    if p and p.get("camera_table"):
+        body += ("<details open><summary>Per camera, as <code>process</code> printed it</summary><pre>"
+                 f"{_e(p['camera_table'])}</pre></details>")
     if p and p.get("timings"):
         body += "<details><summary>Timings (s)</summary>" + _table(
             ("stage", "s"), [(k, fmt(v)) for k, v in p["timings"].items()]) + "</details>"
@@ -331,6 +334,21 @@ def _rig(d: dict) -> str:
                 ("frames used", fmt(ba.get("frames_used"))), ("observations", fmt(ba.get("observations")))], left=2)
     else:
         body += _na("no board_report.json (no per-camera residual table)")
+    rc = (d.get("process") or {}).get("rig_check")
+    if rc:
+        body += "<h3>The rig checked against the hand session</h3>"
+        rows, cls = [], []
+        for n, c in rc["cameras"].items():
+            rows.append((n, "reference" if c["reference"] else ("FLAGGED" if c["flagged"] else "ok"),
+                         f"{fmt(c['rotation_change_deg'])} ± {fmt(c['rotation_se_deg'])}",
+                         f"{fmt(c['translation_change_mm'])} ± {fmt(c['translation_se_mm'])}",
+                         f"{fmt(c['threshold_deg'])} / {fmt(c['threshold_mm'])}", fmt(c["n_frames"]),
+                         "yes" if n in rc["recalibrated"] else ""))
+            cls.append("fatal" if c["flagged"] else "")
+        body += _table(("camera", "verdict", "rotation change (deg)", "translation change (mm)",
+                        "threshold (deg / mm)", "frames", "re-estimated"), rows, left=2, cls=cls)
+        if rc.get("method"):
+            body += f'<p class="note">{_e(rc["method"])}.</p>'
     if rig:
         n = len(d["cloud"]["frames"]) if d.get("cloud") else 0
         body += _fig_html(_rig_view(d), "plot-rig-3d")

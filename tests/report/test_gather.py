@@ -304,3 +304,23 @@ def test_correlation_of_the_rendered_audio_peaks_at_the_stored_lag(rendered_resu
     w = correlation_window(cc, sr)
     peak = w["lag_s"][int(np.argmax(w["value"]))]
     assert abs(peak - sync["hand"]["cameras"][cam]["lag_s"]) <= 1.0 / sr
+
+
+def test_rig_check_and_camera_table_from_the_process_report(rendered_result, tmp_path):
+    d = tmp_path / "r"
+    shutil.copytree(rendered_result, d, ignore=shutil.ignore_patterns("work"))
+    rep = json.loads((d / "process_report.json").read_text())
+    cam = {"flagged": False, "reference": False, "rotation_change_deg": 0.123, "rotation_se_deg": 0.05,
+           "translation_change_mm": 0.67, "translation_se_mm": 0.089, "threshold_deg": 1.0, "threshold_mm": 3.0,
+           "n_frames": 24, "rotation_change_vector_deg": [0.1, 0.0, 0.07]}
+    rep["rig_check"] = {"method": "per-frame Kabsch", "flagged": ["cam2"], "recalibrated": [],
+                        "cameras": {"cam0": cam, "cam1": {**cam, "reference": True},
+                                    "cam2": {**cam, "flagged": True, "rotation_change_deg": 3.21}}}
+    rep["camera_table"] = "camera  RMS px\ncam0    0.036 <b>"
+    (d / "process_report.json").write_text(json.dumps(rep))
+    g = gather_report(d)
+    assert g["process"]["rig_check"]["cameras"]["cam2"]["rotation_change_deg"] == 3.21
+    html = render_html(g)
+    rig = html.split('<section id="rig"', 1)[1].split("</section>", 1)[0]
+    assert "3.21 ± 0.05" in rig and "FLAGGED" in rig and "0.12 ± 0.05" in rig and "0.67 ± 0.09" in rig
+    assert "cam0    0.036 &lt;b&gt;" in html  # the printed table, escaped
