@@ -644,7 +644,7 @@ def save_coverage_png(path: str | os.PathLike, cov: CalibrationCoverage, title: 
 
 def _calibrate_found(found: list[np.ndarray], inner, square_mm, size, max_views, rms_warn_px, source,
                      distortion: str = "auto", grid: tuple[int, int] = (8, 8), n_resamples: int = 20,
-                     spread_warn_px: float = DEFAULT_SPREAD_WARN_PX) -> Intrinsics:
+                     spread_warn_px: float = DEFAULT_SPREAD_WARN_PX, warn_source: str | None = None) -> Intrinsics:
     if not found:
         raise InputError(f"{source}: no {inner[0]}x{inner[1]} chessboard (inner corners) found; check --inner "
                          "(inner corners, columns x rows) and that the whole board is in view")
@@ -652,6 +652,7 @@ def _calibrate_found(found: list[np.ndarray], inner, square_mm, size, max_views,
     idx = select_views(feats, max_views)
     intr, cov = calibration_coverage([found[i] for i in idx], inner, square_mm, size, grid, distortion,
                                      n_resamples=n_resamples)
+    source = warn_source or source  # warnings name the camera: a run attributes them to it
     if intr.rms > rms_warn_px:
         warnings.warn(f"{source}: calibration RMS reprojection error {intr.rms:.3f} px is above {rms_warn_px} px "
                       "(blurred frames, a wrong --inner, or a board that is not flat?)")
@@ -688,7 +689,7 @@ def calibrate_from_video(
     bar.close()
     size = (info.width, info.height)
     return _calibrate_found(found, inner, square_mm, size, max_views, rms_warn_px, str(path), distortion, grid,
-                            n_resamples, spread_warn_px)
+                            n_resamples, spread_warn_px, f"camera {camera!r} ({path})" if camera else None)
 
 
 def calibrate_from_images(

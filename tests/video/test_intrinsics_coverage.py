@@ -93,6 +93,7 @@ def test_central_views_fit_within_2px_at_the_corners_or_warn(central):
     assert err.max() < 2.0 or warned, (err, msgs)
     # the warning follows the bootstrap: it fires here (the corners are 4 regions from any board corner)
     assert warned and "corner" in warned[0] and "uncovered: x 0–960, y 0–68 px" in warned[0]
+    assert warned[0].startswith("camera 'cam0' (")  # a run attributes the warning to the camera
     assert (cov.spread_px[:4] > 1.0).all()  # inf (the fit folds back) counts as above
 
 
