@@ -494,31 +494,28 @@ def calibration_coverage(
 
 def _uncovered_text(cov: CalibrationCoverage, cells: np.ndarray, limit: int = 4,
                     weight: np.ndarray | None = None) -> str:
-    """Runs of flagged regions per row as pixel ranges, the heaviest first (``weight`` (GY, GX))."""
-    runs = []
+    """Runs of flagged regions (``cells`` bool (GY, GX)) per row as pixel ranges, heaviest first.
+
+    With ``weight`` (GY, GX) (hand corners per region) each run says how many corners it holds and the
+    largest bootstrap spread at its region centres; runs are then ordered by corners, else by length.
+    """
+    runs = []  # (weight, row, first column, last column)
     for iy in range(cells.shape[0]):
-        ix = 0
-        while ix < cells.shape[1]:
-            if not cells[iy, ix]:
-                ix += 1
-                continue
-            j = ix
-            while j + 1 < cells.shape[1] and cells[iy, j + 1]:
-                j += 1
-            w = float(weight[iy, ix:j + 1].sum()) if weight is not None else float(j - ix + 1)
-            sp = cov.spread_grid_px[iy, ix:j + 1] if cov.spread_grid_px is not None else np.array([np.nan])
-            runs.append((w, iy, ix, j, float(np.nanmax(sp)) if np.isfinite(sp).any() or np.isinf(sp).any()
-                         else float("nan")))
-            ix = j + 1
+        cols = np.flatnonzero(cells[iy])
+        for run in np.split(cols, np.flatnonzero(np.diff(cols) > 1) + 1) if cols.size else []:
+            w = float(weight[iy, run].sum()) if weight is not None else float(run.size)
+            runs.append((w, iy, int(run[0]), int(run[-1])))
     runs.sort(key=lambda r: -r[0])
     parts = []
-    for w, iy, i0, i1, sp in runs[:limit]:
+    for w, iy, i0, i1 in runs[:limit]:
         x0, x1, y0, y1 = cov.region_px(iy, i0, i1)
         txt = f"x {x0}–{x1}, y {y0}–{y1} px"
         if weight is not None:
-            txt += f" ({int(w)} corners"
-            txt += f", model uncertainty {'unbounded' if np.isinf(sp) else f'±{sp:.1f} px'})" if np.isfinite(sp) \
-                or np.isinf(sp) else ")"
+            sp = np.asarray(cov.spread_grid_px[iy, i0:i1 + 1]) if cov.spread_grid_px is not None else np.array([])
+            sp = sp[~np.isnan(sp)]
+            unc = "" if not sp.size else ", model uncertainty unbounded" if np.isinf(sp).any() \
+                else f", model uncertainty ±{sp.max():.1f} px"
+            txt += f" ({int(w)} corners{unc})"
         parts.append(txt)
     if len(runs) > limit:
         parts.append(f"and {len(runs) - limit} more")
