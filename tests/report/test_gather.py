@@ -324,3 +324,19 @@ def test_rig_check_and_camera_table_from_the_process_report(rendered_result, tmp
     rig = html.split('<section id="rig"', 1)[1].split("</section>", 1)[0]
     assert "3.21 ± 0.05" in rig and "FLAGGED" in rig and "0.12 ± 0.05" in rig and "0.67 ± 0.09" in rig
     assert "cam0    0.036 &lt;b&gt;" in html  # the printed table, escaped
+
+
+def test_cli_refuses_a_folder_another_run_is_writing(angles_result, tmp_path, capsys):
+    from tensorhand.io.outputs import OutputLock
+
+    d = tmp_path / "copy"
+    shutil.copytree(angles_result, d)
+    lock = OutputLock(d, "tensorhand process (test)")
+    lock.acquire()
+    try:
+        assert main(["report", str(d)]) == 2
+        assert "another tensorhand run" in capsys.readouterr().err and not (d / "report.html").exists()
+        assert main(["report", str(d), "--out", str(tmp_path / "elsewhere.html")]) == 0  # reading is fine
+    finally:
+        lock.release()
+    assert main(["report", str(d)]) == 0 and (d / "report.html").exists()
