@@ -3,32 +3,39 @@
 A camera knocked between the board recording and the hand recording keeps
 its board extrinsics in the rig, and the engine measures the hand through a
 wrong pose. The hand session constrains every camera's pose on its own: each
-(frame, marker) seen by a camera and by at least one other gives the marker's
-centre twice — in that camera's frame, and in the reference frame through the
-other cameras' extrinsics. Per frame, a rigid fit (Kabsch, the markers of that
-frame) of the first onto the second re-estimates the camera's extrinsics with
-the others fixed; the median over frames is the estimate, the spread over
-frames its noise.
+(frame, marker) seen by a camera and by others gives the marker's centre in
+the reference frame through the other cameras (triangulated from their rays
+where two or more see it, else from their single-marker depths) and, in the
+camera itself, the ray it lies on (the intersection of the imaged
+diagonals). A robust resection of each camera against those points — its
+pose fitted to its own rays, the others fixed (batched Gauss–Newton, Huber
+weights) — re-estimates its extrinsics; the same fit on blocks of frames
+gives the noise. Rays rather than single-marker depths because the depths
+of small markers carry view-dependent biases of a millimetre or two, which
+tilted a depth-based (Kabsch) estimate by 1–2° on rendered sessions whose
+board rig was 0.03° from the truth; with rays the unbumped change is
+0.02–0.26° there.
 
 A camera is flagged when its estimated change exceeds both ``n_sigma`` times
-the standard error of that median and an absolute floor (0.5° / 3 mm by
-default: frames of one session are not independent, and single-marker depths
-carry view-dependent biases of a few tenths of a degree). A bumped camera
-biases the others' estimates (it is among their "others"), so the check runs
-in rounds: the camera flagged with the largest margin leaves the set of
-cameras that define the reference frame, and the rest are estimated again,
-until no camera is flagged. A bumped reference camera shows as a reference
-whose pose, as the others see it, is not the identity.
+the standard error of the estimate (from the spread of the block estimates)
+and an absolute floor (0.5° / 3 mm by default: the residual biases of the
+method). A bumped camera biases the others' estimates (it is among their
+"others"), so the check runs in rounds: the camera flagged with the largest
+margin leaves the set of cameras that define the reference frame, and the
+rest are estimated again, until no new camera is flagged. A bumped reference
+camera shows as a reference whose pose, as the others see it, is not the
+identity.
 
 Convention: extrinsics as the rig stores them, camera → reference
 (``X_ref = R X_cam − T``, SPEC Eq. 2); positions in mm (marker centres scaled
-by the camera's size factor σ_j = s_j / s0, SPEC §4.3); angles in degrees.
+by the camera's size factor σ_j = s_j / s0, SPEC §4.3); rays in undistorted
+normalised coordinates; angles in degrees.
 
-:func:`marker_positions` (corners + intrinsics → positions),
-:func:`camera_estimates` (one round, batched over frames and cameras),
-:func:`check_rig` (the rounds and the verdict, tensors in, :class:`RigCheck` out),
-:func:`check_rig_on_detections` (a ``Detections`` + ``Rig``), and
-:func:`recalibrated_rig` (the rig with the flagged cameras re-estimated).
+:func:`marker_positions`, :func:`marker_rays` (corners + intrinsics → centres, rays),
+:func:`reference_targets` (the others' view of each centre), :func:`camera_estimates`
+(one round, batched over cameras and blocks), :func:`check_rig` (the rounds and the verdict,
+tensors in, :class:`RigCheck` out), :func:`check_rig_on_detections` (a ``Detections`` + ``Rig``),
+and :func:`recalibrated_rig` (the rig with the flagged cameras re-estimated).
 """
 
 from __future__ import annotations
@@ -42,21 +49,19 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_
 
 from ._checks import check_shape
 from .errors import InputError
-from .geometry.rotations import kabsch
 from .intercalib import to_reference
 from .io.detections import Detections
 from .io.rig import CameraModel, Rig
-from .pose import solve_visible_poses
+from .pose import _one_thread, solve_visible_poses
 from .rig_tensors import rig_tensors
 
-__all__ = ["RigCheck", "marker_positions", "camera_estimates", "check_rig", "check_rig_on_detections",
-           "recalibrated_rig", "ROTATION_FLOOR_DEG", "TRANSLATION_FLOOR_MM"]
+__all__ = ["RigCheck", "marker_positions", "marker_rays", "reference_targets", "camera_estimates", "check_rig",
+           "check_rig_on_detections", "recalibrated_rig", "ROTATION_FLOOR_DEG", "TRANSLATION_FLOOR_MM"]
 
 #: Absolute floors below which an estimated change is never flagged (see the module doc).
 ROTATION_FLOOR_DEG = 0.5
 TRANSLATION_FLOOR_MM = 3.0
 _MAD = 1.4826          # MAD → SD of a normal
-_SE_MEDIAN = 1.2533    # SE of a median / SE of a mean (normal data)
 
 
 @dataclass
@@ -71,8 +76,8 @@ class RigCheck:
             (rotation angle of ``R_est R_rigᵀ``; distance of the camera centres ``−T``).
         rotvec_deg: (C, 3) that rotation change as an axis-angle vector in the reference frame.
         rotation_se_deg, translation_se_mm: (C,) standard errors of the estimate (from the spread
-            over frames, as if the frames were independent).
-        rotation_spread_deg, translation_spread_mm: (C,) robust SD of the per-frame estimates.
+            of the estimates on contiguous blocks of frames).
+        rotation_spread_deg, translation_spread_mm: (C,) SD of the block estimates.
         n_frames: int (C,) frames that gave an estimate.
         flagged: bool (C,) the change exceeds its noise and the floors.
         threshold_deg, threshold_mm: (C,) what the change had to exceed.
@@ -134,8 +139,8 @@ class RigCheck:
                        "translation_spread_mm": f(self.translation_spread_mm[j]),
                        "threshold_deg": f(self.threshold_deg[j]), "threshold_mm": f(self.threshold_mm[j]),
                        "n_frames": int(self.n_frames[j])}
-        return {"method": "per-frame Kabsch of each camera's hand-marker centres onto the other cameras', "
-                          "median over frames", "cameras": cams, "flagged": self.flagged_names,
+        return {"method": "resection of each camera's marker-centre rays against the centres the other "
+                          "cameras triangulate (others fixed), noise from blocks of frames", "cameras": cams, "flagged": self.flagged_names,
                 "excluded_from_reference_set": list(self.excluded)}
 
 
@@ -164,99 +169,209 @@ def marker_positions(corners: torch.Tensor, K: torch.Tensor, dist: torch.Tensor,
     return pos, pk.visible
 
 
-def _angle_deg(R: torch.Tensor) -> torch.Tensor:
-    c = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
-    return torch.rad2deg(torch.arccos(c))
+def marker_rays(corners: torch.Tensor, K: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
+    """Each marker centre's image in undistorted normalised coordinates (the ray it lies on).
+
+    The image of a square's centre is the intersection of its imaged diagonals (a projective
+    invariant), so it is exact whatever the marker's depth or tilt.
+
+    Args:
+        corners: (F, C, M, 4, 2) raw pixel corners (NaN = not detected).
+        K, dist: (C, 3, 3), (C, D) intrinsics.
+
+    Returns:
+        (F, C, M, 2) float64, NaN where not visible.
+    """
+    from .geometry.camera import undistort_to_normalized
+
+    s = check_shape(corners, "F C M 4 2", "corners")
+    F, C, M = s["F"], s["C"], s["M"]
+    px = corners.to(torch.float64).permute(1, 0, 2, 3, 4).reshape(C, -1, 2)
+    xy = undistort_to_normalized(px, K.to(px), dist.to(px)).reshape(C, F, M, 4, 2).permute(1, 0, 2, 3, 4)
+    h = torch.cat([xy, torch.ones_like(xy[..., :1])], -1)                       # homogeneous (F, C, M, 4, 3)
+    d1 = torch.linalg.cross(h[..., 0, :], h[..., 2, :])                          # diagonal 0–2
+    d2 = torch.linalg.cross(h[..., 1, :], h[..., 3, :])                          # diagonal 1–3
+    c = torch.linalg.cross(d1, d2)
+    return c[..., :2] / c[..., 2:]
 
 
-def camera_estimates(positions: torch.Tensor, visible: torch.Tensor, R: torch.Tensor, T: torch.Tensor,
-                     others: torch.Tensor, min_markers: int = 4) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per (frame, camera): that camera's extrinsics fitted to the other cameras on the frame's markers.
+def reference_targets(positions: torch.Tensor, visible: torch.Tensor, R: torch.Tensor, T: torch.Tensor,
+                      others: torch.Tensor, rays: torch.Tensor | None = None,
+                      min_ray_angle_deg: float = 10.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """For every (frame, camera c, marker): the marker centre in the reference frame seen by the others.
 
-    For every camera c the target of marker m in frame f is the mean of its reference-frame positions
-    through the cameras in ``others`` other than c; the Kabsch fit of c's own positions onto those
-    targets (markers seen by c and by at least one of them) is c's extrinsics in that frame.
+    Where at least two of the cameras in ``others`` (other than c) see the marker and ``rays`` are
+    given, it is triangulated from their rays (least-squares intersection; depth-free, so free of the
+    view-dependent depth bias of single small markers); elsewhere it is the mean of their
+    reference-frame positions (each camera's own depth).
 
     Args:
         positions: (F, C, M, 3) size-scaled marker centres per camera (mm).
         visible: bool (F, C, M).
         R, T: (C, 3, 3), (C, 3) the rig's extrinsics, camera → reference.
         others: bool (C,) cameras whose extrinsics define the reference frame (registered, not excluded).
-        min_markers: markers a frame needs for a fit.
+        rays: optional (F, C, M, 2) normalised marker-centre rays (:func:`marker_rays`).
+        min_ray_angle_deg: the rays must span at least this angle to triangulate.
 
     Returns:
-        R_f (F, C, 3, 3), T_f (F, C, 3) (NaN where the frame gives no fit), and the per-(f, c, m) weights
-        used (F, C, M) (float, 0/1).
+        targets (F, C, M, 3) mm and ``use`` bool (F, C, M): seen by c and by at least one of the others.
     """
     s = check_shape(positions, "F C M 3", "positions")
     check_shape(visible, "F C M", "visible", s)
-    check_shape(R, "C 3 3", "R", s)
-    check_shape(T, "C 3", "T", s)
     check_shape(others, "C", "others", s)
-    F, C, M = s["F"], s["C"], s["M"]
-    P = to_reference(positions, R.to(positions), T.to(positions))               # (F, C, M, 3) reference frame
-    w = (visible & others[None, :, None]).to(positions.dtype)                   # cameras defining the frame
+    R, T = R.to(positions), T.to(positions)
+    P = to_reference(positions, R, T)                                            # (F, C, M, 3) reference frame
+    w = (visible & others[None, :, None]).to(positions.dtype)
     Pz = torch.where(w[..., None] > 0, P, torch.zeros_like(P))
     S, W = (w[..., None] * Pz).sum(1, keepdim=True), w.sum(1, keepdim=True)      # (F, 1, M, 3), (F, 1, M)
     S_oth, W_oth = S - w[..., None] * Pz, W - w                                  # without camera c itself
-    use = visible & (W_oth > 0.5)
     target = S_oth / W_oth.clamp_min(1.0)[..., None]
-    p = torch.where(use[..., None], positions, torch.zeros_like(positions))
-    q = torch.where(use[..., None], target, torch.zeros_like(target))
-    uw = use.to(positions.dtype)
-    Rf, Tf, _ = kabsch(p.reshape(F * C, M, 3), q.reshape(F * C, M, 3), uw.reshape(F * C, M), min_points=min_markers)
-    return Rf.reshape(F, C, 3, 3), Tf.reshape(F, C, 3), uw
+    if rays is not None:
+        check_shape(rays, "F C M 2", "rays", s)
+        d = torch.cat([torch.nan_to_num(rays.to(positions)), torch.ones_like(rays[..., :1]).to(positions)], -1)
+        d = torch.einsum("cij,fcmj->fcmi", R, d)
+        d = d / d.norm(dim=-1, keepdim=True)                                     # ray directions, reference frame
+        Q = torch.eye(3, dtype=d.dtype, device=d.device) - d[..., :, None] * d[..., None, :]   # (F, C, M, 3, 3)
+        o = -T                                                                   # camera centres (C, 3)
+        wQ = w[..., None, None] * Q
+        Qo = torch.einsum("fcmij,cj->fcmi", wQ, o)
+        A = wQ.sum(1, keepdim=True) - wQ                                         # leave camera c out
+        b = Qo.sum(1, keepdim=True) - Qo
+        # conditioning: the smallest eigenvalue of Σ (I − d dᵀ) ≥ sin²(angle) for two rays
+        lam = torch.linalg.eigvalsh(A)[..., 0]
+        good = (W_oth > 1.5) & (lam > np.sin(np.deg2rad(min_ray_angle_deg)) ** 2 / 2)
+        eye = torch.eye(3, dtype=d.dtype, device=d.device)
+        X = torch.linalg.solve(torch.where(good[..., None, None], A, eye), torch.where(good[..., None], b, 0.0))
+        target = torch.where(good[..., None], X, target)
+    return target, visible & (W_oth > 0.5)
 
 
-def _summarise(positions, uw, Rf, Tf, R, T):
-    """Median over frames of the per-frame fits → estimate, change and noise per camera."""
-    F, C = Rf.shape[:2]
-    ok = torch.isfinite(Rf).all(-1).all(-1)                                      # (F, C)
-    dR = Rf @ R.transpose(-1, -2)[None]                                          # change in the reference frame
-    rv = rotation_matrix_to_axis_angle(torch.where(ok[..., None, None], dR, torch.eye(3, dtype=dR.dtype,
-                                                                                      device=dR.device)).reshape(-1, 3, 3))
-    rv = torch.where(ok[..., None], rv.reshape(F, C, 3), torch.nan)
-    rv_med = torch.nanmedian(rv, dim=0).values                                   # (C, 3)
-    n = ok.sum(0)
-    R_med = axis_angle_to_rotation_matrix(torch.nan_to_num(rv_med)) @ R         # (C, 3, 3)
-    # translation with the rotation fixed at the median: T = R p̄ − q̄ per frame (weighted centroids)
-    sw = uw.sum(-1).clamp_min(1.0)                                               # (F, C)
-    # q̄ from T_f and R_f of the frame's fit (q̄ = R_f p̄ − T_f), so the targets need not be kept
-    pbar = (uw[..., None] * torch.nan_to_num(positions)).sum(2) / sw[..., None]  # (F, C, 3)
-    qbar = torch.einsum("fcij,fcj->fci", Rf, pbar) - Tf
-    Tf2 = torch.einsum("cij,fcj->fci", R_med, pbar) - qbar
-    Tf2 = torch.where(ok[..., None], Tf2, torch.nan)
-    T_med = torch.nanmedian(Tf2, dim=0).values
-    nn = n.clamp_min(1).to(rv.dtype)
+def _skew(v: torch.Tensor) -> torch.Tensor:
+    z = torch.zeros_like(v[..., 0])
+    return torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1), torch.stack([v[..., 2], z, -v[..., 0]], -1),
+                        torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
 
-    def se_spread(x, med):
-        mad = torch.nanmedian((x - med[None]).abs(), dim=0).values * _MAD         # (C, 3) robust SD per component
-        return (_SE_MEDIAN * mad / nn.sqrt()[:, None]).norm(dim=-1), mad.norm(dim=-1)
 
-    rse, rsp = se_spread(rv, rv_med)
-    tse, tsp = se_spread(Tf2, T_med)
-    # the centre moves with the rotation's error over the lever arm from the camera to the hand
-    lever = torch.nanmedian(torch.where(ok, pbar.norm(dim=-1), torch.nan), dim=0).values
-    tse = torch.sqrt(tse**2 + (rse * torch.nan_to_num(lever)) ** 2)
-    nan = torch.tensor(float("nan"), dtype=rv.dtype, device=rv.device)
-    has = n > 0
-    R_med = torch.where(has[:, None, None], R_med, nan)
-    T_med = torch.where(has[:, None], T_med, nan)
-    return dict(R_est=R_med, T_est=T_med, rotvec_deg=torch.rad2deg(rv_med),
-                rotation_deg=torch.where(has, torch.rad2deg(rv_med.norm(dim=-1)), nan),
-                translation_mm=torch.where(has, (T_med - T).norm(dim=-1), nan),
+def _masked_median(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Median over the last axis of the entries with w > 0 (NaN where none)."""
+    return torch.where(w > 0, x, torch.nan).nanmedian(-1).values
+
+
+def _gn_poses(x: torch.Tensor, X: torch.Tensor, w: torch.Tensor, group: torch.Tensor, G: int, A0: torch.Tensor,
+              b0: torch.Tensor, iters: int, huber: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Robust Gauss–Newton on camera poses (camera ← reference: ``Y = A X + b``) from 2D–3D points.
+
+    x (C, N, 2) normalised rays, X (C, N, 3) reference-frame points, w (C, N) 0/1, group (N,) int in [0, G)
+    (the pose each point belongs to), A0 (C, 3, 3), b0 (C, 3) start for every group. Returns A (C, G, 3, 3),
+    b (C, G, 3) and the points per group (C, G). Huber weights beyond ``huber`` × the robust residual scale.
+    """
+    C, N = w.shape
+    A = A0[:, None].expand(C, G, 3, 3).clone()
+    b = b0[:, None].expand(C, G, 3).clone()
+    n = w.new_zeros(C, G).index_add_(1, group, w)
+    eye = torch.eye(6, dtype=x.dtype, device=x.device)
+    x, X = torch.nan_to_num(x), torch.nan_to_num(X)
+    for _ in range(iters):  # fixed iterations (converges in 3-5 from a few degrees); no data-dependent branch
+        Y = torch.einsum("cnij,cnj->cni", A[:, group], X) + b[:, group]          # (C, N, 3) camera frame
+        z = Y[..., 2].clamp_min(1e-6)
+        r = Y[..., :2] / z[..., None] - x                                        # (C, N, 2)
+        rn = r.norm(dim=-1)
+        delta = huber * _MAD * _masked_median(rn, w).clamp_min(1e-9)[:, None]    # (C, 1)
+        hw = w * torch.where(rn > delta, delta / rn.clamp_min(1e-12), torch.ones_like(rn))
+        Jp = torch.zeros(C, N, 2, 3, dtype=x.dtype, device=x.device)
+        Jp[..., 0, 0] = 1 / z
+        Jp[..., 1, 1] = 1 / z
+        Jp[..., :, 2] = -Y[..., :2] / (z ** 2)[..., None]
+        J = torch.cat([-Jp @ _skew(Y), Jp], -1)                                  # (C, N, 2, 6): d r / d (ω, v)
+        wJ = hw[..., None, None] * J
+        H = w.new_zeros(C, G, 6, 6).index_add_(1, group, torch.einsum("cnki,cnkj->cnij", wJ, J)) + 1e-12 * eye
+        g = w.new_zeros(C, G, 6).index_add_(1, group, torch.einsum("cnki,cnk->cni", wJ, r))
+        d = -torch.linalg.solve(H, g[..., None])[..., 0]                          # (C, G, 6)
+        dR = axis_angle_to_rotation_matrix(d[..., :3].reshape(-1, 3)).reshape(C, G, 3, 3)
+        A = dR @ A
+        b = torch.einsum("cgij,cgj->cgi", dR, b) + d[..., 3:]
+    return A, b, n
+
+
+def camera_estimates(rays: torch.Tensor, positions: torch.Tensor, visible: torch.Tensor, R: torch.Tensor,
+                     T: torch.Tensor, others: torch.Tensor, blocks: int = 8, iters: int = 8,
+                     huber: float = 2.0) -> dict[str, torch.Tensor]:
+    """Every camera's extrinsics re-estimated from the others' marker centres (one round, batched).
+
+    Camera c's pose is fitted (robust Gauss–Newton from the rig's pose) to its own rays
+    (:func:`marker_rays`: directions, depth-free and precise to the pixel noise) towards the marker
+    centres the other cameras place in the reference frame (:func:`reference_targets`) — a
+    resection with the others fixed. Using rays, not c's own depths, keeps out the view-dependent
+    depth bias of single small markers (measured on rendered sessions: a Kabsch fit of c's depths
+    onto the others' is 1–2° off with a rig 0.03° from the truth). The same fit on ``blocks``
+    contiguous blocks of frames gives the standard error (the spread of the block estimates, so
+    that slow, correlated errors within a block count fully).
+
+    Args:
+        rays: (F, C, M, 2) normalised marker-centre rays.
+        positions: (F, C, M, 3) size-scaled marker centres per camera (mm).
+        visible: bool (F, C, M).
+        R, T: (C, 3, 3), (C, 3) the rig's extrinsics, camera → reference.
+        others: bool (C,) cameras defining the reference frame.
+        blocks, iters, huber: blocks of frames for the noise, Gauss–Newton iterations, Huber threshold
+            (× the robust residual scale).
+
+    Returns:
+        ``R_est`` (C, 3, 3), ``T_est`` (C, 3) camera → reference (NaN where fewer than 6 points),
+        ``rotvec_deg`` (C, 3) the rotation change ``R_est R_rigᵀ`` as an axis-angle vector,
+        ``rotation_deg``, ``translation_mm`` (C,) the change (angle; distance of the camera centres),
+        ``rotation_se_deg``, ``translation_se_mm``, ``rotation_spread_deg``, ``translation_spread_mm``
+        (C,) (SE and SD of the block estimates), ``n_frames`` int (C,).
+    """
+    s = check_shape(rays, "F C M 2", "rays")
+    check_shape(positions, "F C M 3", "positions", s)
+    F, C, M = s["F"], s["C"], s["M"]
+    tgt, use = reference_targets(positions, visible, R, T, others, rays)
+    use = use & torch.isfinite(rays).all(-1)
+    x = rays.permute(1, 0, 2, 3).reshape(C, F * M, 2)
+    X = tgt.permute(1, 0, 2, 3).reshape(C, F * M, 3)
+    w = use.permute(1, 0, 2).reshape(C, F * M).to(rays.dtype)
+    K = max(1, min(int(blocks), F))
+    frame = torch.arange(F, device=rays.device).repeat_interleave(M)
+    group = torch.cat([torch.zeros_like(frame), 1 + (frame * K) // F])           # 0: all frames; 1..K: blocks
+    A0, b0 = R.transpose(-1, -2), torch.einsum("cji,cj->ci", R, T)               # camera ← reference
+    A, b, n = _gn_poses(torch.cat([x, x], 1), torch.cat([X, X], 1), torch.cat([w, w], 1), group, K + 1, A0, b0,
+                        iters, huber)
+    R_g, T_g = A.transpose(-1, -2), torch.einsum("cgji,cgj->cgi", A, b)        # (C, G, 3, 3), (C, G, 3)
+    rv = rotation_matrix_to_axis_angle((R_g @ R.transpose(-1, -2)[:, None]).reshape(-1, 3, 3)).reshape(C, K + 1, 3)
+    ok = n >= 6
+    nan = torch.tensor(float("nan"), dtype=rays.dtype, device=rays.device)
+    rv = torch.where(ok[..., None], rv, nan)
+    ctr = torch.where(ok[..., None], -T_g, nan)                                  # camera centres in the reference
+    okb = ok[:, 1:]
+    kb = okb.sum(1).to(rays.dtype)
+
+    def spread(v):  # (C, K, 3) block values → SD of the blocks (norm over components) and SE of their mean
+        m = torch.where(okb[..., None], v, 0.0).sum(1) / kb.clamp_min(1)[:, None]
+        var = (torch.where(okb[..., None], v - m[:, None], 0.0) ** 2).sum(1) / (kb - 1).clamp_min(1)[:, None]
+        sd = var.sum(-1).sqrt()
+        return torch.where(kb > 1, sd, nan), torch.where(kb > 1, sd / kb.sqrt(), nan)
+
+    rsp, rse = spread(rv[:, 1:])
+    tsp, tse = spread(ctr[:, 1:])
+    frames_seen = use.any(2).sum(0)
+    return dict(R_est=torch.where(ok[:, 0, None, None], R_g[:, 0], nan),
+                T_est=torch.where(ok[:, 0, None], T_g[:, 0], nan),
+                rotvec_deg=torch.rad2deg(rv[:, 0]), rotation_deg=torch.rad2deg(rv[:, 0].norm(dim=-1)),
+                translation_mm=(T_g[:, 0] - T).norm(dim=-1).where(ok[:, 0], nan),
                 rotation_se_deg=torch.rad2deg(rse), translation_se_mm=tse,
-                rotation_spread_deg=torch.rad2deg(rsp), translation_spread_mm=tsp, n_frames=n)
+                rotation_spread_deg=torch.rad2deg(rsp), translation_spread_mm=tsp, n_frames=frames_seen)
 
 
-def check_rig(positions: torch.Tensor, visible: torch.Tensor, R: torch.Tensor, T: torch.Tensor,
-              registered: torch.Tensor, reference: int, camera_names: Sequence[str] | None = None, *,
-              n_sigma: float = 3.0, rotation_floor_deg: float = ROTATION_FLOOR_DEG,
-              translation_floor_mm: float = TRANSLATION_FLOOR_MM, min_markers: int = 4,
-              min_frames: int = 10) -> RigCheck:
+def check_rig(rays: torch.Tensor, positions: torch.Tensor, visible: torch.Tensor, R: torch.Tensor,
+              T: torch.Tensor, registered: torch.Tensor, reference: int, camera_names: Sequence[str] | None = None,
+              *, n_sigma: float = 3.0, rotation_floor_deg: float = ROTATION_FLOOR_DEG,
+              translation_floor_mm: float = TRANSLATION_FLOOR_MM, min_frames: int = 10, blocks: int = 8,
+              max_frames: int = 1000) -> RigCheck:
     """Each registered camera's extrinsics against the other cameras on the hand markers.
 
     Args:
+        rays: (F, C, M, 2) normalised marker-centre rays, :func:`marker_rays`.
         positions: (F, C, M, 3) size-scaled marker centres per camera (mm), :func:`marker_positions`.
         visible: bool (F, C, M).
         R, T: (C, 3, 3), (C, 3) the rig's extrinsics (camera → reference; identity / 0 for the reference).
@@ -265,26 +380,34 @@ def check_rig(positions: torch.Tensor, visible: torch.Tensor, R: torch.Tensor, T
         camera_names: names for the messages (default ``cam0`` …).
         n_sigma: a change is flagged beyond ``n_sigma`` standard errors of its estimate …
         rotation_floor_deg, translation_floor_mm: … and beyond these absolute floors.
-        min_markers: markers (seen by the camera and another) a frame needs to count.
         min_frames: frames a camera needs to be judged at all (fewer: never flagged).
+        blocks: blocks of frames whose spread gives the noise (:func:`camera_estimates`).
+        max_frames: longer sessions are checked on this many evenly spaced frames (bounded memory;
+            a rig change is the same in every frame).
 
     Returns:
         :class:`RigCheck` (tensors on the inputs' device, float64).
     """
     s = check_shape(positions, "F C M 3", "positions")
+    check_shape(rays, "F C M 2", "rays", s)
     check_shape(registered, "C", "registered", s)
-    C = s["C"]
+    C, F = s["C"], s["F"]
+    if F > max_frames:  # evenly spaced frames
+        keep = torch.linspace(0, F - 1, max_frames, device=positions.device).round().long()
+        rays, positions, visible = rays[keep], positions[keep], visible[keep]
     names = list(camera_names) if camera_names is not None else [f"cam{j}" for j in range(C)]
     if len(names) != C:
         raise InputError(f"check_rig: {len(names)} camera names for {C} cameras")
-    positions = positions.to(torch.float64)
+    positions, rays = positions.to(torch.float64), rays.to(torch.float64)
     R, T = R.to(positions), T.to(positions)
     registered = registered.to(device=positions.device, dtype=torch.bool)
     excluded: list[int] = []
     while True:  # rounds: at most one camera leaves the reference set per round (≤ C rounds)
         others = registered.clone()
         others[excluded] = False
-        est = _summarise(positions, *_fit(positions, visible, R, T, others, min_markers), R, T)
+        # small ops: one CPU thread (OpenMP barriers stall on a busy machine; measured 1.2 s vs 8 s on 2 cores)
+        with _one_thread(positions.device.type == "cpu"):
+            est = camera_estimates(rays, positions, visible, R, T, others, blocks)
         thr_r = torch.clamp(n_sigma * est["rotation_se_deg"], min=rotation_floor_deg)
         thr_t = torch.clamp(n_sigma * est["translation_se_mm"], min=translation_floor_mm)
         margin = torch.maximum(est["rotation_deg"] / thr_r, est["translation_mm"] / thr_t)
@@ -298,11 +421,6 @@ def check_rig(positions: torch.Tensor, visible: torch.Tensor, R: torch.Tensor, T
         excluded.append(int(torch.where(cand, torch.nan_to_num(margin), -1.0).argmax()))
     return RigCheck(names, flagged=flagged, threshold_deg=thr_r, threshold_mm=thr_t, reference=int(reference),
                     excluded=[names[j] for j in excluded], **est)
-
-
-def _fit(positions, visible, R, T, others, min_markers):
-    Rf, Tf, uw = camera_estimates(positions, visible, R, T, others, min_markers)
-    return uw, Rf, Tf
 
 
 def check_rig_on_detections(det: Detections, rig: Rig, marker_ids: Sequence[int] | None = None,
@@ -325,7 +443,8 @@ def check_rig_on_detections(det: Detections, rig: Rig, marker_ids: Sequence[int]
         corners = corners[:, :, [slot[int(m)] for m in marker_ids if int(m) in slot]]
     rt = rig_tensors(rig, names)
     pos, vis = marker_positions(corners, rt.K.to(dev), rt.dist.to(dev), rt.size_factor.to(dev), rig.marker_size_mm)
-    return check_rig(pos, vis, rt.R.to(dev), rt.T.to(dev), rt.has_extrinsics.to(dev), int(rt.reference), names,
+    rays = marker_rays(corners, rt.K.to(dev), rt.dist.to(dev))
+    return check_rig(rays, pos, vis, rt.R.to(dev), rt.T.to(dev), rt.has_extrinsics.to(dev), int(rt.reference), names,
                      **kwargs)
 
 

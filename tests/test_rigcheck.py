@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from tensorhand.engine import EngineOptions, run_engine
 from tensorhand.errors import InputError
 from tensorhand.io.rig import CameraModel, Rig
-from tensorhand.rigcheck import check_rig, check_rig_on_detections, marker_positions, recalibrated_rig
+from tensorhand.rigcheck import check_rig, check_rig_on_detections, marker_positions, marker_rays, recalibrated_rig
 from tensorhand.rig_tensors import rig_tensors
 from tensorhand.synth import SimConfig, simulate_session
 
@@ -123,11 +123,12 @@ def test_recalibrated_reference_re_expresses_the_others(sim):
 def test_degenerate_inputs_give_nan_not_errors(sim):
     """A camera that shares nothing with the others has no estimate (NaN) and is never flagged."""
     rt = rig_tensors(sim.rig, sim.detections.camera_names)
-    pos, vis = marker_positions(torch.as_tensor(sim.detections.corners[:20]), rt.K, rt.dist, rt.size_factor,
-                                sim.rig.marker_size_mm)
+    corners = torch.as_tensor(sim.detections.corners[:20])
+    pos, vis = marker_positions(corners, rt.K, rt.dist, rt.size_factor, sim.rig.marker_size_mm)
     vis = vis.clone()
     vis[:, 0] = False
-    chk = check_rig(pos, vis, rt.R, rt.T, rt.has_extrinsics, rt.reference, min_frames=5)
+    chk = check_rig(marker_rays(corners, rt.K, rt.dist), pos, vis, rt.R, rt.T, rt.has_extrinsics, rt.reference,
+                    min_frames=5)
     assert int(chk.n_frames[0]) == 0 and torch.isnan(chk.R_est[0]).all() and not bool(chk.flagged[0])
     with pytest.raises(InputError, match="cam0"):
         recalibrated_rig(sim.rig, chk, ["cam0"])
