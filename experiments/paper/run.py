@@ -177,6 +177,7 @@ def main(argv=None) -> int:
     ap.add_argument("--reuse", action="store_true",
                     help="static sections: reuse the measurements an earlier run with the same set-up left in --out "
                          "(then only the figures and REPORT.md are rebuilt)")
+    ap.add_argument("--note", default=None, help="a line added under the report's header (e.g. where reused data came from)")
     ap.add_argument("--only", nargs="*", default=None,
                     help="run only these sections (repeatability accuracy90 range intercalibration wooden_hand continuous)")
     a = ap.parse_args(argv)
@@ -213,7 +214,10 @@ def main(argv=None) -> int:
         do("wooden_hand", lambda: wooden_hand.run(a.out, session, session / "out_default" / "rig.json", a.quick,
                                                   a.work / "cache"), _agree_wooden)
         do("continuous", lambda: continuous.run(a.out, session), _agree_continuous)
-    cmd = "python experiments/paper/run.py " + shlex.join(sys.argv[1:] if argv is None else argv)
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "--note" in args[:-1]:
+        args[args.index("--note") + 1] = "…"  # the note itself is printed below
+    cmd = "python experiments/paper/run.py " + shlex.join(args)
     L = ["# The paper's experiments on rendered video (SPEC §6)", "",
          f"Command: `{cmd}`; code `{C.git_head()}`; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; wall "
          f"{time.perf_counter() - t_all:.0f} s on {C.cpu_note()}" + (f"; session `{session}` ({_session_runs_note(session)})"
@@ -231,6 +235,8 @@ def main(argv=None) -> int:
          "- the wooden hand: the simulator's hand held rigid with two joints set, rendered in the session's cameras and "
          "measured with the rig `tensorhand process` estimated from that session's calibration videos (no video "
          "encoding or audio sync for these frames).", ""]
+    if a.note:
+        L += [a.note, ""]
     if a.reuse:
         L += ["With `--reuse`: the static sections' measurements were read from the JSON files an earlier full run "
               "with the same set-up left in this folder (see the commit that added them); figures and text rebuilt.", ""]
