@@ -69,6 +69,17 @@ def _agree_repeatability(rows) -> str:
     s = (f"Agreement: {'as in the paper, pos is worse than orient-x at every size' if worse else 'pos is not worse than orient-x at every size, unlike the paper'} "
          f"(manual/oracle choice: pos {C.fmt(pm.min())}–{C.fmt(pm.max())}°, orient-x {C.fmt(ox.min())}–{C.fmt(ox.max())}°; "
          f"at {rows[0]['size_mm']:g} mm pos/orient-x = {C.fmt(pm[0] / ox[0], 1)}×). ")
+    oxa = np.array([r["orient_x"][0] for r in rows])
+    pma = np.array([r["pos"][0] for r in rows])
+    flip = [r["size_mm"] for r, a_, o_ in zip(rows, oxa, ox) if a_ > 2 * o_ + 0.5]
+    if flip:
+        s += (f"With the automatic choice, wrong IPPE solutions make orient-x several times worse at "
+              f"{', '.join(format(x, 'g') for x in flip)} mm (e.g. {C.fmt(oxa[0])}° instead of {C.fmt(ox[0])}° at "
+              f"{rows[0]['size_mm']:g} mm"
+              + (", worse than pos at " + ", ".join(format(r['size_mm'], 'g') for r, a_, p_ in zip(rows, oxa, pma)
+                                                  if a_ > p_) + " mm" if np.any(oxa > pma) else "")
+              + "): the single-view ambiguity the paper resolved by hand and the multi-camera selection resolves "
+              "automatically; pos hardly depends on the choice (both solutions share the centre). ")
     if np.nanmax(ox) < 2.51:
         s += ("Our orient-x values are below the paper's 2.51–2.99°: the rendered markers are ideally flat and "
               "printed, the intrinsics exact and the scene static, while the paper's fixture, print and calibration "
@@ -136,7 +147,10 @@ def _agree_wooden(rows) -> str:
             f"{', '.join(format(r['set_deg'], '+g') for r in om)}° — {'within' if within else 'not within'} 1° of the set angles "
             f"(true errors {', '.join(C.fmt(r['true_err_mean']) for r in om)}°); {prec}"
             f"{', as in the paper' if paper_like else '; the paper found orient-mat the most precise (1.79° vs 2.84° at 32°), our rendered views leave orient-x as steady as orient-mat' if tie else ''}. "
-            f"{'pos is the least precise, as in the paper. ' if sds['pos'] == max(sds.values()) else ''}"
+            f"{'pos is the least precise, as in the paper,' if sds['pos'] == max(sds.values()) else 'pos is not the least precise'}"
+            + " and, unlike the paper's, biased (true errors "
+            + ", ".join(C.fmt(r["true_err_mean"]) for r in rows if r["method"] == "pos")
+            + "°; the short-segment position noise of the continuous section). "
             + ("".join(f"orient-x's mean at {r['set_deg']:+g}° ({C.fmt(r['mean'])}°) is near its own definition on the "
                        f"true marker poses ({C.fmt(r['marker_truth_mean'])}°), not the set angle: Eq. 3 on the markers' "
                        "x-axes is not the joint rotation once the markers sit with small mounting rotations (the "
@@ -162,8 +176,19 @@ def _agree_continuous(res) -> str:
             "confirms it is the vector methods' error, not orient-mat's. Unlike the paper, pos does not agree with the "
             f"others even at 1-DOF joints (RMS difference {C.fmt(p1)}°): its error against its own definition on the true "
             f"marker poses falls with the cameras behind a value ({bys} camera(s)), i.e. it is the noise of single-marker "
-            "positions (mostly in depth) over segment vectors only 10–25 mm long, at our ~26 px markers; the paper's 5K "
-            "frames give twice as many pixels per marker, which likely explains much of the difference (not tested here).")
+            "positions (mostly in depth) over segment vectors whose markers sit only 10–22 mm apart on the phalanges, at our ~26 px markers; the paper's 5K "
+            "frames give twice as many pixels per marker, which likely explains much of the difference (not tested here). "
+            "With `--paper` each series is zeroed on its first measured frame, so one noisy first value offsets a whole "
+            "pos series (visible in the figure); the defaults' resting-window median lowers pos's 1-DOF RMS difference "
+            f"to {C.fmt(_p1(res, 'out_default'))}° (table `out_default`).")
+
+
+def _p1(res, name) -> float:
+    d = res.get(name) or {}
+    for r in d.get("vs_orient_mat", []):
+        if r["class"].startswith("1-DOF") and r["dof"] == "flex_ext" and r["a"] == "pos/paper":
+            return r["rms_deg"]
+    return float("nan")
 
 
 def main(argv=None) -> int:
