@@ -427,7 +427,8 @@ def check_board_images(images: "list[np.ndarray]", board: BoardSpec, source: str
         raise InputError(
             f"{source}: keys 'squares_x', 'squares_y': {what} shows marker IDs {outside[:8]}"
             f"{' …' if len(outside) > 8 else ''} ({n_out} of {all_ids.size} markers seen) that a "
-            f"{board.squares_x}x{board.squares_y}-square board ({n_m} markers, IDs {min(board_ids)}–{max(board_ids)}) "
+            f"{board.squares_x}x{board.squares_y}-square board ({n_m} markers, IDs "
+            f"{min(board_ids)}–{max(board_ids)}) "
             "does not have: the printed board has more squares (count squares, not inner corners) or another "
             "first marker ID — or other markers of this dictionary are in view of the board video")
     return {"frames": len(images), "markers_seen": inside, "ids_outside": outside, "dictionary": board.dictionary}

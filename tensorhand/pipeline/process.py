@@ -210,7 +210,12 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
     subframe: dict[str, Any] = {}
     if off_b:
         first = ref if ref in off_b else next(iter(off_b))  # the board spec against a few raw frames of one
-        check_board_video(board_videos[first], sess.board, first, source=str(sess.source))  # camera (IDs, dictionary)
+        try:                                                   # camera (IDs, dictionary)
+            check_board_video(board_videos[first], sess.board, first, source=str(sess.source))
+        except InputError as e:
+            if not opt.allow_partial:
+                raise InputError(f"{e}; --allow-partial goes on without the board stage") from None
+            problems.add("board", first, str(e), str(board_videos[first]))
         det_b = detect_videos("board", board_videos, off_b, sess.board.marker_ids, sess.board.dictionary, sess,
                               out, opt, problems)
         subframe["board"] = resample_subframe(det_b, rep_b, opt)
@@ -243,9 +248,17 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
     board = sess.board
     if det_b is not None:
         bfiles = {n: str(sess.cameras[n].board_video) for n in det_b.camera_names}
-        pattern = detect_board_pattern(det_b.corners, sess.board, [rig0.cameras[n].K for n in det_b.camera_names],
-                                       [rig0.cameras[n].dist for n in det_b.camera_names], det_b.camera_names,
-                                       str(sess.source))
+        try:
+            pattern = detect_board_pattern(det_b.corners, sess.board, [rig0.cameras[n].K for n in det_b.camera_names],
+                                           [rig0.cameras[n].dist for n in det_b.camera_names], det_b.camera_names,
+                                           str(sess.source))
+        except InputError as e:  # the board spec fits no camera's board views
+            if not opt.allow_partial:
+                raise InputError(f"{e}; --allow-partial goes on without the board stage") from None
+            pattern = None
+            problems.add("board", None, f"{e}; no camera registered")
+            det_b, board_report = None, {"error": str(e), "rig_used": None}
+    if det_b is not None and pattern is not None:
         board = dataclasses.replace(sess.board, legacy=pattern.legacy)  # the layout the board videos show
         log(opt.progress, pattern.message(str(sess.source)))
         if pattern.changed or not pattern.decided or pattern.misfit_cameras:

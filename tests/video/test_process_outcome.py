@@ -103,14 +103,16 @@ def test_wrong_board_dictionary_fails_unless_allow_partial(good, rendered, tmp_p
     yml = _session(rendered, good[0], board_dictionary="DICT_5X5_50")
     assert main(["process", str(yml), "--out", str(out), *FLAGS, "--no-plots"]) == 2
     cap = capsys.readouterr()
-    assert "no camera beyond the reference" in cap.err and "board's dictionary (DICT_5X5_50)" in cap.err
-    assert "cam0_board.mp4" in cap.err and "--allow-partial" in cap.err
+    # the board video is checked against the spec before detection (issue 15): the key and the dictionary that fits
+    assert "key 'dictionary'" in cap.err and "of DICT_5X5_50" in cap.err and "DICT_4X4_50 fits" in cap.err
+    assert "_board.mp4" in cap.err and "--allow-partial" in cap.err
     assert _digest(out) == before
+    assert main(["process", str(yml), "--out", str(out), *FLAGS, "--no-plots", "--allow-partial"]) == 0
+    cap = capsys.readouterr()
     # each problem printed once, no Python warning text
     board = [ln for ln in cap.out.splitlines() if "[board]" in ln]
     assert board and len(set(board)) == len(board), cap.out
     assert "UserWarning" not in cap.out + cap.err
-    assert main(["process", str(yml), "--out", str(out), *FLAGS, "--no-plots", "--allow-partial"]) == 0
     rep = json.loads((out / "process_report.json").read_text())
     assert rep["partial"] and any(p["fatal"] and "no camera beyond the reference" in p["message"]
                                   for p in rep["problems"])
