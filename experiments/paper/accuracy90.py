@@ -4,7 +4,7 @@
 
 The two-segment object of repeatability.py with its second segment on a face at 90° (two faces of a
 block, each seen at ~45°), at the same static positions (27; quick 2) × 3 frames (quick 1), rendered,
-detected and solved through the package (experiments/paper/_common.py). The measured angle between the
+detected and solved through the package (experiments/paper/_paper_common.py). The measured angle between the
 two marker sets: pos and orient-x (the unsigned angle between segment vectors), orient-mat (flexion β of
 R_Aᵀ R_B); truth 90°.
 """
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _common as C  # noqa: E402
+import _paper_common as C  # noqa: E402
 
 PAPER = "orient-x 90.20–92.92° (SD 1.26–2.36°); pos much worse"
 METHODS = ("pos", "orient_x", "orient_mat")

@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _common as C  # noqa: E402
+import _paper_common as C  # noqa: E402
 
 PAPER = ("all three methods agree except at 2-DOF joints (MCPJ, TMCJ, MPJ), where vector methods mix DOFs")
 

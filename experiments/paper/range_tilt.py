@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _common as C  # noqa: E402
+import _paper_common as C  # noqa: E402
 
 PAPER = "about 130–145°"
 MAX_ERR_DEG = 10.0

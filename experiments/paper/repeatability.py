@@ -4,7 +4,7 @@
 
 A straight two-segment object (two markers per segment, joint angle 0°) is rendered at each static
 position of the paper's 500 × 200 × 100 mm envelope (27 grid points, 3 frames each with fresh sensor
-noise; quick: 2 points, 1 frame), detected and solved through the package (experiments/paper/_common.py).
+noise; quick: 2 points, 1 frame), detected and solved through the package (experiments/paper/_paper_common.py).
 The measured joint angle — the unsigned angle between the two segment vectors (pos: marker positions;
 orient-x: proximal markers' x-axes), plus orient-mat's flexion — is the error, since the truth is 0°:
 we report its mean and SD over positions × frames, as the paper reports mean and SD of its repeated
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _common as C  # noqa: E402
+import _paper_common as C  # noqa: E402
 
 PAPER = {"orient_x": "mean 2.51–2.99°, SD 0.60–1.13°", "pos": "mean 4.45–19.43°, SD 2.64–13.11°"}
 METHODS = ("pos", "orient_x", "orient_mat")

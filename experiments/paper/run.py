@@ -3,7 +3,7 @@
     python experiments/paper/run.py --out DIR [--quick] [--session RENDERED_SESSION] [--work CACHE]
 
 Static single-camera results (repeatability, 90° accuracy, measurable range) render their own frames
-(crops of the paper's 5K frame, experiments/paper/_common.py). The multi-camera results (intercalibration,
+(crops of the paper's 5K frame, experiments/paper/_paper_common.py). The multi-camera results (intercalibration,
 wooden hand, continuous movement) use one rendered 5-camera session processed by ``tensorhand process``
 (``out_paper`` = ``--paper``, ``out_default`` = the defaults): ``--session`` names one; without it the
 session is rendered and processed under ``--work`` (experiments/accuracy_video.py's ``render_dir`` /
@@ -21,13 +21,14 @@ import json
 import shlex
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-import _common as C  # noqa: E402
+import _paper_common as C  # noqa: E402
 
 SESSION_CFG = dict(seed=0, frames=120, board_frames=200, checker_frames=60, cameras=5)
 
@@ -226,7 +227,9 @@ def main(argv=None) -> int:
             return
         t = time.perf_counter()
         r = fn()
-        r["agreement"] = agree(r["rows"])
+        with warnings.catch_warnings():  # all-NaN columns (nothing detected at a size in --quick) are reported as –
+            warnings.simplefilter("ignore", RuntimeWarning)
+            r["agreement"] = agree(r["rows"])
         r["key"] = key
         print(f"{key}: {time.perf_counter() - t:.0f} s", file=sys.stderr)
         secs.append(r)

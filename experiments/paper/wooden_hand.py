@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _common as C  # noqa: E402
+import _paper_common as C  # noqa: E402
 
 SET = {"index_PIPJ": 32.0, "middle_PIPJ": -15.0}
 PAPER = {32.0: {"pos": (31.84, 6.12), "orient_x": (32.05, 2.84), "orient_mat": (32.58, 1.79)},

@@ -11,8 +11,8 @@ import pytest
 PAPER = Path(__file__).resolve().parents[2] / "experiments" / "paper"
 sys.path.insert(0, str(PAPER))
 
-import _common as C  # noqa: E402
-import range_tilt  # noqa: E402
+import _paper_common as C  # noqa: E402
+import range_tilt  # noqa: E402  (experiments/paper/range_tilt.py)
 
 
 @pytest.mark.parametrize("theta", [0.0, 32.0, 90.0])
@@ -46,7 +46,11 @@ def test_oracle_picks_the_solution_nearer_the_true_normal():
 
 
 def test_run_quick_renders_detects_and_reports(tmp_path):
-    import run
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("paper_run", PAPER / "run.py")  # "run" is too common a name
+    run = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run)
 
     assert run.main(["--out", str(tmp_path), "--quick", "--only", "repeatability"]) == 0
     rep = (tmp_path / "REPORT.md").read_text()
