@@ -13,6 +13,8 @@ buffer is shared and JAX assumes its arrays are immutable.
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,7 +23,7 @@ import torch
 __all__ = ["to_jax", "to_torch"]
 
 
-def to_jax(t: torch.Tensor, dtype=None) -> jax.Array:
+def to_jax(t: torch.Tensor, dtype: Any = None) -> jax.Array:
     """torch tensor → JAX array (shared memory when contiguous, else a copy)."""
     if not isinstance(t, torch.Tensor):
         return jnp.asarray(t, dtype=dtype)

@@ -94,12 +94,12 @@ class GroupSystem(NamedTuple):
     Bf: jnp.ndarray | None = None
 
 
-def prior_lin(xi: jnp.ndarray, a: BAArrays, cfg: BAConfig, cs: tuple[int, ...]):
+def prior_lin(xi: jnp.ndarray, a: BAArrays, cfg: BAConfig, cs: tuple[int, ...]) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Plug-in residuals (G, n) and their Jacobian (G, n, 6Pc) wrt the coupled objects' increments."""
     P, Pc = xi.shape[1], len(cs)
     idx = jnp.asarray(cs)
 
-    def jv(v):
+    def jv(v: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
         dx = jnp.zeros((P, 6), xi.dtype).at[idx].set(v.reshape(Pc, 6))
         return jax.jvp(lambda x: prior_residuals(x, a, cfg), (xi,), (jnp.broadcast_to(dx, xi.shape),))
 
@@ -162,7 +162,8 @@ def merge_objects(dc: jnp.ndarray, df: jnp.ndarray, cfg: BAConfig, G: int, P: in
     return both[:, jnp.asarray(order)]
 
 
-def solve_blocks(sys: GroupSystem, rhs_c: jnp.ndarray, rhs_f: jnp.ndarray, lam: jnp.ndarray | None = None):
+def solve_blocks(sys: GroupSystem, rhs_c: jnp.ndarray, rhs_f: jnp.ndarray, lam: jnp.ndarray | None = None
+                 ) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Solve every block (damped by λ (G,) per group when given): ``H x = rhs`` with rhs (…, n, k)."""
     Hc, Hf = sys.Hc, sys.Hf
     xc, xf = rhs_c, rhs_f                                    # empty sets stay empty
@@ -184,7 +185,7 @@ def inner_system(xi: jnp.ndarray, camo: tuple, a: BAArrays, cfg: BAConfig, ob: O
     G, P = xi.shape[:2]
     e, s, ds, J = linearize(obj_obs(xi, a, ob), camo, ob, cfg, a.loss_scale, False)
 
-    def sums(e, s, ds, J):
+    def sums(e: jnp.ndarray, s: jnp.ndarray, ds: jnp.ndarray, J: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
         w = s * s + 2.0 * (e[:4] ** 2 + e[4:] ** 2)[jnp.array([0, 1, 2, 3, 0, 1, 2, 3])] * s * ds
         Jw = J * w[None]
         H = sum(Jw[:, None, r] * J[None, :, r] for r in range(8)).reshape(36, -1)   # unrolled: one fused loop
@@ -215,7 +216,8 @@ class _InnerState(NamedTuple):
 
 
 def solve_inner(theta: jnp.ndarray, xi0: jnp.ndarray, a: BAArrays, cfg: BAConfig,
-                ob: ObsConst | None = None, sorted_: bool = False, lam0: float = 1e-3):
+                ob: ObsConst | None = None, sorted_: bool = False, lam0: float = 1e-3
+                ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Per-group Levenberg–Marquardt (IRLS Gauss–Newton) on the object poses for fixed cameras.
 
     One linearisation per iteration: the trial point's system doubles as
@@ -237,10 +239,10 @@ def solve_inner(theta: jnp.ndarray, xi0: jnp.ndarray, a: BAArrays, cfg: BAConfig
     G, P = xi0.shape[:2]
     camo = cam_obs(theta, a, ob)
 
-    def system(xi):
+    def system(xi: jnp.ndarray) -> GroupSystem:
         return inner_system(xi, camo, a, cfg, ob, sorted_)
 
-    def step(sys: GroupSystem, lam, done):
+    def step(sys: GroupSystem, lam: jnp.ndarray, done: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
         """Damped GN step, and whether the group is done before trying it: the step's
         predicted decrease is below ``inner_rtol`` of the cost, or the step below ``inner_tol``."""
         dc, df = solve_blocks(sys, sys.gc[..., None], sys.gf[..., None], lam)
@@ -253,14 +255,14 @@ def solve_inner(theta: jnp.ndarray, xi0: jnp.ndarray, a: BAArrays, cfg: BAConfig
         done = done | small | (lam > 1e10) | (sys.cost <= 1e-30)
         return jnp.where(done[:, None, None], 0.0, delta), done
 
-    def keep(acc, new: GroupSystem, old: GroupSystem) -> GroupSystem:
+    def keep(acc: jnp.ndarray, new: GroupSystem, old: GroupSystem) -> GroupSystem:
         """Per group: the trial system where accepted, else the old one."""
-        def pick(n, o):
+        def pick(n: jnp.ndarray, o: jnp.ndarray) -> jnp.ndarray:
             flag = acc if n.shape[0] == G else jnp.repeat(acc, n.shape[0] // G)
             return jnp.where(flag.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
         return GroupSystem(*(pick(n, o) for n, o in zip(new[:5], old[:5])))
 
-    def cond(s: _InnerState):
+    def cond(s: _InnerState) -> jnp.ndarray:
         return (s.it < cfg.inner_max_iters) & ~jnp.all(s.done)
 
     def body(s: _InnerState) -> _InnerState:

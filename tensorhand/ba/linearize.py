@@ -11,7 +11,7 @@ Convention: object poses object→reference, cameras reference→camera (see
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +22,8 @@ from .problem import BAArrays, BAConfig, cameras, object_poses
 __all__ = ["ObsConst", "obs_constants", "cam_obs", "obj_obs", "linearize", "materialised", "pose_chart", "mT"]
 
 
-def cross3(p, q):
+def cross3(p: Sequence[jnp.ndarray], q: Sequence[jnp.ndarray]) -> list[jnp.ndarray]:
+    """Cross product of two 3-vectors given as three component arrays each."""
     return [p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]]
 
 
@@ -64,19 +65,20 @@ def obs_constants(a: BAArrays) -> ObsConst:
                     k=tuple(a.dist[i, c] for i in range(a.dist.shape[0])), cam=c, obj=obj, objcam=obj * C + c)
 
 
-def cam_obs(theta: jnp.ndarray, a: BAArrays, ob: ObsConst):
+def cam_obs(theta: jnp.ndarray, a: BAArrays, ob: ObsConst) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Each observation's camera: R_c (3, 3, N), t_c (3, N) and size factor σ_c (N,)."""
     R_c, t_c, sigma = cameras(theta, a)
     return jnp.moveaxis(R_c, 0, -1)[..., ob.cam], t_c.T[:, ob.cam], sigma[ob.cam]
 
 
-def obj_obs(xi: jnp.ndarray, a: BAArrays, ob: ObsConst):
+def obj_obs(xi: jnp.ndarray, a: BAArrays, ob: ObsConst) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Each observation's object pose (object→reference): R (3, 3, N), t (3, N)."""
     R, t = object_poses(xi.reshape(-1, 6), a.Ro0.reshape(-1, 3, 3), a.to0.reshape(-1, 3))
     return jnp.moveaxis(R, 0, -1)[..., ob.obj], t.T[:, ob.obj]
 
 
-def project_lin(obj, camo, ob: ObsConst, cfg: BAConfig):
+def project_lin(obj: tuple[jnp.ndarray, jnp.ndarray], camo: tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray],
+                ob: ObsConst, cfg: BAConfig) -> tuple[jnp.ndarray, ...]:
     """Per-corner pieces of :func:`linearize` (all (4, N)): rows ``a_u``, ``a_v`` of
     d(pixel)/d(camera-frame point), errors, ``R_o X``, ``R_c P``, and ``R_o (σ D)`` (the corners'
     offsets from the marker centre, reference frame: d(corner)/d(log σ))."""
@@ -94,7 +96,7 @@ def project_lin(obj, camo, ob: ObsConst, cfg: BAConfig):
     iz = 1.0 / jnp.where(front, z, MIN_DEPTH_MM)
     x, y = (Yr[0] + tc[0]) * iz, (Yr[1] + tc[1]) * iz
 
-    def dist(x_, y_):
+    def dist(x_: jnp.ndarray, y_: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
         return distort_project_cf(x_, y_, 1.0, 1.0, 1.0, 0.0, 0.0, ob.k, tilt=cfg.tilt)
 
     one, zero = jnp.ones_like(x), jnp.zeros_like(x)
@@ -110,7 +112,7 @@ def project_lin(obj, camo, ob: ObsConst, cfg: BAConfig):
     return au, av, eu, ev, Q, Yr, Qd
 
 
-def materialised(f, token, *args):
+def materialised(f: Callable[..., Any], token: jnp.ndarray, *args: Any) -> Any:
     """``f(*args)`` with its outputs written to memory.
 
     XLA on CPU fuses consumers with their producers and, where one
@@ -123,7 +125,9 @@ def materialised(f, token, *args):
     return jax.lax.cond(token, f, lambda *_: jax.tree.map(lambda z: jnp.zeros(z.shape, z.dtype), shapes), *args)
 
 
-def linearize(obj, camo, ob: ObsConst, cfg: BAConfig, loss_scale, with_cam: bool):
+def linearize(obj: tuple[jnp.ndarray, jnp.ndarray], camo: tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray], ob: ObsConst,
+              cfg: BAConfig, loss_scale: jnp.ndarray, with_cam: bool
+              ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Corner errors and their analytic Jacobians.
 
     Returns ``(e, s, ds, J)``: pixel errors e (8, N) (u of corners 0–3, then
@@ -140,7 +144,8 @@ def linearize(obj, camo, ob: ObsConst, cfg: BAConfig, loss_scale, with_cam: bool
     token = loss_scale > -1.0
     au, av, eu, ev, Q, Yr, Qd = materialised(lambda o, c, b: project_lin(o, c, b, cfg), token, obj, camo, ob)
 
-    def columns(au, av, eu, ev, Q, Yr, Qd, Rc, w):
+    def columns(au: jnp.ndarray, av: jnp.ndarray, eu: jnp.ndarray, ev: jnp.ndarray, Q: Sequence[jnp.ndarray], Yr: Sequence[jnp.ndarray],
+                Qd: Sequence[jnp.ndarray], Rc: jnp.ndarray, w: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray]:
         bu = [au[0] * Rc[0, j] + au[1] * Rc[1, j] + au[2] * Rc[2, j] for j in range(3)]   # a R_c
         bv = [av[0] * Rc[0, j] + av[1] * Rc[1, j] + av[2] * Rc[2, j] for j in range(3)]
         Ju = cross3(Q, bu) + bu
@@ -176,5 +181,6 @@ def pose_chart(xi: jnp.ndarray) -> jnp.ndarray:
     return L.at[:, 3:, 3:].set(jnp.eye(3, dtype=xi.dtype))
 
 
-def mT(A):
+def mT(A: jnp.ndarray) -> jnp.ndarray:
+    """Swap the last two axes (batched transpose)."""
     return jnp.swapaxes(A, -1, -2)

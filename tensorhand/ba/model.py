@@ -16,8 +16,12 @@ Convention:
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import jax.numpy as jnp
 import numpy as np
+
+from .._checks import check_shape
 
 __all__ = [
     "mm",
@@ -49,7 +53,7 @@ def mm(A: jnp.ndarray, B: jnp.ndarray) -> jnp.ndarray:
     """Batched small matrix product (..., i, j) @ (..., j, k) as broadcast-multiply-sum.
 
     XLA on CPU runs batched ``dot_general`` over millions of 3×3 / 6×6 blocks
-    one small GEMM at a time; the elementwise form fuses and is ~10× faster.
+    one small GEMM at a time; the elementwise form fuses and is much faster (docs/DESIGN.md, "Bundle adjustment").
     """
     return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
 
@@ -137,7 +141,9 @@ def mv_cf(A: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
     return jnp.stack([A[i, 0] * v[0] + A[i, 1] * v[1] + A[i, 2] * v[2] for i in range(3)])
 
 
-def distort_project_cf(x, y, z, fx, fy, cx, cy, k, tilt: bool = False):
+def distort_project_cf(x: jnp.ndarray, y: jnp.ndarray, z: jnp.ndarray, fx: jnp.ndarray, fy: jnp.ndarray,
+                       cx: jnp.ndarray, cy: jnp.ndarray, k: Sequence[jnp.ndarray], tilt: bool = False
+                       ) -> tuple[jnp.ndarray, jnp.ndarray]:
     """OpenCV projection on component arrays (all broadcastable).
 
     Args:
@@ -209,6 +215,8 @@ def project_opencv(
     Returns:
         (..., P, 2) pixels. Points with z ≤ 1e-3 mm are clamped to that depth.
     """
+    check_shape(points_cam, "* P 3", "points_cam")
+    check_shape(dist, f"* {N_DIST}", "dist")
     k = [dist[..., i : i + 1] for i in range(N_DIST)]  # each (..., 1) broadcasting over P
     u, v = distort_project_cf(points_cam[..., 0], points_cam[..., 1], points_cam[..., 2], fx[..., None],
                               fy[..., None], cx[..., None], cy[..., None], k, tilt)

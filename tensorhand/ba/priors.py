@@ -26,6 +26,7 @@ from typing import Sequence
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import check_shape
 from ..errors import InputError
 from ..layout import DOFS, HandLayout
 from .problem import PriorTerm
@@ -51,6 +52,8 @@ def orient_mat_angles(R_prx: jnp.ndarray, R_dis: jnp.ndarray, handedness_sign: f
     Returns:
         (..., 3) ``[flex_ext, rad_uln, self_rot]`` (deg).
     """
+    check_shape(R_prx, "* 3 3", "R_prx")
+    check_shape(R_dis, "* 3 3", "R_dis")
     J = jnp.swapaxes(R_prx, -1, -2) @ R_dis
     beta = jnp.arctan2(-J[..., 2, 0], J[..., 0, 0])
     gamma = jnp.arcsin(jnp.clip(J[..., 1, 0], -1.0 + 1e-12, 1.0 - 1e-12))
@@ -114,7 +117,7 @@ def joint_limit_prior(
     prx_j, dis_j = jnp.asarray(prx), jnp.asarray(dis)
     s = float(scale_deg)
 
-    def fn(R, t, d):
+    def fn(R: jnp.ndarray, t: jnp.ndarray, d: dict) -> jnp.ndarray:
         ang = orient_mat_angles(R[:, prx_j], R[:, dis_j], sign) - d["rest"]      # (G, J, 3)
         r = (jnp.maximum(d["lo"] - ang, 0.0) + jnp.maximum(ang - d["hi"], 0.0)) * d["has"] / s
         if "pair_seen" in d:

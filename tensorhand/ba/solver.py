@@ -48,12 +48,11 @@ Termination: optimistix's Cauchy test acts on ``theta`` (rad, mm, log size;
 ``outer_rtol``/``outer_atol``) and on ``y``: its last entry is
 ``sqrt(2 cost)``, so the ``y`` test includes a relative cost-change test,
 and its first entries (the gradient in whitened coordinates) go to zero.
-Their absolute tolerance is not normalised by the number of residuals:
-at 8,000 frames the optimum is reached in 3 steps, but the test only
-passes after 8 (3 of them rejected on cost differences at float64 noise,
-~1e-15 relative), against 5 at 500 and 2,000 frames. Scaling ``y`` by
-``1/sqrt(n)`` changes the path instead (optimistix damps with ``λ I`` in
-absolute units: 12 steps at 2,000 frames), so it is not done.
+Their absolute tolerance is not normalised by the number of residuals, so
+long sessions take a few more (rejected) steps at float64 noise; scaling
+``y`` by ``1/sqrt(n)`` changes the path instead (optimistix damps with
+``λ I`` in absolute units), so it is not done (step counts:
+docs/DESIGN.md, "Bundle adjustment").
 
 Performance note: XLA on CPU fuses consumers into producers and drops
 ``optimization_barrier``; where one projection feeds ~100 Jacobian sums it
@@ -77,7 +76,7 @@ import dataclasses
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -85,6 +84,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
+from .._checks import check_shape
 from .inner import group_system, merge_objects, solve_blocks, solve_inner
 from .linearize import ObsConst, cam_obs, linearize, materialised, mT, obj_obs, obs_constants
 from .model import mm
@@ -97,7 +97,7 @@ def _camera_chart(theta: jnp.ndarray, a: BAArrays) -> jnp.ndarray:
     """(C·7, n_theta): d(camera local perturbation (φ_c, ε_c, du_c))/dθ at ``theta``."""
     R0, _, _ = cameras(theta, a)
 
-    def local(th):
+    def local(th: jnp.ndarray) -> jnp.ndarray:
         R, t, sig = cameras(th, a)
         M = mm(R, mT(R0))
         phi = 0.5 * jnp.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], -1)
@@ -108,7 +108,7 @@ def _camera_chart(theta: jnp.ndarray, a: BAArrays) -> jnp.ndarray:
 
 
 def reduced_system(theta: jnp.ndarray, xi: jnp.ndarray, a: BAArrays, cfg: BAConfig, ob: ObsConst,
-                   sorted_: bool = False, sensitivity: bool = False):
+                   sorted_: bool = False, sensitivity: bool = False) -> tuple[jnp.ndarray, ...]:
     """Gauss–Newton normal equations of the variable-projection problem at (theta, xi = xi*(theta)).
 
     With ``J_c``, ``J_x`` the Jacobians of all residuals wrt cameras and poses,
@@ -131,7 +131,7 @@ def reduced_system(theta: jnp.ndarray, xi: jnp.ndarray, a: BAArrays, cfg: BAConf
     C = a.fx.shape[0]
     e, s, ds, J = linearize(obj_obs(xi, a, ob), cam_obs(theta, a, ob), ob, cfg, a.loss_scale, True)
 
-    def sums(e, s, ds, J):
+    def sums(e: jnp.ndarray, s: jnp.ndarray, ds: jnp.ndarray, J: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
         eu, ev, su, dsu = e[:4], e[4:], s[:4], ds[:4]
         Wuu, Wuv, Wvv = su + 2.0 * dsu * eu * eu, 2.0 * dsu * eu * ev, su + 2.0 * dsu * ev * ev
         Jr = jnp.concatenate([Wuu * J[:, :4] + Wuv * J[:, 4:], Wuv * J[:, :4] + Wvv * J[:, 4:]], axis=1)  # of r = s e
@@ -139,7 +139,7 @@ def reduced_system(theta: jnp.ndarray, xi: jnp.ndarray, a: BAArrays, cfg: BAConf
 
     Jr, r = materialised(sums, a.loss_scale > -1.0, e, s, ds, J)
 
-    def blocks(Jr, r):
+    def blocks(Jr: jnp.ndarray, r: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
         Jp, Jc = Jr[:6], Jr[6:]
         Vo = jnp.concatenate([sum(Jp[:, None, k] * Jp[None, :, k] for k in range(8)).reshape(36, -1),
                               sum(Jp[:, k] * r[k] for k in range(8)), 0.5 * sum(r[k] * r[k] for k in range(8))[None]])
@@ -171,7 +171,7 @@ def reduced_system(theta: jnp.ndarray, xi: jnp.ndarray, a: BAArrays, cfg: BAConf
     return out
 
 
-def _sqrt_form(S: jnp.ndarray, grad: jnp.ndarray, cost: jnp.ndarray):
+def _sqrt_form(S: jnp.ndarray, grad: jnp.ndarray, cost: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Square-root information form: ``y = [Lᵀ-coordinates of the gradient; ρ]`` and ``L`` (S = L Lᵀ).
 
     ``J_v = [Lᵀ; 0]`` and ``y = [L⁻¹ grad; sqrt(2 cost − |L⁻¹ grad|²)]``
@@ -218,7 +218,7 @@ class BASolution:
     stages: list | None = None
 
 
-def make_solver(cfg: BAConfig, obs_sorted: bool = False):
+def make_solver(cfg: BAConfig, obs_sorted: bool = False) -> Callable[..., tuple]:
     """The jittable solve ``run(theta0, xi0, a) -> (theta, xi, result, n_steps, cost0, cost, conv, xi_start)``.
 
     Args:
@@ -230,10 +230,12 @@ def make_solver(cfg: BAConfig, obs_sorted: bool = False):
                                  linear_solver=lx.Normal(lx.Cholesky()))
 
     @jax.custom_jvp
-    def reduced(theta, start, a, ob):
+    def reduced(theta: jnp.ndarray, start: tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray], a: BAArrays,
+                ob: ObsConst) -> jnp.ndarray:
         return _reduced_primal(theta, start, a, ob)[0]
 
-    def _reduced_primal(theta, start, a, ob):
+    def _reduced_primal(theta: jnp.ndarray, start: tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray], a: BAArrays,
+                        ob: ObsConst) -> tuple[jnp.ndarray, jnp.ndarray]:
         # inner start: the poses at theta_a moved by their first-order sensitivity
         theta_a, xi_a, D = start
         xi0 = xi_a + D @ (theta - theta_a)
@@ -242,18 +244,18 @@ def make_solver(cfg: BAConfig, obs_sorted: bool = False):
         return _sqrt_form(S, grad, cost)
 
     @reduced.defjvp
-    def _reduced_jvp(primals, tangents):
+    def _reduced_jvp(primals: tuple, tangents: tuple) -> tuple[jnp.ndarray, jnp.ndarray]:
         # Gauss–Newton Jacobian of the square-root form (see the module docstring);
         # tangents of start / a / ob are data and ignored.
         y, L = _reduced_primal(*primals)
         dtheta = tangents[0]
         return y, jnp.concatenate([L.T @ dtheta, jnp.zeros((1,), y.dtype)])
 
-    def fn(theta, args):
+    def fn(theta: jnp.ndarray, args: tuple) -> tuple[jnp.ndarray, None]:
         start, a, ob = args
         return reduced(theta, start, a, ob), None
 
-    def run(theta0, xi0, a):
+    def run(theta0: jnp.ndarray, xi0: jnp.ndarray, a: BAArrays) -> tuple:
         ob = obs_constants(a)
         xi_a = xi_s = solve_inner(theta0, xi0, a, cfg, ob, obs_sorted)[0]
         cost0 = 0.5 * jnp.sum(full_residuals(theta0, xi_a, a, cfg) ** 2)
@@ -279,7 +281,7 @@ _COMPILED: "OrderedDict[tuple, Any]" = OrderedDict()
 _COMPILED_MAX = 8
 
 
-def _compiled(name: str, cfg: BAConfig, obs_sorted: bool, make, *args):
+def _compiled(name: str, cfg: BAConfig, obs_sorted: bool, make: Callable[[], Callable], *args: Any) -> Callable:
     """``jax.jit(make()).lower(*args).compile()``, reused for equal (name, cfg, shapes)."""
     leaves, tree = jax.tree.flatten(args)
     key = (name, cfg, obs_sorted, tree, tuple((tuple(x.shape), str(x.dtype)) for x in leaves))
@@ -311,6 +313,10 @@ def solve(a: BAArrays, cfg: BAConfig, theta0: np.ndarray | None = None,
         xi0: (G, P, 6) start (default zeros = the starting poses).
     """
     G, P = a.Ro0.shape[:2]
+    if theta0 is not None:
+        check_shape(theta0, str(n_theta(a)), "theta0")
+    if xi0 is not None:
+        check_shape(xi0, f"{G} {P} 6", "xi0")
     theta0 = jnp.zeros((n_theta(a),)) if theta0 is None else jnp.asarray(theta0, jnp.float64)
     xi0 = jnp.zeros((G, P, 6)) if xi0 is None else jnp.asarray(xi0, jnp.float64)
     stages = [float(cfg.loss_scale_px)]
@@ -318,10 +324,10 @@ def solve(a: BAArrays, cfg: BAConfig, theta0: np.ndarray | None = None,
         stages.insert(0, float(cfg.warmup_scale_px))
     from .problem import raw_errors
 
-    def final_cost(t_, x_, a_):
+    def final_cost(t_: jnp.ndarray, x_: jnp.ndarray, a_: BAArrays) -> jnp.ndarray:
         return 0.5 * jnp.sum(full_residuals(t_, x_, a_, cfg) ** 2)
 
-    def max_err2(t_, x_, a_):
+    def max_err2(t_: jnp.ndarray, x_: jnp.ndarray, a_: BAArrays) -> jnp.ndarray:
         return jnp.max(jnp.sum(raw_errors(t_, x_, a_, cfg) ** 2, -1))
 
     t0 = time.perf_counter()
