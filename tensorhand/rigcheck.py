@@ -20,11 +20,13 @@ A camera is flagged when its estimated change exceeds both ``n_sigma`` times
 the standard error of the estimate (from the spread of the block estimates)
 and an absolute floor (0.5° / 3 mm by default: the residual biases of the
 method). A bumped camera biases the others' estimates (it is among their
-"others"), so the check runs in rounds: the camera flagged with the largest
-margin leaves the set of cameras that define the reference frame, and the
-rest are estimated again, until no new camera is flagged. A bumped reference
+"others"), so the check runs in rounds: while a camera is flagged, one camera
+leaves the set of cameras that define the reference frame, and the rest are
+estimated again. A bumped reference
 camera shows as a reference whose pose, as the others see it, is not the
-identity.
+identity. The camera that leaves is the one whose absence makes the remaining
+cameras most consistent (smallest worst margin): a bumped camera's error leaks
+into the others' estimates through the points it helps triangulate.
 
 Convention: extrinsics as the rig stores them, camera → reference
 (``X_ref = R X_cam − T``, SPEC Eq. 2); positions in mm (marker centres scaled
@@ -401,24 +403,39 @@ def check_rig(rays: torch.Tensor, positions: torch.Tensor, visible: torch.Tensor
     positions, rays = positions.to(torch.float64), rays.to(torch.float64)
     R, T = R.to(positions), T.to(positions)
     registered = registered.to(device=positions.device, dtype=torch.bool)
-    excluded: list[int] = []
-    while True:  # rounds: at most one camera leaves the reference set per round (≤ C rounds)
+    def evaluate(excl: list[int]):
         others = registered.clone()
-        others[excluded] = False
+        others[excl] = False
         # small ops: one CPU thread (OpenMP barriers stall on a busy machine; measured 1.2 s vs 8 s on 2 cores)
         with _one_thread(positions.device.type == "cpu"):
             est = camera_estimates(rays, positions, visible, R, T, others, blocks)
         thr_r = torch.clamp(n_sigma * est["rotation_se_deg"], min=rotation_floor_deg)
         thr_t = torch.clamp(n_sigma * est["translation_se_mm"], min=translation_floor_mm)
-        margin = torch.maximum(est["rotation_deg"] / thr_r, est["translation_mm"] / thr_t)
-        judged = registered & (est["n_frames"] >= min_frames)
-        flagged = judged & (torch.nan_to_num(margin) > 1.0)
-        cand = flagged.clone()
-        cand[excluded] = False
-        # keep at least two cameras defining the reference frame
-        if not bool(cand.any()) or int(others.sum()) <= 2:
+        margin = torch.nan_to_num(torch.maximum(est["rotation_deg"] / thr_r, est["translation_mm"] / thr_t))
+        margin = torch.where(registered & (est["n_frames"] >= min_frames), margin, 0.0)
+        return est, thr_r, thr_t, margin
+
+    excluded: list[int] = []
+    est, thr_r, thr_t, margin = evaluate(excluded)
+    while True:  # rounds: one camera leaves the set defining the reference frame per round (≤ C rounds)
+        rest = registered.clone()
+        rest[excluded] = False
+        if not bool((margin[rest] > 1.0).any()) or int(rest.sum()) <= 2:  # keep two cameras defining the frame
             break
-        excluded.append(int(torch.where(cand, torch.nan_to_num(margin), -1.0).argmax()))
+        # the camera that leaves is the one whose absence makes the rest most consistent (a bumped camera's
+        # error leaks into the others' estimates through the points it helps triangulate, so the largest own
+        # change does not always point at it)
+        best = None
+        for k in torch.nonzero(rest).flatten().tolist():  # ≤ C candidates, each one batched evaluation
+            trial = evaluate(excluded + [k])
+            keep = rest.clone()
+            keep[k] = False
+            score = float(trial[3][keep].max())
+            if best is None or score < best[0]:
+                best = (score, k, trial)
+        excluded.append(best[1])
+        est, thr_r, thr_t, margin = best[2]
+    flagged = margin > 1.0
     return RigCheck(names, flagged=flagged, threshold_deg=thr_r, threshold_mm=thr_t, reference=int(reference),
                     excluded=[names[j] for j in excluded], **est)
 
