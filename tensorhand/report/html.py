@@ -417,7 +417,16 @@ def _markers(d: dict) -> str:
     return _section("markers", body)
 
 
+def _f32(values: Sequence[float | None]):
+    """float32 with NaN for None: plotly embeds typed arrays as base64 (about 5 bytes a value instead of ~18
+    as JSON text) and draws NaN as a gap."""
+    import numpy as np
+
+    return np.array([np.nan if v is None else v for v in values], np.float32)
+
+
 def _angle_figure(dof: str, per_joint: dict, methods: Sequence[str]):
+    import numpy as np
     from plotly.subplots import make_subplots
 
     grid: dict[str, list[str]] = {r: [] for r in _RAYS}
@@ -435,7 +444,8 @@ def _angle_figure(dof: str, per_joint: dict, methods: Sequence[str]):
                 s = per_joint[j].get(m)
                 if not s:
                     continue
-                fig.add_scatter(x=s["frame"], y=s["angle_deg"], mode="lines", name=m, legendgroup=m,
+                fig.add_scatter(x=np.asarray(s["frame"], np.int32), y=_f32(s["angle_deg"]), mode="lines", name=m,
+                                legendgroup=m,
                                 showlegend=m not in shown, line=dict(color=_METHOD_COLOR.get(m), width=1.2),
                                 row=r + 1, col=c + 1, connectgaps=False)
                 shown.add(m)
