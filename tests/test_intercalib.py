@@ -222,7 +222,10 @@ def test_board_never_seen_hints_at_the_dictionary(sim_pair):
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         _, rep = calibrate_rig_from_board(part, board.rig, board.board, videos={"cam2": "v/cam2_board.mp4"})
-    msg = [str(x.message) for x in w if "never saw" in str(x.message)]
+    assert not [x for x in w if "never saw" in str(x.message)]  # returned as data, not warned
+    found = [p for p in rep["problems"] if "never saw" in p["message"]]
+    assert [p["camera"] for p in found] == ["cam2"] and rep["warnings"] == [p["message"] for p in rep["problems"]]
+    msg = [p["message"] for p in found]
     assert len(msg) == 1 and "v/cam2_board.mp4" in msg[0] and "dictionary (DICT_4X4_50)" in msg[0]
     assert "legacy" in msg[0] and not rep["cameras"]["cam2"]["registered"]
     none = Detections(corners=np.full_like(c, np.nan), marker_ids=d.marker_ids, camera_names=d.camera_names,

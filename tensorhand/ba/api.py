@@ -252,8 +252,9 @@ def refine_board_session(det: Detections, rig: Rig, board: BoardSpec, *, refine_
     pre_warn: list[str] = []
     if missing:
         from ..pipeline.calibration import calibrate_rig_from_board
-        rig0, _ = calibrate_rig_from_board(det, rig, board)
+        rig0, rep0 = calibrate_rig_from_board(det, rig, board)
         pre_warn.append(f"cameras {missing} had no extrinsics: started from the closed-form calibration")
+        pre_warn += rep0["warnings"]  # the cameras the closed form could not use (returned, not warned)
         rig = rig0
     base = cfg or BAConfig()
     cfg = dataclasses.replace(base, loss=loss, loss_scale_px=float(loss_scale_px), outer_max_steps=int(max_steps))

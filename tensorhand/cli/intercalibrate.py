@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import warnings
 from pathlib import Path
 
 from ..board import load_board
@@ -32,13 +31,11 @@ def run(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig)
     board = load_board(args.board)
     rig.check_cameras(det.camera_names, str(args.board_detections), str(args.rig))
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        new, report = calibrate_rig_from_board(det, rig, board, estimate_sizes=not args.keep_sizes,
-                                               min_shared=args.min_shared, device=args.device,
-                                               source=str(args.board_detections))
-    for w in caught:
-        print(f"warning: {w.message}")
+    new, report = calibrate_rig_from_board(det, rig, board, estimate_sizes=not args.keep_sizes,
+                                           min_shared=args.min_shared, device=args.device,
+                                           source=str(args.board_detections))
+    for p in report["problems"]:
+        print(f"warning: {p['message']}")
     others = [n for n, c in report["cameras"].items() if n != rig.reference_camera]
     registered = [n for n in others if report["cameras"][n]["registered"]]
     if others and not registered and not args.allow_partial:

@@ -14,7 +14,6 @@ Convention: extrinsics map camera-j coordinates to the reference camera's,
 
 from __future__ import annotations
 
-import warnings
 from typing import Any
 
 import numpy as np
@@ -68,8 +67,11 @@ def calibrate_rig_from_board(
     Returns:
         The new rig (``marker_size_mm`` and extrinsics per camera filled in,
         cameras that could not be registered left without extrinsics) and a
-        report: per-camera factor, residuals (n, mean ± SD mm and deg), path,
-        and warnings.
+        report: per-camera factor, residuals (n, mean ± SD mm and deg), path;
+        ``problems``: ``{"camera", "message"}`` for each camera the board stage
+        could not use fully (never saw the board, no pair of adjacent markers,
+        too few shared views), and the same messages as ``warnings``. Nothing
+        is raised as a Python warning: the caller reports them.
 
     Raises:
         InputError: detections that are not of this board: too few of its marker IDs,
@@ -108,7 +110,7 @@ def calibrate_rig_from_board(
     u = select_board_solutions(sol.R, sol.visible)
     t = torch.take_along_dim(sol.t, u[..., None, None], dim=3)[..., 0, :]
     Rsel = torch.take_along_dim(sol.R, u[..., None, None, None], dim=3)[..., 0, :, :]
-    warn: list[str] = []
+    warn: list[tuple[str, str]] = []  # (camera, message)
     C = len(det.camera_names)
     n_vis = sol.visible.sum((0, 2)).cpu()
     causes = (f"likely causes: the board's dictionary ({board.dictionary}) or squares ({board.squares_x}x"
@@ -118,8 +120,8 @@ def calibrate_rig_from_board(
         raise InputError(f"{where}: no camera saw the board in any of {det.shape[0]} frames ({causes}; {spec})")
     for j in range(C):
         if n_vis[j] == 0:
-            warn.append(f"{cam(det.camera_names[j])} never saw the board: no size factor, no extrinsics "
-                        f"({causes})")
+            warn.append((det.camera_names[j], f"{cam(det.camera_names[j])} never saw the board: no size factor, "
+                                              f"no extrinsics ({causes})"))
     pairs_t = torch.as_tensor(pairs, dtype=torch.long).reshape(-1, 2)
     ratio, spread, n_obs = board_distance_spread(t, sol.visible, pairs_t, board.true_spacing_mm)
     if n_obs >= 20 and float(spread) > BOARD_MAX_DISTANCE_SPREAD:
@@ -143,8 +145,8 @@ def calibrate_rig_from_board(
                 "intrinsics")
         for j in range(C):
             if n_vis[j] > 0 and not torch.isfinite(factor[j]):
-                warn.append(f"{cam(det.camera_names[j])} saw no pair of adjacent board markers: size factor "
-                            "left at the rig's value")
+                warn.append((det.camera_names[j], f"{cam(det.camera_names[j])} saw no pair of adjacent board "
+                                                  "markers: size factor left at the rig's value"))
         factor = torch.where(torch.isfinite(factor), factor, rt.size_factor)
     else:
         factor = rt.size_factor
@@ -159,8 +161,8 @@ def calibrate_rig_from_board(
         c = rig.cameras[name]
         okj = bool(ic.ok[j])
         if not okj and n_vis[j] > 0:
-            warn.append(f"{cam(name)} shares too few board views with any registered camera "
-                        f"(needs {min_shared}): left without extrinsics")
+            warn.append((name, f"{cam(name)} shares too few board views with any registered camera "
+                               f"(needs {min_shared}): left without extrinsics"))
         cams[name] = CameraModel(
             name=name, K=c.K, dist=c.dist, width=c.width, height=c.height,
             R_to_ref=ic.R[j].cpu().numpy() if okj else None,
@@ -177,13 +179,12 @@ def calibrate_rig_from_board(
             "residuals": res[j] if j != rt.reference and okj else None,
             "board_observations": int(n_vis[j]),
         }
-    for w in warn:
-        warnings.warn(w, stacklevel=2)
     for name in rig.cameras:  # cameras of the rig that the board video lacks stay as they were
         cams.setdefault(name, rig.cameras[name])
     new = Rig(reference_camera=rig.reference_camera, marker_size_mm=rig.marker_size_mm, cameras=cams,
               extra=dict(rig.extra))
-    report = {"cameras": report_cams, "warnings": warn, "n_frames": int(det.shape[0]),
+    report = {"cameras": report_cams, "warnings": [m for _, m in warn],
+              "problems": [{"camera": c, "message": m} for c, m in warn], "n_frames": int(det.shape[0]),
               "true_spacing_mm": board.true_spacing_mm, "n_shared": ic.n_shared.cpu().tolist(),
               "distance_spread": float(spread), "distance_pair_observations": n_obs}
     new.extra["intercalibration"] = {k: {kk: vv for kk, vv in v.items() if kk in ("size_factor", "residuals", "path")}

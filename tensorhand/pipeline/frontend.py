@@ -17,7 +17,8 @@ import numpy as np
 from ..errors import InputError
 from ..io.outputs import write_json
 from ..problems import Problems
-from ..video.detect import DetectorSettings, assemble_detections, detect_cameras
+from ..video.detect import DetectorSettings
+from ..video.jobs import assemble_detections, detect_cameras
 from ..video.intrinsics import Intrinsics, calibrate_from_video, load_intrinsics, save_intrinsics
 from ..video.media import probe_video
 from ..video.session import Session

@@ -264,8 +264,9 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
         if pattern.changed or not pattern.decided or pattern.misfit_cameras:
             problems.add("board", None, pattern.message(str(sess.source)))
         try:
-            with problems.capture("board", det_b.camera_names, bfiles, file_label="board video"):
-                rig, board_report = calibrate_rig_from_board(det_b, rig0, board)
+            rig, board_report = calibrate_rig_from_board(det_b, rig0, board, videos=bfiles)
+            for bp in board_report["problems"]:  # the cameras it could not use fully, as data
+                problems.add("board", bp["camera"], bp["message"], bfiles.get(bp["camera"]))
             board_report["pattern"] = pattern.to_dict()
         except InputError as e:  # e.g. no camera saw the board at all: the outcome check below decides
             problems.add("board", None, f"{e}; no camera registered")

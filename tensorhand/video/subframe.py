@@ -2,7 +2,7 @@
 
 Audio gives every camera's offset to a small fraction of a frame
 (:mod:`tensorhand.video.sync`), but a video only has whole frames:
-:func:`~tensorhand.video.detect.assemble_detections` aligns the cameras by the
+:func:`~tensorhand.video.jobs.assemble_detections` aligns the cameras by the
 rounded offset ``n_j = round(o_j)``, which leaves camera j up to half a frame
 out of step with the reference — a moving finger is then seen at two different
 moments by two cameras. :func:`resample_to_reference_times` removes the

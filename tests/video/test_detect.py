@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from tensorhand.errors import InputError
-from tensorhand.video.detect import (DetectionInterrupted, DetectorSettings, assemble_detections, detect_cameras,
-                                     detect_video)
+from tensorhand.video.detect import DetectorSettings
+from tensorhand.video.jobs import DetectionInterrupted, assemble_detections, detect_cameras, detect_video
 from tensorhand.synth.render import write_video
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -100,7 +100,8 @@ def test_corrupt_frames_reported_not_fatal(tmp_path):
 
 
 def test_corner_refinement_setting_default_and_fingerprint(tmp_path):
-    from tensorhand.video.detect import _fingerprint, make_detector
+    from tensorhand.video.detect import make_detector
+    from tensorhand.video.jobs import _fingerprint
 
     assert DetectorSettings().corner_refinement == "edges"  # the measured best (experiments/corner_bias.py)
     a = _fingerprint(VIDEO, IDS, DetectorSettings(), 32)
@@ -140,7 +141,7 @@ def test_workers_die_with_a_killed_parent(tmp_path):
     script = tmp_path / "run.py"
     script.write_text(
         "import sys\nfrom pathlib import Path\n"
-        "from tensorhand.video.detect import DetectorSettings, detect_cameras\n"
+        "from tensorhand.video.detect import DetectorSettings\nfrom tensorhand.video.jobs import detect_cameras\n"
         "if __name__ == '__main__':\n"
         f"    v = Path({str(VIDEO)!r})\n"
         "    detect_cameras({f'c{i}': v for i in range(20)}, list(range(1024)), sys.argv[1],\n"

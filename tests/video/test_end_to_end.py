@@ -18,7 +18,8 @@ from tensorhand.cli import main
 from tensorhand.io import load_detections, load_rig
 from tensorhand.video.sync import DEFAULT_MIN_CONFIDENCE
 from tensorhand.layout import load_layout
-from tensorhand.video.detect import DetectionInterrupted, DetectorSettings, assemble_detections, detect_cameras
+from tensorhand.video.detect import DetectorSettings
+from tensorhand.video.jobs import DetectionInterrupted, assemble_detections, detect_cameras
 from tensorhand.video.intrinsics import load_intrinsics
 from tensorhand.pipeline.process import ProcessOptions, process_session
 from tensorhand.synth.render import write_video

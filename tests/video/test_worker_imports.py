@@ -5,7 +5,7 @@ import sys
 import textwrap
 
 import tensorhand.io._atomic as atomic
-import tensorhand.video.detect as detect
+import tensorhand.video.jobs as jobs
 
 
 def test_a_spawned_detection_worker_does_not_import_torch():
@@ -14,7 +14,7 @@ def test_a_spawned_detection_worker_does_not_import_torch():
     code = textwrap.dedent("""
         import multiprocessing as mp, os
         from concurrent.futures import ProcessPoolExecutor
-        from tensorhand.video.detect import _init_worker
+        from tensorhand.video.jobs import _init_worker
         if __name__ == "__main__":
             ctx = mp.get_context("spawn")
             with ProcessPoolExecutor(1, mp_context=ctx, initializer=_init_worker,
@@ -24,11 +24,11 @@ def test_a_spawned_detection_worker_does_not_import_torch():
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=180)
     mods = set(out.stdout.split())
-    assert "tensorhand.video.detect" in mods and "tensorhand.io._atomic" in mods and "cv2" in mods
+    assert "tensorhand.video.jobs" in mods and "tensorhand.io._atomic" in mods and "cv2" in mods
     assert "torch" not in mods, sorted(m for m in mods if m.startswith("torch"))[:5]
 
 
-def test_detection_writes_through_the_shared_atomic_writer(tmp_path, monkeypatch):
+def test_detection_writes_through_the_shared_atomic_writer():
     """The chunk and meta files go through tensorhand.io._atomic (no private copy of the writer in detect)."""
-    assert detect.write_text_atomic is atomic.write_text_atomic and detect.atomic_path is atomic.atomic_path
-    assert not hasattr(detect, "_atomic_write")
+    assert jobs.write_text_atomic is atomic.write_text_atomic and jobs.atomic_path is atomic.atomic_path
+    assert not hasattr(jobs, "_atomic_write")

@@ -1,0 +1,419 @@
+"""Detection jobs: ArUco detection on every frame of every video → ``detections.npz`` (SPEC §4.2).
+
+The per-frame detector is :func:`tensorhand.video.detect.detect_markers`.
+
+Worker processes (``ProcessPoolExecutor``) over cameras, or over frame ranges of
+each camera when there are more workers than cameras; a tqdm progress bar over all
+frames; resumable: each camera's results are written in chunks of
+``chunk_frames`` frames to ``work_dir/<camera>/chunk_<first frame>.npz``
+(atomically), next to a ``meta.json`` that fingerprints the video and the
+detection settings; a rerun skips the chunks already written and a changed
+video or setting starts the camera afresh. ``done.json`` marks a camera whose
+video was read to the end. The final ``detections.npz`` is written atomically.
+
+Convention: session frame k of camera j is camera frame ``k + offset_j``
+(SPEC §4.1); ``corners`` are raw (distorted) pixels in ArUco order TL, TR, BR,
+BL, NaN where a marker was not detected.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import queue as queue_mod
+import threading
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from ..io._atomic import atomic_path, write_text_atomic
+from .detect import DetectorSettings, detect_markers, make_detector
+from .media import iter_gray_frames, probe_video
+
+__all__ = ["detect_video", "detect_cameras", "assemble_detections", "DetectionInterrupted", "die_with_parent"]
+
+
+class DetectionInterrupted(RuntimeError):
+    """Raised by the ``max_new_chunks`` test hook after writing that many chunks (simulated crash)."""
+
+
+def _fingerprint(path: Path, marker_ids: Sequence[int], settings: DetectorSettings, chunk_frames: int) -> dict:
+    st = path.stat()
+    h = hashlib.sha1()
+    with open(path, "rb") as f:
+        h.update(f.read(1 << 20))
+    return {"video": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns, "head_sha1": h.hexdigest(),
+            "marker_ids": [int(m) for m in marker_ids], "settings": settings.to_dict(), "chunk_frames": chunk_frames,
+            "version": 1}
+
+
+def _chunk_path(cam_dir: Path, start: int) -> Path:
+    return cam_dir / f"chunk_{start:08d}.npz"
+
+
+def _done_chunks(cam_dir: Path) -> dict[int, Path]:
+    out = {}
+    for p in cam_dir.glob("chunk_*.npz"):
+        try:
+            out[int(p.stem.split("_")[1])] = p
+        except (IndexError, ValueError):
+            continue
+    return out
+
+
+def _prepare_dir(path: Path, marker_ids: Sequence[int], settings: DetectorSettings, chunk_frames: int,
+                 cam_dir: Path) -> None:
+    """Create the camera's work folder; wipe partial results made from another video or setting."""
+    cam_dir.mkdir(parents=True, exist_ok=True)
+    fp = _fingerprint(path, marker_ids, settings, chunk_frames)
+    meta_p = cam_dir / "meta.json"
+    if meta_p.exists():
+        try:
+            old = json.loads(meta_p.read_text())
+        except json.JSONDecodeError:
+            old = None
+        if old == fp:
+            return
+        for p in list(cam_dir.glob("chunk_*.npz")) + list(cam_dir.glob("messages_*.json")):
+            p.unlink()
+        (cam_dir / "done.json").unlink(missing_ok=True)
+    write_text_atomic(meta_p, json.dumps(fp, indent=1))
+
+
+def _detect_range(
+    path: Path, marker_ids: Sequence[int], cam_dir: Path, camera: str, settings: DetectorSettings,
+    chunk_frames: int, start: int = 0, stop: int | None = None, progress=None, max_new_chunks: int | None = None,
+    fps: float | None = None,
+) -> None:
+    """Detect the chunks starting in [start, stop) that are not written yet (stop None = to the end).
+
+    The range that runs to the end of the video writes ``done.json`` with the frame count.
+    """
+    M = len(marker_ids)
+    done = _done_chunks(cam_dir)
+    if stop is None and (cam_dir / "done.json").exists():
+        return
+    first = start
+    while first in done and (stop is None or first < stop):
+        first += chunk_frames
+    if progress is not None and first > start:
+        progress(first - start)
+    if stop is not None and first >= stop:
+        return
+    detector = make_detector(settings)
+    messages: list[str] = []
+    buf: list[tuple[int, np.ndarray]] = []
+    new_chunks = 0
+    cur = first
+
+    def flush(c0: int, items: list[tuple[int, np.ndarray]]) -> None:
+        n = max(i for i, _ in items) - c0 + 1 if items else 0
+        arr = np.full((n, M, 4, 2), np.nan, np.float32)
+        for i, c in items:
+            arr[i - c0] = c
+        with atomic_path(_chunk_path(cam_dir, c0), suffix=".npz") as tmp:  # np.savez wants the .npz suffix
+            np.savez(tmp, corners=arr, first=np.int64(c0))
+
+    n_seen = first
+    for idx, img in iter_gray_frames(path, camera, start_frame=first, fps=fps, on_error=messages):
+        while idx >= cur + chunk_frames:  # chunk complete
+            if stop is not None and cur >= stop:
+                break  # the chunks from ``stop`` on belong to the next range
+            if cur not in done:
+                flush(cur, buf)
+                new_chunks += 1
+                if max_new_chunks is not None and new_chunks >= max_new_chunks:
+                    raise DetectionInterrupted(f"{camera}: stopped after {new_chunks} chunk(s) (test hook)")
+            buf = []
+            cur += chunk_frames
+        if stop is not None and cur >= stop:
+            break
+        if cur in done:
+            if progress is not None:
+                progress(1)
+            continue
+        buf.append((idx, detect_markers(img, detector, marker_ids, settings.downscale, settings.corner_refinement)))
+        n_seen = idx + 1
+        if progress is not None:
+            progress(1)
+    else:  # the video ended inside this range
+        if buf and cur not in done:
+            flush(cur, buf)
+        if stop is None:
+            write_text_atomic(cam_dir / "done.json", json.dumps({"n_frames": int(n_seen)}))
+    if messages:
+        write_text_atomic(cam_dir / f"messages_{start:08d}.json", json.dumps(messages))
+
+
+def _collect(path: Path, marker_ids: Sequence[int], cam_dir: Path, camera: str, n_listed: int) \
+        -> tuple[np.ndarray, list[str]]:
+    """Assemble a finished camera's chunks into (F_cam, M, 4, 2)."""
+    M = len(marker_ids)
+    messages: list[str] = []
+    for p in sorted(cam_dir.glob("messages_*.json")):
+        messages += json.loads(p.read_text())
+    chunks = {}
+    for first, p in sorted(_done_chunks(cam_dir).items()):
+        with np.load(p) as z:
+            chunks[first] = z["corners"]
+    n_total = max([first + a.shape[0] for first, a in chunks.items()], default=0)
+    out = np.full((n_total, M, 4, 2), np.nan, np.float32)
+    for first, arr in chunks.items():
+        out[first:first + arr.shape[0]] = arr
+    if n_total < n_listed - 1:
+        messages.append(f"camera {camera!r} ({path}): decoded {n_total} of {n_listed} frames the container lists")
+    return out, messages
+
+
+def detect_video(
+    path: str | os.PathLike,
+    marker_ids: Sequence[int],
+    work_dir: str | os.PathLike,
+    camera: str = "cam",
+    settings: DetectorSettings = DetectorSettings(),
+    chunk_frames: int = 64,
+    progress=None,
+    max_new_chunks: int | None = None,
+    fps: float | None = None,
+) -> tuple[np.ndarray, list[str]]:
+    """Detect markers in every frame of one video, resumably.
+
+    Args:
+        path: the video.
+        marker_ids: the M IDs to look for.
+        work_dir: this camera's folder for partial results (created).
+        camera: name used in messages.
+        settings: detector settings.
+        chunk_frames: frames per partial-result file.
+        progress: optional callable ``progress(n_frames_done)`` (called with increments).
+        max_new_chunks: test hook: raise :class:`DetectionInterrupted` after writing this
+            many new chunks (simulates a crash half-way).
+        fps: frame rate for timestamp → index (default: the stream's).
+
+    Returns:
+        ``(corners, messages)``: float32 (F_cam, M, 4, 2) in camera frame order, and
+        warnings about corrupt frames.
+    """
+    path = Path(path)
+    info = probe_video(path, camera)
+    cam_dir = Path(work_dir)
+    _prepare_dir(path, marker_ids, settings, chunk_frames, cam_dir)
+    _detect_range(path, marker_ids, cam_dir, camera, settings, chunk_frames, 0, None, progress, max_new_chunks, fps)
+    return _collect(path, marker_ids, cam_dir, camera, info.n_frames)
+
+
+_PROGRESS_QUEUE = None
+
+#: Seconds between a worker's checks that its parent is still alive (the watchdog thread).
+PARENT_POLL_S = 0.5
+
+
+def die_with_parent(parent_pid: int, poll_s: float = PARENT_POLL_S) -> None:
+    """Make the calling (worker) process end as soon as its parent ``parent_pid`` does.
+
+    Two mechanisms, so that a ``kill -9`` of ``tensorhand process`` leaves no
+    detection worker behind (nor, once the workers are gone, the multiprocessing
+    resource tracker, which exits when the last holder of its pipe does):
+
+    - Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` (libc via ctypes): the kernel kills
+      this process when the thread that started it ends;
+    - everywhere: a daemon thread that polls ``os.getppid()`` every ``poll_s`` seconds
+      and calls ``os._exit`` once it changes (the process was re-parented). It also
+      covers a parent that died before the ``prctl`` call.
+    """
+    import sys
+    import threading as _threading
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            import signal
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # no libc prctl: the watchdog alone
+            pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+    def watch() -> None:
+        import time
+
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    _threading.Thread(target=watch, name="tensorhand-parent-watchdog", daemon=True).start()
+
+
+def _init_worker(q, parent_pid: int | None = None) -> None:
+    global _PROGRESS_QUEUE
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
+    _PROGRESS_QUEUE = q
+    cv2.setNumThreads(1)
+
+
+def _worker(args: dict) -> None:
+    q = _PROGRESS_QUEUE
+
+    def prog(n: int) -> None:
+        if q is not None:
+            q.put(n)
+
+    _detect_range(progress=prog, **args)
+
+
+def detect_cameras(
+    videos: dict[str, str | os.PathLike],
+    marker_ids: Sequence[int],
+    work_dir: str | os.PathLike,
+    settings: DetectorSettings = DetectorSettings(),
+    chunk_frames: int = 64,
+    jobs: int | None = None,
+    show_progress: bool = True,
+    max_new_chunks: int | None = None,
+    desc: str = "detect",
+) -> dict[str, tuple[np.ndarray, list[str]]]:
+    """Detect markers in several cameras' videos in parallel (one process per camera).
+
+    Args:
+        videos: camera name → video path.
+        marker_ids: the M IDs to look for.
+        work_dir: partial results go to ``work_dir/<camera>/``.
+        jobs: worker processes (default: CPU count); 1 runs in-process. With more workers
+            than cameras, each camera's video is split into frame ranges (each worker seeks
+            to its range), so a 16-core machine keeps 16 detectors busy on 5 videos.
+        max_new_chunks: test hook (see :func:`detect_video`).
+
+    Returns:
+        camera name → (float32 (F_cam, M, 4, 2) corners, messages).
+
+    Raises:
+        InputError: naming the camera and file of a video that cannot be read.
+    """
+    from tqdm.auto import tqdm
+
+    work_dir = Path(work_dir)
+    names = list(videos)
+    infos = {n: probe_video(videos[n], n) for n in names}
+    total = sum(i.n_frames for i in infos.values())
+    jobs = max(1, jobs or os.cpu_count() or 1)
+    ids = [int(m) for m in marker_ids]
+    for n in names:  # in the parent: workers of one camera must not race on the fingerprint
+        _prepare_dir(Path(videos[n]), ids, settings, chunk_frames, work_dir / n)
+    # tasks: whole cameras, or frame ranges of a camera when there are more workers than cameras
+    per_cam = max(1, -(-jobs // len(names))) if names else 1
+    tasks = []
+    for n in names:
+        seg = -(-max(infos[n].n_frames, 1) // per_cam)
+        seg = max(chunk_frames, -(-seg // chunk_frames) * chunk_frames)
+        starts = list(range(0, max(infos[n].n_frames, 1), seg))
+        for i, a in enumerate(starts):
+            b = None if i == len(starts) - 1 else starts[i + 1]
+            tasks.append(dict(path=Path(videos[n]), marker_ids=ids, cam_dir=work_dir / n, camera=n,
+                              settings=settings, chunk_frames=chunk_frames, start=a, stop=b,
+                              max_new_chunks=max_new_chunks))
+    jobs = min(jobs, len(tasks))
+    bar = tqdm(total=total, desc=desc, unit="frame", disable=not show_progress, smoothing=0.1)
+    try:
+        if jobs == 1:
+            for t in tasks:
+                _detect_range(progress=bar.update, **t)
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")  # fork is unsafe with threaded libraries (torch, OpenCV)
+            q = ctx.Queue()
+            stop = threading.Event()
+
+            def pump() -> None:
+                while not stop.is_set():
+                    try:
+                        bar.update(q.get(timeout=0.1))
+                    except queue_mod.Empty:
+                        continue
+                    except (EOFError, OSError, ValueError):
+                        return
+
+            th = threading.Thread(target=pump, daemon=True)
+            th.start()
+            try:
+                with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
+                                         initargs=(q, os.getpid())) as ex:
+                    futs = [ex.submit(_worker, t) for t in tasks]
+                    first_exc = None
+                    for f in futs:
+                        try:
+                            f.result()
+                        except BaseException as e:  # let the others finish; re-raise the first
+                            first_exc = first_exc or e
+                    if first_exc is not None:
+                        raise first_exc
+            finally:
+                stop.set()
+                th.join(timeout=2)
+                while True:  # drain what is left
+                    try:
+                        bar.update(q.get_nowait())
+                    except (queue_mod.Empty, EOFError, OSError, ValueError):
+                        break
+    finally:
+        bar.close()
+    return {n: _collect(Path(videos[n]), ids, work_dir / n, n, infos[n].n_frames) for n in names}
+
+
+def assemble_detections(
+    per_camera: dict[str, np.ndarray],
+    camera_names: Sequence[str],
+    marker_ids: Sequence[int],
+    fps: float,
+    offsets: dict[str, int] | None = None,
+    n_frames: int | None = None,
+    reference_camera: str | None = None,
+) -> "Detections":  # noqa: F821
+    """Align per-camera detections on the session's frame axis.
+
+    Convention: session frame k ↔ camera frame ``k + offsets[camera]``; frames a
+    camera did not record are NaN.
+
+    Args:
+        per_camera: camera → float32 (F_cam, M, 4, 2).
+        camera_names: the C cameras, in output order.
+        marker_ids: the M IDs.
+        fps: session frame rate.
+        offsets: camera → integer frame offset (default 0).
+        n_frames: session length F; default: the reference camera's frame count
+            (or the longest camera's span when no reference is given).
+        reference_camera: camera whose frames define the session.
+
+    Returns:
+        :class:`~tensorhand.io.detections.Detections` with corners (F, C, M, 4, 2) and
+        extra arrays ``frame_offsets`` (C,) and ``camera_frames`` (C,) (frames each video holds).
+    """
+    from ..io.detections import Detections
+
+    offsets = {n: int(offsets.get(n, 0)) if offsets else 0 for n in camera_names}
+    M = len(marker_ids)
+    if n_frames is None:
+        if reference_camera is not None and reference_camera in per_camera:
+            n_frames = per_camera[reference_camera].shape[0] - offsets[reference_camera]
+        else:
+            n_frames = max(per_camera[n].shape[0] - offsets[n] for n in camera_names)
+    F = max(int(n_frames), 0)
+    corners = np.full((F, len(camera_names), M, 4, 2), np.nan, np.float32)
+    k = np.arange(F)
+    for j, n in enumerate(camera_names):
+        a = per_camera[n]
+        src = k + offsets[n]
+        ok = (src >= 0) & (src < a.shape[0])
+        corners[k[ok], j] = a[src[ok]]
+    return Detections(corners=corners, marker_ids=np.asarray(marker_ids, np.int64), camera_names=list(camera_names),
+                      fps=fps, extra={"frame_offsets": np.asarray([offsets[n] for n in camera_names], np.int64),
+                                      "camera_frames": np.asarray([per_camera[n].shape[0] for n in camera_names],
+                                                                  np.int64)})
