@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import datetime
 import html
-import json
 import math
 import os
 from pathlib import Path

@@ -340,3 +340,22 @@ def test_cli_refuses_a_folder_another_run_is_writing(angles_result, tmp_path, ca
     finally:
         lock.release()
     assert main(["report", str(d)]) == 0 and (d / "report.html").exists()
+
+
+def test_report_of_a_300_frame_session_is_under_10_mb(rendered_result, tmp_path):
+    """The issue's size bound: the rendered session's files with a 300-frame angles table (its joints, DOFs
+    and methods, every frame measured)."""
+    d = tmp_path / "r"
+    shutil.copytree(rendered_result, d, ignore=shutil.ignore_patterns("work"))
+    df = pd.read_parquet(d / "angles.parquet")
+    keys = df[["joint", "dof", "method", "variant"]].drop_duplicates()
+    frames = np.arange(300)
+    big = keys.merge(pd.DataFrame({"frame": frames}), how="cross")
+    big["time_s"] = big["frame"] / 30.0
+    big["angle_deg"] = 20 * np.sin(big["frame"] / 17.0) + np.arange(len(big)) % 7
+    big["n_cameras"] = 3
+    big.to_parquet(d / "angles.parquet")
+    p = build_report(d)
+    g = gather_report(d)
+    assert g["angles"]["n_frames"] == 300 and g["angles"]["stride"] == 1
+    assert p.stat().st_size < 10e6
