@@ -107,4 +107,8 @@ if __name__ == "__main__":
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args()
     res = run(a.out, a.quick)
-    print(res["markdown"])
+    import run as paper_run  # experiments/paper/run.py: the agreement sentences
+
+    md = f"## {res['title']}\n\n{res['markdown']}\n{paper_run.AGREE['repeatability'](res['rows'])}\n"
+    (a.out / "repeatability.md").write_text(md)  # the section on its own (run.py gathers them in REPORT.md)
+    print(md)

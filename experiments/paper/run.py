@@ -192,6 +192,11 @@ def _p1(res, name) -> float:
     return float("nan")
 
 
+#: section key → its agreement sentence (from the section's rows)
+AGREE = {"repeatability": _agree_repeatability, "accuracy90": _agree_acc90, "range": _agree_range,
+         "intercalibration": _agree_intercal, "wooden_hand": _agree_wooden, "continuous": _agree_continuous}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True, help="report folder (REPORT.md, PNGs, JSON)")
