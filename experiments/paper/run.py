@@ -84,7 +84,7 @@ def _agree_repeatability(rows) -> str:
     if np.nanmax(ox) < 2.51:
         s += ("Our orient-x values are below the paper's 2.51–2.99°: the rendered markers are ideally flat and "
               "printed, the intrinsics exact and the scene static, while the paper's fixture, print and calibration "
-              "add their own errors; the trend with size, not the level, is what a renderer can reproduce.")
+              "most likely add their own errors (not separated here); the trend with size, not the level, is what a renderer can reproduce.")
     return s
 
 
@@ -154,8 +154,9 @@ def _agree_wooden(rows) -> str:
             + "°; the short-segment position noise of the continuous section). "
             + ("".join(f"orient-x's mean at {r['set_deg']:+g}° ({C.fmt(r['mean'])}°) is near its own definition on the "
                        f"true marker poses ({C.fmt(r['marker_truth_mean'])}°), not the set angle: Eq. 3 on the markers' "
-                       "x-axes is not the joint rotation once the markers sit with small mounting rotations (the "
-                       "resting angle is not 0 and magnitudes do not subtract). "
+                       "x-axes is not the joint rotation — most likely because the markers sit with small mounting "
+                       "rotations (2° RMS in the simulator), so the resting angle is not 0 and the magnitudes do not "
+                       "subtract. "
                        for r in rows if r["method"] == "orient_x"
                        and abs(r["mean"] - r["marker_truth_mean"]) < abs(r["mean"] - r["set_deg"]) - 1.0)))
 
