@@ -15,10 +15,11 @@ import pytest
 
 from tensorhand.report import build_report
 
-pytestmark = [pytest.mark.browser, pytest.mark.slow]
-
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
+pytestmark = [pytest.mark.browser, pytest.mark.slow,
+              pytest.mark.skipif(not (CHROMIUM and CHROMEDRIVER), reason="chromium and chromedriver are not "
+                                 "installed (Debian: apt-get install chromium chromium-driver)")]
 SECTIONS = ("summary", "sync", "intrinsics", "rig", "selection", "markers", "angles", "problems")
 # the brief's flags, plus: no host resolves and a dead proxy (the page must need no network at all), and the
 # software WebGL the 3-D view needs without a GPU (opted into explicitly; a trusted local file)
@@ -30,8 +31,6 @@ FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
 
 @pytest.fixture(scope="module")
 def browser():
-    if not (CHROMIUM and CHROMEDRIVER):
-        pytest.skip("chromium and chromedriver are not installed (Debian: apt-get install chromium chromium-driver)")
     webdriver = pytest.importorskip("selenium.webdriver")
     from selenium.webdriver.chrome.service import Service
 
