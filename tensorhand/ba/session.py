@@ -154,8 +154,8 @@ def session_report(*, rig_before: Rig, rig_after: Rig, a: BAArrays, cfg: BAConfi
              "refined_extrinsics": meta["refined"][j], "refined_size": meta["sized"][j],
              "observations": int(meta["n_obs"][j]), "frames": int(meta["n_frames_cam"][j]),
              "reprojection_before": rp0[j], "reprojection_after": rp1[j],
-             "marker_size_mm_before": c0.marker_size_mm or rig_before.marker_size_mm,
-             "marker_size_mm_after": c1.marker_size_mm or rig_after.marker_size_mm}
+             "marker_size_mm_before": rig_before.marker_size_of(n),
+             "marker_size_mm_after": rig_after.marker_size_of(n)}
         if c0.has_extrinsics and c1.has_extrinsics:
             d["rotation_change_deg"] = _rotation_change_deg(c0.R_to_ref, c1.R_to_ref)
             d["translation_change_mm"] = float(np.linalg.norm(c1.T_to_ref - c0.T_to_ref))

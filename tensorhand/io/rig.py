@@ -115,6 +115,14 @@ class Rig:
         except KeyError:
             raise InputError(f"{source}: camera {name!r} is not in the rig (cameras: {sorted(self.cameras)})") from None
 
+    def marker_size_of(self, name: str, source: str = "rig") -> float:
+        """The marker side camera ``name`` sees, mm: its own ``marker_size_mm`` s_j, else the nominal s0.
+
+        ``marker_size_of(name) / marker_size_mm`` is the camera's size factor σ_j = s_j / s0 (SPEC §4.3); the one
+        place that reads the fallback.
+        """
+        return float(self.camera(name, source).marker_size_mm or self.marker_size_mm)
+
     def check_cameras(self, camera_names: Sequence[str], source: str, rig_source: str = "the rig") -> None:
         """InputError unless every camera of a detections file is in the rig and the reference is among them.
 
@@ -154,7 +162,7 @@ class Rig:
         R[ref], T[ref] = np.eye(3), np.zeros(3)
         return RigArrays(
             K=np.stack([c.K for c in cams]).astype(np.float64), dist=dist, R=R, T=T, has_extrinsics=has,
-            size_factor=np.array([(c.marker_size_mm or self.marker_size_mm) / self.marker_size_mm for c in cams],
+            size_factor=np.array([self.marker_size_of(n) / self.marker_size_mm for n in camera_names],
                                  dtype=np.float64),
             marker_size_mm=float(self.marker_size_mm), reference=ref, names=list(camera_names),
         )

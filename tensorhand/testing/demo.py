@@ -43,7 +43,7 @@ def _extrinsic_errors(rig: Rig, truth: dict) -> dict[str, dict[str, float]]:
         cosang = (np.trace(c.R_to_ref.T @ Rt) - 1) / 2
         out[name] = {"rotation_deg": float(np.degrees(np.arccos(np.clip(cosang, -1, 1)))),
                      "translation_mm": float(np.linalg.norm(c.T_to_ref - Tt)),
-                     "marker_size_mm": float(c.marker_size_mm or rig.marker_size_mm)}
+                     "marker_size_mm": rig.marker_size_of(name)}
     return out
 
 
