@@ -99,7 +99,7 @@ class EngineOptions:
     fused_iters: int = 3
     fused_huber_px: float = 1.0
     fused_chunk_frames: int = 256
-    offset_frames: int = 1024
+    offset_frames: int = 512
 
     def variant(self, method: str) -> str:
         return self.variants.get(method, DEFAULT_VARIANTS[method])
@@ -522,8 +522,12 @@ def _fit_segments(st: SessionTensors, prox: torch.Tensor, dist: torch.Tensor | N
     f = vis.shape[0]
     # the observations: (frame, camera, segment, marker) seen by a registered camera
     fi, ci, si, ki = seen.nonzero(as_tuple=True)
-    c = st.corners[f0:f1][fi, ci, both[si, ki]].to(dt)  # (G, 4, 2) raw pixels
-    xy = (_UNDISTORT_KERNEL if compile else undistort_to_normalized)(c, st.K[ci], st.dist[ci], st.undistort_iters)
+    if st.packed.xy is not None:  # the corners the poses were solved from, undistorted once by prepare()
+        xy = st.packed.xy[st.packed.slots(f0, f1)[fi, ci, both[si, ki]]].to(dt)  # (G, 4, 2)
+    else:
+        c = st.corners[f0:f1][fi, ci, both[si, ki]].to(dt)  # (G, 4, 2) raw pixels
+        xy = (_UNDISTORT_KERNEL if compile else undistort_to_normalized)(c, st.K[ci], st.dist[ci],
+                                                                          st.undistort_iters)
     X = FU.segment_points(R_off, t_off, st.marker_size_mm, st.size_factor)
     focal = torch.stack([st.K[:, 0, 0], st.K[:, 1, 1]], -1)
     fp = FU.fuse_segment_poses(xy, fi * S + si, ci, ki, X, st.R_cam, st.T_cam, focal, R0.reshape(f * S, 3, 3),

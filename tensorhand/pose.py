@@ -235,7 +235,8 @@ def reprojection_rmse(
 
 def _sorted_solutions(x, y, fx, fy, marker_size_mm: float) -> torch.Tensor:
     """Both solutions of n entries from the 4 corners' (n,) undistorted normalised coordinates x, y, sorted by
-    error: (n, 26) rows ``[R_0 (9, row-major), R_1 (9), t_0 (3), t_1 (3), err_0, err_1]``."""
+    error: (n, 34) rows ``[R_0 (9, row-major), R_1 (9), t_0 (3), t_1 (3), err_0, err_1, x_0, y_0, …, x_3, y_3]``
+    (the undistorted corners are kept: the fused method reprojects them without undistorting again)."""
     Rsol, tsol = _ippe_components(x, y, marker_size_mm)
     e0 = _reproj_components(Rsol[0], tsol[0], x, y, fx, fy, marker_size_mm)
     e1 = _reproj_components(Rsol[1], tsol[1], x, y, fx, fy, marker_size_mm)
@@ -243,6 +244,7 @@ def _sorted_solutions(x, y, fx, fy, marker_size_mm: float) -> torch.Tensor:
     out = [torch.where(swap, Rsol[1 - u][i][j], Rsol[u][i][j]) for u in range(2) for i in range(3) for j in range(3)]
     out += [torch.where(swap, tsol[1 - u][i], tsol[u][i]) for u in range(2) for i in range(3)]
     out += [torch.where(swap, e1, e0), torch.where(swap, e0, e1)]
+    out += [c for k in range(4) for c in (x[k], y[k])]
     return torch.stack(out, -1)
 
 
@@ -254,7 +256,7 @@ def _solve_block(px: torch.Tensor, cp: torch.Tensor, marker_size_mm: float) -> t
         cp: (9, n) float64 each entry's camera: fx, fy, cx, cy, k1, k2, p1, p2, k3.
 
     Returns:
-        (n, 26) as :func:`_sorted_solutions`.
+        (n, 34) as :func:`_sorted_solutions`.
 
     Only contiguous (n,) rows in, only elementwise arithmetic: under ``torch.compile`` (with a large
     ``max_fusion_size``) this is one loop with every intermediate in registers, unlike (n, 4, 2) corners with
@@ -271,7 +273,7 @@ def _solve_block(px: torch.Tensor, cp: torch.Tensor, marker_size_mm: float) -> t
 def _solve_block_general(c: torch.Tensor, cam: torch.Tensor, K: torch.Tensor, dist: torch.Tensor,
                          marker_size_mm: float, num_iters: int) -> torch.Tensor:
     """Poses of n entries (n, 4, 2) px seen by cameras ``cam`` (n,) of any OpenCV distortion model (fixed-point
-    undistortion), sorted by error: (n, 26) as :func:`_sorted_solutions`."""
+    undistortion), sorted by error: (n, 34) as :func:`_sorted_solutions`."""
     xy = undistort_to_normalized(c, K[cam], dist[cam], num_iters=num_iters)
     return _sorted_solutions(xy[..., 0].unbind(1), xy[..., 1].unbind(1), K[cam, 0, 0], K[cam, 1, 1],
                              marker_size_mm)
@@ -297,6 +299,10 @@ class PackedPoses:
         t: (n, 2, 3) marker centres in camera coordinates (mm).
         reproj_err: (n, 2) RMS reprojection error (px), as :class:`PoseSolutions`.
         visible: bool (F, C, M), ``visible.reshape(-1).nonzero() == index``.
+        xy: (n, 4, 2) float32 undistorted normalised corners (SPEC §2 order) the
+            poses were solved from, or None: kept so that the fused method
+            reprojects them without undistorting again (float32: 1e-4 px at
+            f = 2,000 px, far below corner noise; 32 B per entry).
 
     From :func:`solve_visible_poses`, R, t and reproj_err are views of one
     (n, 26) float64 buffer (one row per entry).
@@ -307,6 +313,7 @@ class PackedPoses:
     t: torch.Tensor
     reproj_err: torch.Tensor
     visible: torch.Tensor
+    xy: torch.Tensor | None = None
 
     def slots(self, f0: int = 0, f1: int | None = None) -> torch.Tensor:
         """int64 (f1 − f0, C, M): the entries' rows in the packed tensors for frames f0…f1−1, −1 where not visible.
@@ -361,6 +368,7 @@ def solve_visible_poses(
     flat = visible.reshape(-1).nonzero()[:, 0]  # linear indices of the visible entries
     n = flat.numel()
     data = torch.empty((n, 26), dtype=dt, device=dev)  # one row per entry: R_0, R_1, t_0, t_1, err_0, err_1
+    xy = torch.empty((n, 8), dtype=torch.float32, device=dev)  # undistorted normalised corners
     block = block or (8192 if dev.type == "cpu" else 1 << 21)
     general = dist.shape[1] > 5 and bool((dist[:, 5:] != 0).any())  # rational / thin-prism / tilted models
     if not general:
@@ -386,8 +394,10 @@ def solve_visible_poses(
             else:  # the block's corners and camera parameters as contiguous float64 rows
                 px = corners.index_select(0, idx).T.to(dt, memory_format=torch.contiguous_format)
                 out = (_POSE_KERNEL if compile else _solve_block)(px, cams_p[:, cam], marker_size_mm)
-            data[b0 : b0 + m] = out[:m]
-    return PackedPoses(flat, data[:, :18].view(n, 2, 3, 3), data[:, 18:24].view(n, 2, 3), data[:, 24:], visible)
+            data[b0 : b0 + m] = out[:m, :26]
+            xy[b0 : b0 + m] = out[:m, 26:]
+    return PackedPoses(flat, data[:, :18].view(n, 2, 3, 3), data[:, 18:24].view(n, 2, 3), data[:, 24:], visible,
+                       xy.view(n, 4, 2))
 
 
 def solve_marker_poses(
