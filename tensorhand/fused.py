@@ -256,8 +256,9 @@ def _evaluate(R: torch.Tensor, t: torch.Tensor, Xg: torch.Tensor, obs: torch.Ten
               cam: torch.Tensor, problem: torch.Tensor, n_problems: int, huber_px: float) -> tuple[torch.Tensor, ...]:
     """Robust cost, residual norms and IRLS normal equations, summed per problem.
 
-    Everything is elementwise over the (G, 4) corners of G marker observations, in components: cheap in eager
-    mode, one fused loop under ``torch.compile``. The normal equations are not formed as ``JᵀWJ`` of a
+    Everything is elementwise over the (4, G) corners of G marker observations (corner-major: the sums over
+    a marker's corners are contiguous row additions), in components: cheap in eager mode, one fused loop
+    under ``torch.compile``. The normal equations are not formed as ``JᵀWJ`` of a
     (G, 8, 6) Jacobian (a batched 8×6 product is slow on the CPU) but from its structure: each residual's
     Jacobian row in (ω, τ) is ``[p × a, a]`` (p the rotated segment point, a the projection's derivative row),
     so with ``M = w (a₁a₁ᵀ + a₂a₂ᵀ)`` per corner, ``H_ττ = Σ M``, ``H_ωτ = Σ [p]× M``,
@@ -265,19 +266,19 @@ def _evaluate(R: torch.Tensor, t: torch.Tensor, Xg: torch.Tensor, obs: torch.Ten
     independent entries of H and the 6 of g are summed over corners, then per problem by one ``index_add``.
 
     Args:
-        R: (P, 9) row-major rotations; t: (P, 3); Xg: (3, G, 4) each observation's segment-frame corners;
-        obs: (2, G, 4) observed undistorted normalised corners; m: (G, 4) float mask;
-        cam: (14, G, 1) per observation: its camera's R_jᵀ (9, row-major), T_j (3), fx, fy;
+        R: (P, 9) row-major rotations; t: (P, 3); Xg: (3, 4, G) each observation's segment-frame corners;
+        obs: (2, 4, G) observed undistorted normalised corners; m: (4, G) float mask;
+        cam: (14, G) per observation: its camera's R_jᵀ (9, row-major), T_j (3), fx, fy;
         problem: long (G,) the observation's problem; n_problems: P; huber_px: Huber threshold (px).
 
     Returns:
-        cost (P,), e (G, 4) px, m (G, 4) (also 0 behind the camera), H (P, 6, 6), g (P, 6).
+        cost (P,), e (4, G) px, m (4, G) (also 0 behind the camera), H (P, 6, 6), g (P, 6).
     """
-    Rg, tg = R[problem], t[problem]
-    r_ = [Rg[:, i, None] for i in range(9)]
+    Rg, tg = R[problem].T, t[problem].T  # (9, G), (3, G)
+    r_ = [Rg[i] for i in range(9)]
     X, Y, Z = Xg[0], Xg[1], Xg[2]
-    p = [r_[3 * i] * X + r_[3 * i + 1] * Y + r_[3 * i + 2] * Z for i in range(3)]  # rotated points (G, 4)
-    q = [p[i] + tg[:, i, None] + cam[9 + i] for i in range(3)]
+    p = [r_[3 * i] * X + r_[3 * i + 1] * Y + r_[3 * i + 2] * Z for i in range(3)]  # rotated points (4, G)
+    q = [p[i] + tg[i] + cam[9 + i] for i in range(3)]
     c = cam[:9]
     y = [c[3 * i] * q[0] + c[3 * i + 1] * q[1] + c[3 * i + 2] * q[2] for i in range(3)]  # camera frame
     front = y[2] > 1e-6
@@ -289,7 +290,7 @@ def _evaluate(R: torch.Tensor, t: torch.Tensor, Xg: torch.Tensor, obs: torch.Ten
     r1 = torch.where(m > 0, (v - obs[1]) * fy, torch.zeros_like(v))
     e = torch.sqrt(r0 * r0 + r1 * r1)
     big = e > huber_px
-    cost_g = (m * torch.where(big, huber_px * (e - 0.5 * huber_px), 0.5 * e * e)).sum(-1)
+    cost_g = (m * torch.where(big, huber_px * (e - 0.5 * huber_px), 0.5 * e * e)).sum(0)
     w = m * torch.where(big, huber_px / e.clamp(min=1e-12), torch.ones_like(e))  # IRLS weights
     # d(u, v)/dY = [[1/z, 0, −u/z], [0, 1/z, −v/z]] (× f); dY = R_jᵀ (ω × p + τ): a₁, a₂ the rows of
     # (d(u, v)/dY) R_jᵀ
@@ -317,7 +318,7 @@ def _evaluate(R: torch.Tensor, t: torch.Tensor, Xg: torch.Tensor, obs: torch.Ten
     gw = [p[1] * s[2] - p[2] * s[1], p[2] * s[0] - p[0] * s[2], p[0] * s[1] - p[1] * s[0]]  # p × s
     terms = [Nx(i, j) for i in range(3) for j in range(i, 3)] + [N[i][j] for i in range(3) for j in range(3)]
     terms += [M[(i, j)] for i in range(3) for j in range(i, 3)] + gw + s
-    per_obs = torch.stack([x.sum(-1) for x in terms] + [cost_g], -1)  # (G, 28)
+    per_obs = torch.stack([x.sum(0) for x in terms] + [cost_g], -1)  # (G, 28)
     dt, dev = R.dtype, R.device
     sums = torch.zeros((n_problems, 28), dtype=dt, device=dev).index_add_(0, problem, per_obs)
     H, g = _normal_equations(sums[:, :27])
@@ -329,7 +330,7 @@ def _lm(R: torch.Tensor, t: torch.Tensor, Xg: torch.Tensor, obs: torch.Tensor, m
         damping: float) -> tuple[torch.Tensor, ...]:
     """The Levenberg–Marquardt iterations of :func:`fuse_segment_poses` (a pure function: compiles as a whole).
 
-    Returns R (P, 3, 3), t (P, 3), e (G, 4), m (G, 4) at the solution, and its normal equations H (P, 6, 6),
+    Returns R (P, 3, 3), t (P, 3), e (4, G), m (4, G) at the solution, and its normal equations H (P, 6, 6),
     g (P, 6).
     """
     dt, dev = R.dtype, R.device
@@ -347,7 +348,7 @@ def _lm(R: torch.Tensor, t: torch.Tensor, Xg: torch.Tensor, obs: torch.Tensor, m
         R = torch.where(acc[:, None, None], Rn, R)
         t = torch.where(acc[:, None], tn, t)
         cost = torch.where(acc, cn, cost)
-        accg = acc[problem, None]
+        accg = acc[problem][None]
         e, mm = torch.where(accg, en, e), torch.where(accg, mn, mm)
         H = torch.where(acc[:, None, None], Hn, H)
         g = torch.where(acc[:, None], gn, g)
@@ -406,21 +407,22 @@ def fuse_segment_poses(
     Xg = X.to(dt).reshape(C, S, 2, 4, 3)[camera, seg, marker]  # (G, 4, 3)
     xy = xy.to(dt)
     m = torch.isfinite(xy).all(-1) & torch.isfinite(Xg).all(-1) & start[problem, None]
-    obs = torch.where(m[..., None], xy, torch.zeros((), dtype=dt, device=dev)).permute(2, 0, 1)  # (2, G, 4)
-    Xg = torch.where(m[..., None], Xg, torch.zeros((), dtype=dt, device=dev)).permute(2, 0, 1)  # (3, G, 4)
-    m = m.to(dt)
-    npts = torch.zeros(P, dtype=dt, device=dev).index_add_(0, problem, m.sum(-1))
+    zero = torch.zeros((), dtype=dt, device=dev)  # corner-major (…, 4, G) layout for _evaluate
+    obs = torch.where(m[..., None], xy, zero).permute(2, 1, 0).contiguous()  # (2, 4, G)
+    Xg = torch.where(m[..., None], Xg, zero).permute(2, 1, 0).contiguous()  # (3, 4, G)
+    m = m.to(dt).T.contiguous()  # (4, G)
+    npts = torch.zeros(P, dtype=dt, device=dev).index_add_(0, problem, m.sum(0))
     valid = npts >= 4
     Rc = R_cam.to(dt).transpose(-1, -2).reshape(C, 9)
-    cam = torch.cat([Rc, T_cam.to(dt), focal.to(dt)], 1)[camera].T[..., None].contiguous()  # (14, G, 1)
+    cam = torch.cat([Rc, T_cam.to(dt), focal.to(dt)], 1)[camera].T.contiguous()  # (14, G)
     eye3 = torch.eye(3, dtype=dt, device=dev)
     R = torch.where(valid[:, None, None], R0.to(dt), eye3)
     t = torch.where(valid[:, None], t0.to(dt), torch.zeros((), dtype=dt, device=dev))
     R, t, e, mm, H, g = (_LM_KERNEL if compile else _lm)(
         R, t, Xg, obs, m, cam, problem, valid, P, huber_px, iters, damping)
-    used = mm.sum(-1)  # corners per observation
+    used = mm.sum(0)  # corners per observation
     n_used = torch.zeros(P, dtype=dt, device=dev).index_add_(0, problem, used)
-    sq = torch.zeros(P, dtype=dt, device=dev).index_add_(0, problem, (mm * e * e).sum(-1))
+    sq = torch.zeros(P, dtype=dt, device=dev).index_add_(0, problem, (mm * e * e).sum(0))
     # σ² from the residuals with 2n − 6 degrees of freedom (at least (0.1 px)²): the rotation's covariance
     sig2 = (sq / (2.0 * n_used - 6.0).clamp(min=1.0)).clamp(min=0.01)
     rms = torch.sqrt(sq / (2.0 * n_used.clamp(min=1)))

@@ -201,9 +201,9 @@ def test_normal_equations_match_autograd():
     G = args["xy"].shape[0]
     Xg = args["X"].reshape(2, 1, 2, 4, 3)[args["camera"], 0, args["marker"]]  # (G, 4, 3)
     Rc, Tc, f = args["R_cam"][args["camera"]], args["T_cam"][args["camera"]], args["focal"][args["camera"]]
-    cam = torch.cat([Rc.transpose(-1, -2).reshape(G, 9), Tc, f], 1).T[..., None]
-    m = torch.ones(G, 4, dtype=torch.float64)
-    cost, e, mm, H, g = FU._evaluate(R.reshape(-1, 9), t, Xg.permute(2, 0, 1), args["xy"].permute(2, 0, 1), m, cam,
+    cam = torch.cat([Rc.transpose(-1, -2).reshape(G, 9), Tc, f], 1).T  # (14, G)
+    m = torch.ones(4, G, dtype=torch.float64)  # corner-major layout (…, 4, G)
+    cost, e, mm, H, g = FU._evaluate(R.reshape(-1, 9), t, Xg.permute(2, 1, 0), args["xy"].permute(2, 1, 0), m, cam,
                                      args["problem"], 3, 1e9)  # huge Huber threshold: plain least squares
 
     def residuals(delta):  # (3, 6) increments → all residuals (px)
