@@ -530,9 +530,15 @@ def _fit_segments(st: SessionTensors, prox: torch.Tensor, dist: torch.Tensor | N
                                                                           st.undistort_iters)
     X = FU.segment_points(R_off, t_off, st.marker_size_mm, st.size_factor)
     focal = torch.stack([st.K[:, 0, 0], st.K[:, 1, 1]], -1)
-    fp = FU.fuse_segment_poses(xy, fi * S + si, ci, ki, X, st.R_cam, st.T_cam, focal, R0.reshape(f * S, 3, 3),
-                               t0.reshape(f * S, 3), iters=iters, huber_px=huber_px, compile=compile)
-    return fp.reshape(f, S)
+    # only the problems with observations enter the fit (all of a chunk's per-problem work — solves,
+    # eigenvalues — would otherwise run for (frame, segment) pairs nobody sees, or that ``only`` leaves out)
+    pid = fi * S + si
+    has = torch.zeros(f * S, dtype=torch.bool, device=dev).index_fill_(0, pid, True)
+    rank = torch.cumsum(has, 0) - 1
+    fp = FU.fuse_segment_poses(xy, rank[pid], ci, ki, X, st.R_cam, st.T_cam, focal, R0.reshape(f * S, 3, 3)[has],
+                               t0.reshape(f * S, 3)[has], iters=iters, huber_px=huber_px, compile=compile,
+                               segment=si)
+    return FU.FusedPoses.scatter(fp, has).reshape(f, S)
 
 
 def fused_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Tensor, torch.Tensor],

@@ -95,6 +95,19 @@ class FusedPoses:
             return torch.where(mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim)), x, y)
         return FusedPoses(*(w(x, y) for x, y in zip(a._fields(), b._fields())))
 
+    @staticmethod
+    def scatter(part: "FusedPoses", mask: torch.Tensor) -> "FusedPoses":
+        """Poses of the problems where ``mask`` (bool (P,)) is True from ``part`` (one per True, in order); the
+        others not fitted (NaN, 0 cameras, not ok)."""
+        P = mask.shape[0]
+
+        def full(x: torch.Tensor) -> torch.Tensor:
+            fill = False if x.dtype == torch.bool else 0 if not x.is_floating_point() else float("nan")
+            out = torch.full((P,) + tuple(x.shape[1:]), fill, dtype=x.dtype, device=x.device)
+            out[mask] = x
+            return out
+        return FusedPoses(*(full(x) for x in part._fields()))
+
     def reshape(self, *lead: int) -> "FusedPoses":
         """The same poses with leading shape ``lead`` (e.g. ``(F, S)``)."""
         n = len(self.ok.shape)
@@ -363,6 +376,7 @@ def fuse_segment_poses(
     xy: torch.Tensor, problem: torch.Tensor, camera: torch.Tensor, marker: torch.Tensor, X: torch.Tensor,
     R_cam: torch.Tensor, T_cam: torch.Tensor, focal: torch.Tensor, R0: torch.Tensor, t0: torch.Tensor,
     iters: int = 3, huber_px: float = 1.0, damping: float = 1e-3, compile: bool = False,
+    segment: torch.Tensor | None = None,
 ) -> FusedPoses:
     """Robust multi-view rigid pose of every (frame, segment) problem at once.
 
@@ -380,7 +394,8 @@ def fuse_segment_poses(
     Args:
         xy: (G, 4, 2) undistorted normalised corners of G marker observations (SPEC §2 corner order); a row
             with a non-finite corner drops that corner.
-        problem: long (G,) the observation's problem, ``frame · S + segment`` (P problems in all).
+        problem: long (G,) the observation's problem, ``frame · S + segment`` (P problems in all), or any
+            numbering of the problems when ``segment`` gives each observation's segment.
         camera: long (G,) its camera; marker: long (G,) 0 = the segment's proximal marker, 1 = distal.
         X: (C, S, 8, 3) segment-frame corners per camera (:func:`segment_points`; NaN rows are dropped).
         R_cam, T_cam: (C, 3, 3), (C, 3) camera → RCS (``P_ref = R_j p_j − T_j``).
@@ -390,6 +405,7 @@ def fuse_segment_poses(
             median rotation error is 0.54° after 2, 0.53° after 3 or 4; converged (``ok``) 48 %, 75 %, 87 %);
         huber_px: Huber threshold (px); damping: initial LM damping (relative to diag H);
         compile: run the iterations through ``torch.compile`` (the per-corner arithmetic fuses).
+        segment: optional long (G,) each observation's segment (default ``problem % S``).
 
     Returns:
         :class:`FusedPoses` with (P, …) fields; NaN where fewer than 4 corners are used or no start exists.
@@ -402,7 +418,7 @@ def fuse_segment_poses(
     dt = torch.float64
     dev = xy.device
     C, S = s["C"], s["S"]
-    seg = problem % S
+    seg = problem % S if segment is None else segment
     start = torch.isfinite(R0).all(-1).all(-1) & torch.isfinite(t0).all(-1)
     Xg = X.to(dt).reshape(C, S, 2, 4, 3)[camera, seg, marker]  # (G, 4, 3)
     xy = xy.to(dt)

@@ -170,6 +170,28 @@ def _toy_problem(device, dtype, G=6, noise_px=0.3):
                 focal=focal.to(**kw)), R_true.to(**kw), t_true.to(**kw)
 
 
+def test_problems_renumbered_with_their_segments_give_the_same_fit():
+    """The engine fits only the problems with observations, renumbered (segment given apart): same poses; and
+    FusedPoses.scatter puts them back, the others not fitted."""
+    args, R_true, t_true = _toy_problem(torch.device("cpu"), torch.float64)
+    R0, t0 = R_true, t_true + 1.0
+    ref = FU.fuse_segment_poses(**args, R0=R0, t0=t0)
+    # five problems, three of them observed (0 → 4, 1 → 0, 2 → 2), numbered with S = 1 so problem % S says nothing
+    order = torch.tensor([4, 0, 2])
+    args2 = dict(args, problem=order[args["problem"]], segment=torch.zeros_like(args["problem"]))
+    R5 = torch.full((5, 3, 3), float("nan"), dtype=torch.float64)
+    t5 = torch.full((5, 3), float("nan"), dtype=torch.float64)
+    R5[order], t5[order] = R0, t0
+    fp = FU.fuse_segment_poses(**args2, R0=R5, t0=t5)
+    torch.testing.assert_close(fp.R[order], ref.R)
+    torch.testing.assert_close(fp.rot_std_deg[order], ref.rot_std_deg)
+    assert torch.equal(fp.ok[order], ref.ok) and not fp.ok[[1, 3]].any()
+    has = torch.tensor([True, False, True, False, True])
+    back = FU.FusedPoses.scatter(ref, has)
+    torch.testing.assert_close(back.R[has], ref.R)
+    assert torch.isnan(back.R[~has]).all() and (back.n_cameras[~has] == 0).all() and not back.ok[~has].any()
+
+
 def test_fuse_segment_poses_on_a_toy_problem(device, dtype):
     args, R_true, t_true = _toy_problem(device, dtype, noise_px=0.0)  # exact corners: exact recovery
     # start 5 deg and 3 mm off
