@@ -4,11 +4,12 @@ A deliberately simple, per-(frame, camera, marker) NumPy / OpenCV
 implementation of what :func:`tensorhand.engine.run_engine` computes, written
 from SPEC.md and the engine's documented semantics, **not** from its code.
 It imports nothing of :mod:`tensorhand.pose`, ``selection``, ``angles``,
-``intercalib`` or ``engine`` — so the batched engine can be checked against
-it (``tests/test_reference_match.py``) and timed against it
-(``experiments/bench_engine.py``). Explicit Python loops are the point here:
-it is slow (~1–2 ms per frame of 5 cameras × 40 markers) and not meant for
-real sessions.
+``intercalib``, ``geometry`` or ``engine`` — its YZX decomposition, nearest
+rotation and marker corners are deliberately its own copies — so the batched
+engine can be checked against it (``tests/test_reference_match.py``) and timed
+against it (``experiments/bench_engine.py``). Explicit Python loops are the
+point here: it is slow (the README's Speed section has the figures) and not
+meant for real sessions.
 
 Pipeline, per visible (frame, camera, marker) entry (four finite corners):
 
