@@ -4,8 +4,8 @@ A camera knocked between the board recording and the hand recording keeps
 its board extrinsics in the rig, and the engine measures the hand through a
 wrong pose. The hand session constrains every camera's pose on its own: each
 (frame, marker) seen by a camera and by others gives the marker's centre in
-the reference frame through the other cameras (triangulated from their rays
-where two or more see it, else from their single-marker depths) and, in the
+the reference frame through the other cameras (triangulated from their rays;
+only markers two or more of them see count) and, in the
 camera itself, the ray it lies on (the intersection of the imaged
 diagonals). A robust resection of each camera against those points — its
 pose fitted to its own rays, the others fixed (batched Gauss–Newton, Huber
@@ -24,9 +24,10 @@ method). A bumped camera biases the others' estimates (it is among their
 leaves the set of cameras that define the reference frame, and the rest are
 estimated again. A bumped reference
 camera shows as a reference whose pose, as the others see it, is not the
-identity. The camera that leaves is the one whose absence makes the remaining
-cameras most consistent (smallest worst margin): a bumped camera's error leaks
-into the others' estimates through the points it helps triangulate.
+identity. The camera that leaves is the flagged one whose absence makes the
+remaining cameras most consistent (smallest worst margin): a bumped camera's
+error leaks into the others' estimates through the points it helps
+triangulate, so the largest own change does not always point at it.
 
 Convention: extrinsics as the rig stores them, camera → reference
 (``X_ref = R X_cam − T``, SPEC Eq. 2); positions in mm (marker centres scaled
@@ -202,10 +203,10 @@ def reference_targets(positions: torch.Tensor, visible: torch.Tensor, R: torch.T
                       min_ray_angle_deg: float = 10.0) -> tuple[torch.Tensor, torch.Tensor]:
     """For every (frame, camera c, marker): the marker centre in the reference frame seen by the others.
 
-    Where at least two of the cameras in ``others`` (other than c) see the marker and ``rays`` are
-    given, it is triangulated from their rays (least-squares intersection; depth-free, so free of the
-    view-dependent depth bias of single small markers); elsewhere it is the mean of their
-    reference-frame positions (each camera's own depth).
+    With ``rays``: triangulated from the rays of the cameras in ``others`` (other than c) that see it
+    (least-squares intersection; depth-free, so free of the view-dependent depth bias of single small
+    markers), used only where at least two such rays span ``min_ray_angle_deg``. Without: the mean of
+    their reference-frame positions (each camera's own depth).
 
     Args:
         positions: (F, C, M, 3) size-scaled marker centres per camera (mm).
@@ -216,7 +217,8 @@ def reference_targets(positions: torch.Tensor, visible: torch.Tensor, R: torch.T
         min_ray_angle_deg: the rays must span at least this angle to triangulate.
 
     Returns:
-        targets (F, C, M, 3) mm and ``use`` bool (F, C, M): seen by c and by at least one of the others.
+        targets (F, C, M, 3) mm and ``use`` bool (F, C, M): seen by c and triangulated by the others (with
+        ``rays``) or seen by at least one of them (without).
     """
     s = check_shape(positions, "F C M 3", "positions")
     check_shape(visible, "F C M", "visible", s)
@@ -244,7 +246,7 @@ def reference_targets(positions: torch.Tensor, visible: torch.Tensor, R: torch.T
         good = (W_oth > 1.5) & (lam > np.sin(np.deg2rad(min_ray_angle_deg)) ** 2 / 2)
         eye = torch.eye(3, dtype=d.dtype, device=d.device)
         X = torch.linalg.solve(torch.where(good[..., None, None], A, eye), torch.where(good[..., None], b, 0.0))
-        target = torch.where(good[..., None], X, target)
+        return torch.where(good[..., None], X, target), visible & good
     return target, visible & (W_oth > 0.5)
 
 
@@ -426,11 +428,12 @@ def check_rig(rays: torch.Tensor, positions: torch.Tensor, visible: torch.Tensor
         # error leaks into the others' estimates through the points it helps triangulate, so the largest own
         # change does not always point at it)
         best = None
-        for k in torch.nonzero(rest).flatten().tolist():  # ≤ C candidates, each one batched evaluation
+        for k in torch.nonzero(rest & (margin > 1.0)).flatten().tolist():  # the flagged ones, one evaluation each
             trial = evaluate(excluded + [k])
             keep = rest.clone()
             keep[k] = False
-            score = float(trial[3][keep].max())
+            # ties (e.g. three cameras: without k nobody is judged) go to the largest own change
+            score = (float(trial[3][keep].max()), -float(margin[k]))
             if best is None or score < best[0]:
                 best = (score, k, trial)
         excluded.append(best[1])

@@ -158,7 +158,7 @@ def camera_summary_table(cameras: Sequence[str], reference: str, *,
         elif h.get("flagged"):
             verdict = "RECALIBRATED" if n in recal else "MOVED?"
         else:
-            verdict = "ok" if h.get("n_frames") else "no shared"
+            verdict = "ok" if h.get("n_frames") else "not judged"
         conf = "ref" if s.get("reference") else _f(s.get("confidence"), ".1f")
         rms = "given" if i and not i.get("n_views") else _f(i.get("rms_px"), ".3f")   # loaded, not calibrated
         rows.append((n, rms, _f(None if cov is None else 100 * cov, ".0f"),
