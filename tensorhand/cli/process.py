@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ._args import float_range, int_range
 from .angles import add_engine_options
+from .export import add_filter_options
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -41,6 +42,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="align the cameras by the rounded audio offsets only (default: interpolate each camera's "
                         "corners in time to the reference camera's frame times)")
     add_engine_options(p, layout=False, chunks=False)
+    add_filter_options(p, "the angles (adds angle_filtered_deg to angles.*, also in the exports; angle_deg stays "
+                          "raw)")
+    p.add_argument("--export", default=None, metavar="FORMATS",
+                   help="also write c3d, mot, trc (comma-separated) or all into DIR/export/ (tensorhand export)")
+    p.add_argument("--export-method", default="fused", metavar="METHOD",
+                   help="the method whose angles the exports carry (default fused)")
+    p.add_argument("--no-report", dest="report", action="store_false",
+                   help="skip DIR/report.html (the self-contained session report; tensorhand report rebuilds it)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--stop-after-chunks", type=int_range(1), default=None, help=argparse.SUPPRESS)  # test hook
     p.set_defaults(func=run)
@@ -48,6 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..video.detect import DetectorSettings
+    from ..export.result import parse_formats
     from ..pipeline.process import ProcessOptions, process_session
     from . import print_problems
     from .angles import engine_options
@@ -63,7 +73,10 @@ def run(args: argparse.Namespace) -> int:
                                                    relative_window=args.subpix_window,
                                                    corner_refinement=corners),
                          refine=args.refine, subframe=args.subframe, allow_partial=args.allow_partial,
-                         overrides_file=args.overrides, recalibrate_from_hand=args.recalibrate_from_hand)
+                         overrides_file=args.overrides, recalibrate_from_hand=args.recalibrate_from_hand,
+                         filter=args.filter, fill_gaps=args.fill_gaps,
+                         export=parse_formats(args.export, "--export") if args.export else (),
+                         export_method=args.export_method, report=args.report)
     rep = process_session(args.session, args.out, opt)
     print(f"tensorhand process: {rep['n_frames']} frames, cameras {rep['cameras']}, "
           f"offsets {json.dumps(rep['offsets'])}")

@@ -84,7 +84,7 @@ ANGLES_FILES = ("angles.parquet", "angles.csv", "selection.json")
 #: The entries ``tensorhand process`` writes (its output set).
 PROCESS_FILES = ANGLES_FILES + ("rig.json", "rig_closed_form.json", "board.json", "board_report.json",
                                 "board_detections.npz", "detections.npz", "sync.json", "plots",
-                                "process_report.json")
+                                "process_report.json", "report.html", "export")
 
 STAGING = ".tensorhand-staging"
 PREVIOUS = ".tensorhand-previous"

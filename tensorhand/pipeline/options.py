@@ -42,6 +42,12 @@ class ProcessOptions:
         recalibrate_from_hand: re-estimate the extrinsics of every camera the hand-session check
             flags (:mod:`tensorhand.rigcheck`; the other cameras fixed) and rerun the engine with them;
             ``rig.json`` is then that rig. Off: flagged cameras are only reported.
+        filter: ``butterworth:FC[:ORDER]`` (:func:`tensorhand.filtering.parse_filter`): zero-lag low-pass
+            of the angles after estimation (``angle_filtered_deg`` added, ``angle_deg`` kept raw); None: none.
+        fill_gaps: before filtering, fill interior gaps of at most this many frames (PCHIP).
+        export: formats (``c3d``, ``mot``, ``trc``) written into ``DIR/export/`` (:mod:`tensorhand.export`).
+        export_method: the method whose angles the exports carry.
+        report: write ``DIR/report.html`` (:mod:`tensorhand.report`).
         overrides_file: the manual-override CSV ``engine.overrides`` was read from: read
             again once the detections are known, so that its cameras, markers and
             frames are checked against them (errors name the file and line).
@@ -64,6 +70,11 @@ class ProcessOptions:
     max_nan_fraction: float = MAX_NAN_FRACTION
     overrides_file: str | os.PathLike | None = None
     recalibrate_from_hand: bool = False
+    filter: str | None = None
+    fill_gaps: int = 0
+    export: tuple[str, ...] = ()
+    export_method: str = "fused"
+    report: bool = True
 
     def validate(self) -> None:
         """InputError naming the option for values no run can use."""
@@ -71,6 +82,7 @@ class ProcessOptions:
                                ("chunk_frames", self.chunk_frames >= 1, "a positive number of frames"),
                                ("refine_max_steps", self.refine_max_steps >= 1, "a positive number of steps"),
                                ("max_nan_fraction", 0 <= self.max_nan_fraction <= 1, "a fraction in [0, 1]"),
-                               ("fps_tolerance", self.fps_tolerance >= 0, "a non-negative fraction")):
+                               ("fps_tolerance", self.fps_tolerance >= 0, "a non-negative fraction"),
+                               ("fill_gaps", self.fill_gaps >= 0, "a non-negative number of frames")):
             if not ok:
                 raise InputError(f"process option {name}: expected {want}, got {getattr(self, name)!r}")

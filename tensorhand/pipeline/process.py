@@ -19,9 +19,12 @@ Stages (each one's output is written before the next starts, atomically):
    RMS of every camera → ``DIR/rig.json`` (the rig the engine uses),
    ``DIR/board.json`` (the board spec used), ``DIR/board_report.json``
    (closed-form report, ``bundle_adjustment`` report, ``rig_used``);
-5. engine → ``DIR/angles.parquet``, ``DIR/angles.csv``, ``DIR/selection.json``;
-6. plots → ``DIR/plots/*.png``; and ``DIR/process_report.json`` (problems,
-   offsets, timings).
+5. engine → ``DIR/angles.parquet``, ``DIR/angles.csv``, ``DIR/selection.json``
+   (optionally filtered after estimation, ``filter``: ``angle_filtered_deg`` beside
+   the raw ``angle_deg``; ``export``: C3D / .mot / .trc into ``DIR/export/``);
+6. plots → ``DIR/plots/*.png``; ``DIR/process_report.json`` (problems,
+   offsets, timings, the per-camera table); ``DIR/report.html`` (``report``: the
+   self-contained session report, :mod:`tensorhand.report`).
 
 Bad input for one camera (missing or unreadable video, no audio, wrong frame
 rate, board never seen, corrupt frames) is reported with the camera and the
@@ -150,6 +153,7 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
     ref = sess.reference_camera
     eopt = opt.engine or EngineOptions(progress=opt.progress)
     stage = oset.path  # every final file is written into the staging folder, committed at the end
+    spec = _check_filter_and_export(opt, eopt, sess.fps)
 
     # 1. videos and intrinsics
     hand_videos = check_videos(sess, "hand", problems, opt.fps_tolerance)
@@ -322,7 +326,18 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
     outcome += fatal
     if outcome and not opt.allow_partial:
         raise OutcomeError(outcome, problems.items)
+    if spec is not None or opt.fill_gaps:  # after estimation; the raw angle_deg stays
+        from ..filtering import filter_angles_table
+        result.angles, result.selection_report["filter"] = filter_angles_table(result.angles, det_h.fps, spec,
+                                                                               opt.fill_gaps)
     write_outputs(stage("angles.parquet").parent, result)
+    if opt.export:
+        from ..export import export_data_from_engine
+        from ..export.result import write_export_files
+        exp_dir = stage("export")
+        exp_dir.mkdir(parents=True, exist_ok=True)
+        write_export_files(export_data_from_engine(result, ref, opt.export_method, spec, opt.fill_gaps), exp_dir,
+                           opt.export)
     timings["engine_s"] = time.perf_counter() - t4
 
     # 6. plots and report
@@ -347,6 +362,35 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
         det_h.camera_names, ref, intrinsics=intrinsics_table(intr),
         board=board_residuals(board_report), sync=sync_summary(rep_h, off_h), rig_check=rig_check,
         problems=report["problems"])
+    if opt.report:
+        report["files"] = sorted(report["files"] + [str(out / "report.html")])
     write_json(stage("process_report.json"), report)
+    if opt.report:
+        from ..report import build_report
+        try:
+            build_report(oset.staging, stage("report.html"), label=str(out), intrinsics_dir=out / "intrinsics")
+        except Exception as e:  # a view of the files above: its failure costs the page, not the results
+            problems.add("report", None, f"report.html not written ({type(e).__name__}: {e}); the other "
+                         f"outputs are complete: rebuild it with `tensorhand report {out}`")
+            report["problems"] = problems.as_dicts()
+            report["files"].remove(str(out / "report.html"))
+            write_json(stage("process_report.json"), report)
     oset.commit()
     return report
+
+
+def _check_filter_and_export(opt: ProcessOptions, eopt, fps: float):
+    """The filter spec (None: no filter) and the export options, checked before anything runs."""
+    from ..filtering import butterworth_sos, parse_filter
+
+    spec = None
+    if opt.filter is not None:
+        spec = parse_filter(opt.filter)
+        butterworth_sos(spec, fps)  # a cut-off at or above Nyquist: InputError naming --filter
+    if opt.export:
+        from ..export.result import parse_formats
+        parse_formats(list(opt.export), "--export")
+        if opt.export_method not in tuple(eopt.methods):
+            raise InputError(f"--export-method {opt.export_method!r}: not among the methods computed "
+                             f"({', '.join(eopt.methods)}); add it to --methods or export another")
+    return spec

@@ -543,9 +543,14 @@ def coverage_warning(cov: CalibrationCoverage, spread_warn_px: float = DEFAULT_S
 
 def intrinsics_coverage_warnings(
     coverage: "CalibrationCoverage | Intrinsics | None", corners_px: np.ndarray, camera: str,
-    min_fraction: float = 0.01,
+    min_fraction: float = 0.01, max_spread_px: float = 0.5,
 ) -> list[Problem]:
     """Warn where a camera's hand markers fall in image regions the checkerboard did not cover.
+
+    A region counts as unconstrained when no checkerboard corner fell in it *and* the model's bootstrap
+    spread at its centre exceeds ``max_spread_px`` (or is unknown): an empty region between or beside
+    well-covered ones is pinned by its neighbours (a rendered test session with 80 % coverage: spread under
+    0.1 px in its empty border regions), while an empty image corner beyond a central board is not.
 
     Args:
         coverage: the camera's calibration coverage (or its :class:`Intrinsics`); None (intrinsics from
@@ -553,6 +558,7 @@ def intrinsics_coverage_warnings(
         corners_px: (N, 2) hand-marker corners (px) seen by the camera, any frames (NaN rows ignored).
         camera: its name (for the message).
         min_fraction: warn only when at least this fraction of the corners lie in uncovered regions.
+        max_spread_px: uncovered regions whose bootstrap spread is at most this (px) are not flagged.
 
     Returns:
         zero or one :class:`~tensorhand.problems.Problem` (stage ``intrinsics``, not fatal) naming the camera
@@ -565,6 +571,9 @@ def intrinsics_coverage_warnings(
     hand = coverage_counts(np.asarray(corners_px, np.float64), (cov.width, cov.height), cov.grid)
     total = int(hand.sum())
     flagged = (hand > 0) & ~cov.covered
+    if cov.spread_grid_px is not None:
+        spread = np.asarray(cov.spread_grid_px, np.float64)
+        flagged &= ~(spread <= max_spread_px)  # NaN (not computed) stays flagged
     n = int(hand[flagged].sum())
     if total == 0 or n < min_fraction * total:
         return []

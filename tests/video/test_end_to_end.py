@@ -42,7 +42,8 @@ def processed(rendered, tmp_path_factory):
     with pytest.raises(DetectionInterrupted):  # a crash half-way through detection
         process_session(yml, out, ProcessOptions(max_new_chunks=1, **opt))
     assert list((out / "work").rglob("chunk_*.npz")) and not (out / "board_detections.npz").exists()
-    rep = process_session(yml, out, ProcessOptions(**opt))  # the rerun resumes
+    # the rerun resumes; with a filter after estimation and the exports (raw angle_deg unchanged by both)
+    rep = process_session(yml, out, ProcessOptions(filter="butterworth:6", export=("c3d", "mot", "trc"), **opt))
     return out, rep
 
 
@@ -102,8 +103,18 @@ def test_outputs_written(processed):
     out, rep = processed
     for name in ("angles.parquet", "angles.csv", "rig.json", "rig_closed_form.json", "board.json", "detections.npz",
                  "board_detections.npz", "selection.json", "sync.json", "board_report.json", "process_report.json",
-                 "plots/marker_counts.png", "plots/angles_flex_ext.png"):
+                 "plots/marker_counts.png", "plots/angles_flex_ext.png", "report.html",
+                 "export/fused_butter6hz.c3d", "export/fused_butter6hz.mot", "export/markers_butter6hz.trc"):
         assert (out / name).is_file(), name
+    assert str(out / "report.html") in rep["files"] and not any(p["stage"] == "report" for p in rep["problems"])
+    html = (out / "report.html").read_text()
+    assert "<html" in html.lower() and rep["reference_camera"] in html
+    df = pd.read_parquet(out / "angles.parquet")
+    sel = json.loads((out / "selection.json").read_text())
+    assert sel["filter"] and "angle_filtered_deg" in df.columns
+    raw, filt = df["angle_deg"].to_numpy(), df["angle_filtered_deg"].to_numpy()
+    both = np.isfinite(raw) & np.isfinite(filt)
+    assert both.mean() > 0.3 and 0 < np.abs(raw[both] - filt[both]).mean() < 2.0  # smoothed, not replaced
     rig = load_rig(out / "rig.json")
     assert all(c.has_extrinsics for c in rig.cameras.values())
     board = json.loads((out / "board_report.json").read_text())
@@ -183,6 +194,18 @@ def test_bad_input_named_and_rest_computed(processed, rendered, tmp_path, capsys
     # orient-mat solutions undecided (the paper's manual step); the position method needs no choice
     assert df[df["method"] == "pos"]["angle_deg"].notna().sum() > 100
     assert "problem" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("extra, needle", [(["--export", "c3d", "--methods", "orient_mat"], "--export-method"),
+                                            (["--filter", "butterworth:20"], "--filter"),
+                                            (["--export", "xyz"], "--export")])
+def test_export_and_filter_options_checked_before_any_work(rendered, tmp_path, capsys, extra, needle):
+    """A method not computed, a cut-off above Nyquist (30 fps), an unknown format: exit 2 at once, nothing
+    written (no detection work folder either)."""
+    res = tmp_path / "o"
+    assert main(["process", str(rendered["dir"] / "session.yaml"), "--out", str(res), "--quiet"] + extra) == 2
+    assert needle in capsys.readouterr().err
+    assert not (res / "work").exists() and not (res / "angles.parquet").exists()
 
 
 def test_reference_camera_without_video_is_fatal(rendered, tmp_path, capsys):

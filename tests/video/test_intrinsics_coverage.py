@@ -15,7 +15,8 @@ from tensorhand.cli import main
 from tensorhand.problems import Problem
 from tensorhand.synth.render import (DistortionMap, RenderCamera, background_texture, checkerboard_poses,
                                      checkerboard_texture, project_truth, render_view, write_video)
-from tensorhand.video.intrinsics import (DISTORTION_MODELS, Intrinsics, calibrate_from_video, calibrate_views,
+from tensorhand.video.intrinsics import (DISTORTION_MODELS, CalibrationCoverage, Intrinsics, calibrate_from_video,
+                                         calibrate_views,
                                          calibration_coverage, choose_distortion_model, coverage_counts,
                                          coverage_warning, intrinsics_coverage_warnings, intrinsics_summary,
                                          intrinsics_table, load_intrinsics, model_error_px, save_coverage_png,
@@ -121,6 +122,19 @@ def test_well_covered_views_do_not_warn(covered):
     # hand markers inside the covered regions: no warning
     hand = np.concatenate(pts[:10]).astype(np.float64)
     assert intrinsics_coverage_warnings(cov, hand, "cam1") == []
+
+
+def test_uncovered_regions_pinned_by_their_neighbours_do_not_warn():
+    """An empty region whose bootstrap spread is small (the neighbouring views constrain the model there)
+    is not flagged; the same region with a large or unknown spread is."""
+    counts = np.full((4, 4), 50)
+    counts[0, 3] = 0  # the top-right region saw no checkerboard corner
+    hand = np.array([[0.9 * W, 0.1 * H]] * 20 + [[0.5 * W, 0.5 * H]] * 20)
+    for spread, warns in ((0.1, False), (3.0, True), (np.nan, True)):
+        grid = np.full((4, 4), 0.05)
+        grid[0, 3] = spread
+        cov = CalibrationCoverage(counts=counts, width=W, height=H, distortion_model="k1k2", spread_grid_px=grid)
+        assert bool(intrinsics_coverage_warnings(cov, hand, "cam2")) is warns, spread
 
 
 def test_hand_markers_outside_the_board_are_named(central):
