@@ -183,3 +183,14 @@ def test_camera_summary_table():
     check["recalibrated"] = ["cam1"]
     assert "RECALIBRATED" in camera_summary_table(["cam0", "cam1"], "cam0", rig_check=check)
     assert camera_summary_table(["cam0"], "cam0").endswith("problems found: none")
+
+
+def test_three_cameras_name_the_bumped_one():
+    """With three cameras each check has two others; once the bumped one leaves, nobody else can be judged
+    (one other camera triangulates nothing), and no innocent camera is flagged."""
+    sim3 = simulate_session(SimConfig(n_frames=100, n_cameras=3, seed=2))
+    assert check_rig_on_detections(sim3.detections, sim3.rig).flagged_names == []
+    for cam in ("cam0", sim3.rig.reference_camera):
+        chk = check_rig_on_detections(sim3.detections, bumped(sim3.rig, cam, 3.0))
+        assert chk.flagged_names == [cam], (cam, chk.flagged_names)
+        assert abs(float(chk.rotation_deg[chk.camera_names.index(cam)]) - 3.0) < 1.0
