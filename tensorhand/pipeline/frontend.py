@@ -138,7 +138,8 @@ def sync_videos(sess: Session, kind: str, videos: dict[str, Path], problems: Pro
                                             f"accepted at confidence {r.confidence[n]:.2f}, below the threshold "
                                             f"{thr:g} (--allow-low-sync-confidence); check the offset", usable[n])
         report["cameras"][n] = {"offset_frames": r.offsets[n], "offset_exact_frames": r.offsets_exact[n],
-                                "lag_s": r.lags_s[n], "confidence": r.confidence[n]}
+                                "lag_s": r.lags_s[n], "confidence": r.confidence[n],
+                                "correlation": r.correlation[n]}
     offsets[ref] = 0
     report["cameras"][ref] = {"offset_frames": 0, "offset_exact_frames": 0.0, "reference": True}
     return {n: offsets[n] for n in usable if n in offsets}, report

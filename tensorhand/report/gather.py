@@ -23,7 +23,7 @@ import numpy as np
 from ..errors import InputError
 from ..io._files import read_json
 
-__all__ = ["gather_report", "display_stride", "correlation_window", "DEFAULT_MAX_POINTS", "DEFAULT_CLOUD_FRAMES"]
+__all__ = ["gather_report", "display_stride", "DEFAULT_MAX_POINTS", "DEFAULT_CLOUD_FRAMES"]
 
 #: most points per displayed series (angles, marker counts); longer series are thinned by a stride
 DEFAULT_MAX_POINTS = 1500
@@ -41,37 +41,6 @@ _METHOD_ORDER = ("pos", "orient_x", "orient_mat", "fused")
 def display_stride(n: int, max_points: int) -> int:
     """Smallest stride k with ceil(n / k) <= max_points (1 for short series)."""
     return max(1, math.ceil(n / max(1, max_points)))
-
-
-def correlation_window(cc: np.ndarray, sample_rate: float, half_width_s: float = 0.5,
-                       max_points: int = 400) -> dict[str, list[float]]:
-    """The part of an audio cross-correlation the report plots, in the form it reads from ``sync.json``.
-
-    Args:
-        cc: float (2L+1,) correlation over lags −L…L samples (as :func:`tensorhand.video.sync.gcc_phat`
-            returns it).
-        sample_rate: Hz.
-        half_width_s: window kept either side of the highest peak (s).
-        max_points: most points kept; the window is cut into that many bins and each bin keeps its highest
-            value (and that value's lag), so the peak and the strongest sidelobes survive the thinning.
-
-    Returns:
-        ``{"lag_s": [...], "value": [...]}``, lags in seconds (``x(t) ≈ ref(t − lag)``), ready to store as
-        ``sync.json``'s ``<kind>.cameras.<camera>.correlation``.
-    """
-    cc = np.asarray(cc, np.float64).reshape(-1)
-    L = (cc.size - 1) // 2
-    i = int(np.argmax(cc))
-    h = max(1, int(round(half_width_s * sample_rate)))
-    lo, hi = max(0, i - h), min(cc.size, i + h + 1)
-    w = cc[lo:hi]
-    lags = (np.arange(lo, hi) - L) / float(sample_rate)
-    k = display_stride(w.size, max_points)
-    nb = -(-w.size // k)
-    pad = nb * k - w.size
-    wb = np.concatenate([w, np.full(pad, -np.inf)]).reshape(nb, k)
-    j = np.arange(nb) * k + wb.argmax(1)  # index of each bin's highest value
-    return {"lag_s": lags[j].tolist(), "value": w[j].tolist()}
 
 
 def _finite_or_none(v: Any) -> Any:

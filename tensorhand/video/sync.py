@@ -38,7 +38,7 @@ import numpy as np
 from ..errors import InputError
 from .media import probe_video, read_audio_mono
 
-__all__ = ["gcc_phat", "peak_ratio", "overlap_fraction", "SyncResult", "audio_offsets", "DEFAULT_MIN_CONFIDENCE",
+__all__ = ["gcc_phat", "peak_ratio", "overlap_fraction", "correlation_window", "SyncResult", "audio_offsets", "DEFAULT_MIN_CONFIDENCE",
            "DEFAULT_MIN_OVERLAP"]
 
 #: Default peak ratio (highest correlation peak / highest value outside ±10 ms of it) below which an
@@ -137,6 +137,7 @@ class SyncResult:
         sample_rate: the rate used for the correlation (Hz).
         psr: camera → peak-to-sidelobe ratio (for information; not a gate).
         overlap: camera → fraction of the shorter recording overlapping the reference's.
+        correlation: camera → the cross-correlation around its peak (:func:`correlation_window`).
     """
 
     offsets: dict[str, int]
@@ -146,6 +147,7 @@ class SyncResult:
     sample_rate: int
     psr: dict[str, float] = field(default_factory=dict)
     overlap: dict[str, float] = field(default_factory=dict)
+    correlation: dict[str, dict[str, list[float]]] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         def fin(d: dict) -> dict:
@@ -153,7 +155,37 @@ class SyncResult:
 
         return {"offsets": self.offsets, "lags_s": self.lags_s, "offsets_exact": self.offsets_exact,
                 "confidence": fin(self.confidence), "sample_rate": self.sample_rate, "psr": fin(self.psr),
-                "overlap": self.overlap}
+                "overlap": self.overlap, "correlation": self.correlation}
+
+
+def correlation_window(cc: np.ndarray, sample_rate: float, half_width_s: float = 0.5,
+                       max_points: int = 400) -> dict[str, list[float]]:
+    """The part of an audio cross-correlation the report plots, in the form it reads from ``sync.json``.
+
+    Args:
+        cc: float (2L+1,) correlation over lags −L…L samples (as :func:`gcc_phat` returns it).
+        sample_rate: Hz.
+        half_width_s: window kept either side of the highest peak (s).
+        max_points: most points kept; the window is cut into that many bins and each bin keeps its highest
+            value (and that value's lag), so the peak and the strongest sidelobes survive the thinning.
+
+    Returns:
+        ``{"lag_s": [...], "value": [...]}``, lags in seconds (``x(t) ≈ ref(t − lag)``), as ``sync.json``
+        stores it (``<kind>.cameras.<camera>.correlation``) for the session report.
+    """
+    cc = np.asarray(cc, np.float64).reshape(-1)
+    L = (cc.size - 1) // 2
+    i = int(np.argmax(cc))
+    h = max(1, int(round(half_width_s * sample_rate)))
+    lo, hi = max(0, i - h), min(cc.size, i + h + 1)
+    w = cc[lo:hi]
+    lags = (np.arange(lo, hi) - L) / float(sample_rate)
+    k = max(1, -(-w.size // max(1, max_points)))  # the smallest stride leaving at most max_points
+    nb = -(-w.size // k)
+    pad = nb * k - w.size
+    wb = np.concatenate([w, np.full(pad, -np.inf)]).reshape(nb, k)
+    j = np.arange(nb) * k + wb.argmax(1)  # index of each bin's highest value
+    return {"lag_s": lags[j].tolist(), "value": w[j].tolist()}
 
 
 def _duration(path: str | os.PathLike, camera: str, audio: np.ndarray, sample_rate: int) -> float:
@@ -220,6 +252,7 @@ def audio_offsets(
         res.confidence[n] = conf
         res.psr[n] = psr
         res.overlap[n] = ov
+        res.correlation[n] = correlation_window(cc, sample_rate)
         pair = (f"audio sync: camera {n!r} ({videos[n]}) against reference {reference!r} "
                 f"({videos[reference]})")
         if allow_low_confidence:

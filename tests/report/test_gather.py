@@ -216,21 +216,29 @@ def test_report_from_a_staging_folder_names_the_final_one(rendered_result, tmp_p
     fs.release()
 
 
-def test_optional_correlation_curve(rendered_result, tmp_path):
-    """A cross-correlation curve per camera in sync.json (``correlation: {lag_s, value}``, see
-    correlation_window) is gathered as written and plotted; without it the report says so."""
+def test_correlation_curve_stored_by_process_and_plotted(rendered_result, tmp_path):
+    """process stores each camera's cross-correlation around its peak in sync.json (``correlation: {lag_s,
+    value}``, video.sync.correlation_window); the report gathers it as written and plots it, its highest
+    value at the camera's lag; a sync.json without curves (older runs) says so instead."""
     d = tmp_path / "r"
     shutil.copytree(rendered_result, d, ignore=shutil.ignore_patterns("work"))
+    sync = json.loads((d / "sync.json").read_text())
+    g = gather_report(d)
+    for cam, c in sync["hand"]["cameras"].items():
+        if c.get("reference"):
+            continue
+        corr = c["correlation"]
+        assert 10 <= len(corr["lag_s"]) <= 400 and len(corr["value"]) == len(corr["lag_s"])
+        assert abs(corr["lag_s"][int(np.argmax(corr["value"]))] - c["lag_s"]) < 2.0 / sync["hand"].get(
+            "sample_rate", 8000)
+        assert g["sync"]["kinds"]["hand"]["cameras"][cam]["correlation"]["lag_s"] == corr["lag_s"]
+    assert 'id="plot-sync-correlation"' in render_html(g)
+    for kind in sync.values():
+        for c in (kind.get("cameras") or {}).values() if isinstance(kind, dict) else ():
+            c.pop("correlation", None)
+    (d / "sync.json").write_text(json.dumps(sync))
     html0 = render_html(gather_report(d))
     assert 'id="plot-sync-correlation"' not in html0 and "stores no cross-correlation curve" in html0
-    sync = json.loads((d / "sync.json").read_text())
-    lag = np.linspace(-0.5, 0.5, 101)
-    sync["hand"]["cameras"]["cam0"]["correlation"] = {"lag_s": lag.tolist(), "value": np.exp(-lag ** 2).tolist()}
-    (d / "sync.json").write_text(json.dumps(sync))
-    g = gather_report(d)
-    assert g["sync"]["kinds"]["hand"]["cameras"]["cam0"]["correlation"]["lag_s"] == lag.tolist()
-    assert g["sync"]["kinds"]["hand"]["cameras"]["cam2"]["correlation"] is None
-    assert 'id="plot-sync-correlation"' in render_html(g)
 
 
 def test_checkerboard_coverage_equals_the_calibration_file(rendered_result):
@@ -272,7 +280,7 @@ def test_problems_grouped_by_stage(rendered_result, tmp_path):
 
 
 def test_correlation_window_keeps_the_peak():
-    from tensorhand.report.gather import correlation_window
+    from tensorhand.video.sync import correlation_window
 
     sr, L = 8000, 16000  # lags -2 s ... 2 s
     lag = np.arange(-L, L + 1)
@@ -291,7 +299,7 @@ def test_correlation_window_keeps_the_peak():
 def test_correlation_of_the_rendered_audio_peaks_at_the_stored_lag(rendered_result):
     """What the sync stage would store: GCC-PHAT of the rendered hand videos' audio, windowed; its peak is at
     the lag sync.json holds (within a sample), and the report plots it."""
-    from tensorhand.report.gather import correlation_window
+    from tensorhand.video.sync import correlation_window
     from tensorhand.video.media import read_audio_mono
     from tensorhand.video.sync import gcc_phat
 
