@@ -208,7 +208,9 @@ def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str,
             msgs.append(f"camera {n!r} detected no marker in any frame: it contributes nothing")
         if n != rig.reference_camera and not rig.cameras[n].has_extrinsics:
             msgs.append(f"camera {n!r} has no extrinsics in the rig: it is left out of Algorithm 1, pos, "
-                        "orient_x and fused (orient_mat still uses it)")
+                        "orient_x and fused, and nothing decides its pose solutions but manual overrides (and "
+                        "Algorithm 2 from them), so without overrides it contributes nothing; give it a board "
+                        "video or extrinsics")
     slots = [slot.get(m, -1) for m in layout.marker_ids]
     return slots, msgs
 

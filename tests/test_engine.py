@@ -164,7 +164,8 @@ def test_unknown_method_and_variant(small):
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
     "engine gap: nothing decides the solution of a camera without extrinsics (Algorithm 1 and the fused "
     "prediction need its extrinsics, Algorithm 2 a decided entry of the same camera), so orient_mat never uses "
-    "it although the engine's message says it does (12 simulated frames, 3 cameras: 0 of cam2's entries decided)"))
+    "it (the engine's message says so; 12 simulated frames, 3 cameras: 0 of cam2's entries decided); a cue "
+    "within the camera — each segment's two markers must agree with its offset — could seed Algorithm 2"))
 def test_camera_without_extrinsics_still_feeds_orient_mat(small):
     """In the frames only the camera without extrinsics sees the hand, orient_mat comes from it: finite and
     equal to the simulated truth (the marker rotations) within the noise."""

@@ -44,7 +44,8 @@ def check_videos(sess: Session, kind: str, problems: Problems, tol: float) -> di
         if p is None:
             if kind == "board":
                 problems.add("board", n, f"camera {n!r}: no board_video in {sess.source}: no size factor, "
-                                         "no extrinsics (orient_mat still works)")
+                                         "no extrinsics: the camera contributes to orient_mat only through "
+                                         "manual overrides")
             continue
         try:
             info = probe_video(p, n)
