@@ -119,7 +119,8 @@ class RigCheck:
             ref = " (the reference camera: the other cameras agree with each other, not with it)" \
                 if j == self.reference else ""
             out.append(f"camera {n!r}{ref}: its extrinsics disagree with the other cameras on the hand markers — "
-                       f"estimated change {float(self.rotation_deg[j]):.2f}° (± {float(self.rotation_se_deg[j]):.2f}) "
+                       f"estimated change {float(self.rotation_deg[j]):.2f}° "
+                       f"(± {float(self.rotation_se_deg[j]):.2f}) "
                        f"and {float(self.translation_mm[j]):.1f} mm (± {float(self.translation_se_mm[j]):.1f}) "
                        f"over {int(self.n_frames[j])} frames; was the camera moved after the board recording? "
                        "(--recalibrate-from-hand re-estimates it from the hand session)")
@@ -143,7 +144,8 @@ class RigCheck:
                        "threshold_deg": f(self.threshold_deg[j]), "threshold_mm": f(self.threshold_mm[j]),
                        "n_frames": int(self.n_frames[j])}
         return {"method": "resection of each camera's marker-centre rays against the centres the other "
-                          "cameras triangulate (others fixed), noise from blocks of frames", "cameras": cams, "flagged": self.flagged_names,
+                          "cameras triangulate (others fixed), noise from blocks of frames", "cameras": cams,
+                "flagged": self.flagged_names,
                 "excluded_from_reference_set": list(self.excluded)}
 
 

@@ -341,7 +341,8 @@ def refinement_verdict(report: dict[str, Any], rig: Rig | None = None, *, rel_to
     * the robust cost (at the final loss scale) did not rise (``rel_tol`` relative slack);
     * per camera, the reprojection RMS (px) did not rise (``rel_tol``);
     * per camera (board sessions), the registered-marker residuals stay plausible: the whole-board ones
-      (``registered_board_*``, one board pose per view, :func:`tensorhand.pipeline.calibration.board_registration_residuals`)
+      (``registered_board_*``, one board pose per view,
+      :func:`tensorhand.pipeline.calibration.board_registration_residuals`)
       may not rise by more than ``n_se`` standard errors of their mean (or ``rel_tol``) — noise, not
       a change of the rig; the paper's Table 2 (``registered_*``, one planar pose per marker) only
       within ``gross`` (relative) of its value before. Those per-marker residuals are dominated by the

@@ -1,6 +1,7 @@
 """The gate that keeps a board bundle adjustment only when no camera gets worse (pure function on a report)."""
 
 import numpy as np
+import pytest
 
 from tensorhand.pipeline.board_refine import refinement_regressions
 
@@ -54,3 +55,50 @@ def test_process_board_stage_uses_the_verdict(monkeypatch):
         assert rig is (refined if accepted else rig_cf)
         if not accepted:
             assert any("legacy pattern" in m and "closed-form rig" in m for c, m in problems if c is None), problems
+
+
+@pytest.mark.slow  # one process run of the shared rendered session (detection cached for the second run)
+def test_process_flags_and_recalibrates_a_camera_moved_after_the_board(rendered, tmp_path, monkeypatch):
+    """The board stage's rig with cam0 rotated by 3° (its hand video as if knocked after the board recording): process
+    names cam0 in a rig-check problem and its table; with recalibrate_from_hand rig.json holds cam0 re-estimated
+    from the hand session (within 0.5° of the renderer's true extrinsics) and the check passes afterwards."""
+    import json
+
+    from scipy.spatial.transform import Rotation
+
+    import tensorhand.pipeline.process as proc
+    from tensorhand.io import load_rig
+    from tensorhand.io.rig import CameraModel, Rig
+    from tensorhand.pipeline.options import ProcessOptions
+    from tensorhand.pipeline.process import process_session
+
+    orig = proc.refine_board_rig
+    dR = Rotation.from_rotvec(np.deg2rad(3.0) * np.array([0.0, 1.0, 0.0])).as_matrix()
+
+    def moved(*a, **k):  # the board stage's final rig (after its bundle adjustment), cam0 rotated
+        rig, rep, found = orig(*a, **k)
+        c = rig.cameras["cam0"]
+        cams = {**rig.cameras, "cam0": CameraModel("cam0", c.K, c.dist, c.width, c.height, c.R_to_ref @ dR,
+                                                   c.T_to_ref, c.marker_size_mm, c.extra)}
+        return Rig(rig.reference_camera, rig.marker_size_mm, cams, rig.extra), rep, found
+
+    monkeypatch.setattr(proc, "refine_board_rig", moved)
+    yml, out = rendered["dir"] / "session.yaml", tmp_path / "out"
+    # the default rig (board bundle adjustment after the closed form): the closed-form rig of this session is
+    # itself inconsistent with the hand markers beyond the floors (measured: the reference 1.4° / 6.9 mm)
+    opt = dict(jobs=1, progress=False, plots=False, chunk_frames=16)
+    rep = process_session(yml, out, ProcessOptions(**opt))
+    assert rep["rig_check"]["flagged"] == ["cam0"], rep["rig_check"]
+    assert [p["camera"] for p in rep["problems"] if p["stage"] == "rig-check"] == ["cam0"]
+    row = next(r for r in rep["camera_table"].splitlines() if r.startswith("cam0"))
+    assert "MOVED?" in row
+    est = rep["rig_check"]["cameras"]["cam0"]["rotation_change_deg"]
+    assert abs(est - 3.0) < 1.0, est
+    rep = process_session(yml, out, ProcessOptions(recalibrate_from_hand=True, **opt))
+    assert rep["rig_check"]["recalibrated"] == ["cam0"]
+    assert rep["rig_check"]["after_recalibration"]["flagged"] == []
+    rig = load_rig(out / "rig.json")
+    R_true = np.asarray(rendered["truth"]["R_to_ref"])[rendered["camera_names"].index("cam0")]
+    err = np.degrees(Rotation.from_matrix(rig.cameras["cam0"].R_to_ref @ R_true.T).magnitude())
+    assert err < 0.5, err
+    assert "extrinsics_before_recalibration" in json.loads((out / "rig.json").read_text())["cameras"]["cam0"]
