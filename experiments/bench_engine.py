@@ -3,9 +3,9 @@
 Same simulated input for both (``tensorhand.synth``, C = 5 cameras, M = 40
 markers, 0.3 px noise, default rig):
 
-1. F = 1,000 and 10,000 frames: wall time of ``run_engine`` (poses,
-   Algorithms 1 + 2, all three angle methods, the long table and the
-   selection report) and of ``tensorhand.testing.reference.reference_angles`` (the
+1. F = 1,000 and 10,000 frames: wall time of ``run_engine`` in the paper's
+   configuration (poses, Algorithms 1 + 2, its three angle methods, the long
+   table and the selection report; the fused method and stage: bench_fused.py) and of ``tensorhand.testing.reference.reference_angles`` (the
    same pipeline as per-entry OpenCV / NumPy loops), in the same process,
    and their ratio. Engine and reference runs are interleaved (``--repeat``
    engine runs, ``--ref-repeat`` reference runs) and the fastest of each
@@ -90,12 +90,19 @@ def _sim(n_frames: int, n_cameras: int, seed: int):
 COMPILE = False  # set from --compile in main()
 
 
+def _options(device: str, compile: bool) -> EngineOptions:
+    """The paper's pipeline, which the reference loop implements: its three methods, Algorithms 1 + 2 only (the
+    fused method and its selection stage are benchmarked in bench_fused.py)."""
+    return EngineOptions(device=device, compile=compile, methods=("pos", "orient_x", "orient_mat"),
+                         fused_selection=False)
+
+
 def _time_engine(det, rig, layout, device: str, repeat: int) -> tuple[float, list[float], object]:
     times, res = [], None
     for _ in range(repeat):
         _sync(device)
         t0 = time.perf_counter()
-        res = run_engine(det, rig, layout, EngineOptions(device=device, compile=COMPILE))
+        res = run_engine(det, rig, layout, _options(device, COMPILE))
         _sync(device)
         times.append(time.perf_counter() - t0)
     return min(times), times, res
@@ -125,7 +132,9 @@ def bench_ratio(F: int, args) -> dict:
             eng_runs += _time_engine(det, rig, layout, args.device, 1)[1]
         if not args.skip_ref and i < args.ref_repeat:
             t0 = time.perf_counter()
-            ref = reference_angles(sub, rig, layout)
+            o = _options(args.device, args.compile)  # the same definitions: methods, variants, δ, zero
+            ref = reference_angles(sub, rig, layout, methods=o.methods, variants=dict(o.variants), delta=o.delta,
+                                   zero=o.zero, undistort_iters=o.undistort_iters)
             ref_runs.append(time.perf_counter() - t0)
     t_eng = min(eng_runs)
     row = {"frames": F, "cameras": det.shape[1], "markers": det.shape[2],
@@ -133,7 +142,7 @@ def bench_ratio(F: int, args) -> dict:
     if args.skip_ref:
         return row
     t_ref = min(ref_runs)
-    res_sub = run_engine(sub, rig, layout, EngineOptions(device=args.device, compile=args.compile))
+    res_sub = run_engine(sub, rig, layout, _options(args.device, args.compile))
     row.update({
         "ref_frames_timed": n_ref, "ref_timed_s": t_ref, "ref_runs_s": ref_runs, "ref_extrapolated": n_ref < F,
         "ref_s": t_ref * F / n_ref, "speedup": t_ref * F / n_ref / t_eng,
@@ -170,7 +179,7 @@ def _child_engine(args) -> None:
     rig = load_rig(d / "rig.json")
     layout = load_layout(args.layout)
     rss_input = _maxrss_gb()
-    opt = EngineOptions(device=args.device, compile=args.compile)
+    opt = _options(args.device, args.compile)
     warm_s = 0.0
     if args.compile:  # the one-off compilation (cached on disk by torch) stays out of the timing
         t0 = time.perf_counter()
@@ -321,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.device.startswith("cuda"):
         meta["gpu"] = torch.cuda.get_device_name()
     # warm-up: first-call costs (imports, allocator, kernels, torch.compile's (re)compilations) out of the timings
-    wopt = EngineOptions(device=args.device, compile=args.compile)
+    wopt = _options(args.device, args.compile)
     w = _sim(2 * wopt.chunk_frames + 100, args.cameras, args.seed + 1)
     t0 = time.perf_counter()
     _warm_up(w.detections, w.rig, w.layout, wopt)
