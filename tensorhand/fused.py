@@ -370,6 +370,8 @@ def _lm(R: torch.Tensor, t: torch.Tensor, Xg: torch.Tensor, obs: torch.Tensor, m
 
 
 _LM_KERNEL = CompiledOrEager(_lm, "the fused-pose kernel")
+#: fits with fewer problems or observations than this run eagerly even with ``compile``
+_MIN_COMPILED = 64
 
 
 def fuse_segment_poses(
@@ -434,8 +436,10 @@ def fuse_segment_poses(
     eye3 = torch.eye(3, dtype=dt, device=dev)
     R = torch.where(valid[:, None, None], R0.to(dt), eye3)
     t = torch.where(valid[:, None], t0.to(dt), torch.zeros((), dtype=dt, device=dev))
-    R, t, e, mm, H, g = (_LM_KERNEL if compile else _lm)(
-        R, t, Xg, obs, m, cam, problem, valid, P, huber_px, iters, damping)
+    # small fits (the two-hypothesis refit of a few lost segments) stay eager: they are cheap, and sizes 0 and 1
+    # would make torch.compile specialise and compile the kernel again (~1 min each, seen at 60,000 frames)
+    kernel = _LM_KERNEL if compile and P >= _MIN_COMPILED and G >= _MIN_COMPILED else _lm
+    R, t, e, mm, H, g = kernel(R, t, Xg, obs, m, cam, problem, valid, P, huber_px, iters, damping)
     used = mm.sum(0)  # corners per observation
     n_used = torch.zeros(P, dtype=dt, device=dev).index_add_(0, problem, used)
     sq = torch.zeros(P, dtype=dt, device=dev).index_add_(0, problem, (mm * e * e).sum(0))
