@@ -295,3 +295,31 @@ def reuse_rows(path: Path, reuse: bool, **setup) -> list | None:
     if any(have.get(k) != v for k, v in setup.items()):
         return None
     return d["rows"]
+
+
+def size_rows(sizes: Sequence[float], theta_deg: float, positions: np.ndarray, frames: int, seed: int,
+              methods: Sequence[str], value=lambda v: v) -> list[dict]:
+    """One row per marker size of :func:`measure_two_segments`: the detected fraction and, per method and choice
+    (automatic, ``_oracle``), mean and SD of ``value(angle)`` over the detected positions × frames."""
+    rows = []
+    for s in sizes:
+        r = measure_two_segments(s, theta_deg, positions, frames, seed=seed)
+        row = {"size_mm": s, "detected": float(r["detected"].mean()), "n": int(r["detected"].sum())}
+        for m in methods:
+            for sel in ("", "_oracle"):
+                v = value(r[m + sel][r["detected"]])
+                row[m + sel] = (float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else float("nan")) \
+                    if v.size else (float("nan"), float("nan"))
+        rows.append(row)
+    return rows
+
+
+def write_section(res: dict, out: Path, key: str, stem: str) -> str:
+    """A script run on its own: its section (table, figure, the agreement sentence of run.py) as
+    ``out/<stem>.md`` (run.py gathers the sections in REPORT.md); returns the text."""
+    import run as paper_run  # experiments/paper/run.py: the agreement sentences
+
+    md = f"## {res['title']}\n\n{res['markdown']}\n{paper_run.AGREE[key](res['rows'])}\n"
+    (out / f"{stem}.md").write_text(md)
+    return md
+

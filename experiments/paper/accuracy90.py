@@ -35,15 +35,7 @@ def run(out: Path, quick: bool = False, sizes=None, reuse: bool = False) -> dict
     rows = C.reuse_rows(out / "accuracy90.json", reuse, sizes=list(sizes), frames=frames, n_positions=len(pos))
     todo = sizes if rows is None else ()
     rows = [] if rows is None else rows
-    for s in todo:
-        r = C.measure_two_segments(s, 90.0, pos, frames, seed=2)
-        row = {"size_mm": s, "detected": float(r["detected"].mean()), "n": int(r["detected"].sum())}
-        for m in METHODS:
-            for sel in ("", "_oracle"):
-                v = r[m + sel][r["detected"]]
-                row[m + sel] = (float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else float("nan")) \
-                    if v.size else (float("nan"), float("nan"))
-        rows.append(row)
+    rows += C.size_rows(todo, 90.0, pos, frames, 2, METHODS)
     png = _plot(rows, C.png_path(out, "accuracy90"))
     C.write_json(out / "accuracy90.json", {"rows": rows, "positions": pos, "frames": frames, "sizes": list(sizes),
                                         "n_positions": len(pos)})
@@ -101,8 +93,4 @@ if __name__ == "__main__":
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args()
     res = run(a.out, a.quick)
-    import run as paper_run  # experiments/paper/run.py: the agreement sentences
-
-    md = f"## {res['title']}\n\n{res['markdown']}\n{paper_run.AGREE['accuracy90'](res['rows'])}\n"
-    (a.out / "accuracy90.md").write_text(md)  # the section on its own (run.py gathers them in REPORT.md)
-    print(md)
+    print(C.write_section(res, a.out, 'accuracy90', 'accuracy90'))

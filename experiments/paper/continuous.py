@@ -127,8 +127,4 @@ if __name__ == "__main__":
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     res = run(a.out, a.session)
-    import run as paper_run  # experiments/paper/run.py: the agreement sentences
-
-    md = f"## {res['title']}\n\n{res['markdown']}\n{paper_run.AGREE['continuous'](res['rows'])}\n"
-    (a.out / "continuous.md").write_text(md)  # the section on its own (run.py gathers them in REPORT.md)
-    print(md)
+    print(C.write_section(res, a.out, 'continuous', 'continuous'))

@@ -110,8 +110,4 @@ if __name__ == "__main__":
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     res = run(a.out, a.session)
-    import run as paper_run  # experiments/paper/run.py: the agreement sentences
-
-    md = f"## {res['title']}\n\n{res['markdown']}\n{paper_run.AGREE['intercalibration'](res['rows'])}\n"
-    (a.out / "intercalibration.md").write_text(md)  # the section on its own (run.py gathers them in REPORT.md)
-    print(md)
+    print(C.write_section(res, a.out, 'intercalibration', 'intercalibration'))

@@ -153,8 +153,4 @@ if __name__ == "__main__":
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args()
     res = run(a.out, a.quick)
-    import run as paper_run  # experiments/paper/run.py: the agreement sentences
-
-    md = f"## {res['title']}\n\n{res['markdown']}\n{paper_run.AGREE['range'](res['rows'])}\n"
-    (a.out / "range_tilt.md").write_text(md)  # the section on its own (run.py gathers them in REPORT.md)
-    print(md)
+    print(C.write_section(res, a.out, 'range', 'range_tilt'))

@@ -182,8 +182,4 @@ if __name__ == "__main__":
     ap.add_argument("--work", type=Path, default=None, help="cache of the detected corners")
     a = ap.parse_args()
     res = run(a.out, a.session, a.rig or a.session / "out_default" / "rig.json", a.quick, a.work)
-    import run as paper_run  # experiments/paper/run.py: the agreement sentences
-
-    md = f"## {res['title']}\n\n{res['markdown']}\n{paper_run.AGREE['wooden_hand'](res['rows'])}\n"
-    (a.out / "wooden_hand.md").write_text(md)  # the section on its own (run.py gathers them in REPORT.md)
-    print(md)
+    print(C.write_section(res, a.out, 'wooden_hand', 'wooden_hand'))
