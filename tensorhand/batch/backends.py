@@ -1,0 +1,93 @@
+"""Where a study's tasks run: the backend interface shared by every backend.
+
+A backend runs module-level (picklable) functions and hands back
+:class:`concurrent.futures.Future` objects, so the study runner
+(:mod:`tensorhand.batch.run`) drives every backend with the same
+``concurrent.futures.wait(..., FIRST_COMPLETED)`` loop.
+
+- ``local`` (default): :class:`LocalBackend`, a ``spawn`` process pool on this
+  machine (workers: the CPU count).
+- ``ray``: :class:`tensorhand.batch.ray_backend.RayBackend` on a local or remote
+  Ray cluster (optional extra: ``pip install tensorhand[ray]``); videos and the
+  output folder must be on storage every node sees at the same path.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import multiprocessing
+import os
+from typing import Any, Callable, Protocol, TypeVar, runtime_checkable
+
+from ..errors import InputError
+
+R = TypeVar("R")
+
+BACKENDS = ("local", "ray")
+
+
+@runtime_checkable
+class Backend(Protocol):
+    """Runs tasks somewhere; ``submit`` returns a future of the task's result.
+
+    ``fn`` must be a module-level function (picklable by reference) and its
+    arguments picklable; a task that raises sets that exception on its future.
+    """
+
+    name: str
+    workers: int
+
+    def submit(self, fn: Callable[..., R], *args: Any) -> "concurrent.futures.Future[R]": ...
+
+    def shutdown(self) -> None: ...
+
+
+def _cpu_count() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class LocalBackend:
+    """A ``spawn`` :class:`~concurrent.futures.ProcessPoolExecutor` on this machine.
+
+    ``spawn`` (not ``fork``) so that workers start clean (no copied torch
+    threads or open files); a detection task imports only the torch-free
+    detection path.
+    """
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None) -> None:
+        if workers is not None and int(workers) < 1:
+            raise InputError(f"option --workers: expected a positive integer, got {workers}")
+        self.workers = int(workers) if workers is not None else _cpu_count()
+        self._pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
+
+    def submit(self, fn: Callable[..., R], *args: Any) -> "concurrent.futures.Future[R]":
+        return self._pool.submit(fn, *args)
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def make_backend(name: str = "local", workers: int | None = None, address: str | None = None) -> Backend:
+    """The backend called ``name`` (``local`` or ``ray``) with ``workers`` workers.
+
+    ``address`` is the Ray cluster address (``ray`` only; None starts a local
+    Ray instance). Ray not installed raises :class:`InputError`.
+    """
+    if name == "local":
+        if address is not None:
+            raise InputError("option --address: only used with --backend ray")
+        return LocalBackend(workers)
+    if name == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise InputError("option --backend ray: Ray is not installed; pip install tensorhand[ray]") from None
+        from .ray_backend import RayBackend
+        return RayBackend(workers, address)
+    raise InputError(f"option --backend: expected one of {', '.join(BACKENDS)}, got {name!r}")
