@@ -27,7 +27,7 @@ from ..video.sync import DEFAULT_MIN_CONFIDENCE, audio_offsets
 from .options import ProcessOptions
 
 __all__ = ["log", "check_videos", "session_intrinsics", "sync_videos", "exact_offsets", "resample_subframe",
-           "detect_videos"]
+           "detector_settings", "detect_videos"]
 
 
 def log(progress: bool, msg: str) -> None:
@@ -169,12 +169,17 @@ def resample_subframe(det, report: dict, opt: ProcessOptions) -> dict[str, Any]:
             "interpolated_entries": dict(zip(det.camera_names, (int(v) for v in n)))}
 
 
+def detector_settings(opt: ProcessOptions, dictionary: str) -> DetectorSettings:
+    """The detector settings ``process`` uses for markers of ``dictionary`` (also ``tensorhand batch``'s plan)."""
+    s = opt.detector or DetectorSettings()
+    return DetectorSettings(dictionary, s.corner_refinement, s.subpix_window, s.min_marker_perimeter_rate,
+                            s.downscale, s.relative_window)
+
+
 def detect_videos(kind: str, videos: dict[str, Path], offsets: dict[str, int], ids, dictionary: str,
                   sess: Session, out: Path, opt: ProcessOptions, problems: Problems):
     """Detections of ``ids`` in the synchronised ``videos`` (parallel, resumable under ``out/work/<kind>``)."""
-    settings = opt.detector or DetectorSettings()
-    settings = DetectorSettings(dictionary, settings.corner_refinement, settings.subpix_window,
-                                settings.min_marker_perimeter_rate, settings.downscale, settings.relative_window)
+    settings = detector_settings(opt, dictionary)
     names = [n for n in sess.camera_names if n in videos and n in offsets]
     res = detect_cameras({n: videos[n] for n in names}, ids, out / "work" / kind, settings, opt.chunk_frames,
                          opt.jobs, opt.progress, opt.max_new_chunks, desc=f"detect {kind}")
