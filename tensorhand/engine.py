@@ -17,7 +17,6 @@ gathers the selected solutions from the packed rows.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
@@ -177,7 +176,9 @@ class EngineResult:
         rest: per method the :class:`tensorhand.rest.RestReference` (which frames entered each
             series' resting median), for ``zero="rest"``.
         session: the tensors (poses, choices) for further work.
-        warnings: the warnings raised while validating the input.
+        problems: what validating the input found, as data (nothing is warned): ``(camera, message)`` pairs,
+            camera ``None`` where the message concerns no single camera (e.g. marker IDs); the messages are
+            also ``selection_report["warnings"]``.
     """
 
     angles: pd.DataFrame
@@ -187,30 +188,30 @@ class EngineResult:
     zero_frames: dict[str, torch.Tensor]
     session: SessionTensors
     layout: HandLayout
-    warnings: list[str]
+    problems: list[tuple[str | None, str]]
     rest: dict[str, RestReference] = field(default_factory=dict)
 
 
 def _validate(det: Detections, rig: Rig, layout: HandLayout, source: str,
-              cam_seen: Sequence[bool]) -> tuple[list[int], list[str]]:
-    msgs: list[str] = []
+              cam_seen: Sequence[bool]) -> tuple[list[int], list[tuple[str | None, str]]]:
+    msgs: list[tuple[str | None, str]] = []
     rig.check_cameras(det.camera_names, source)
     slot = {int(m): i for i, m in enumerate(det.marker_ids)}
     missing = [m for m in layout.marker_ids if m not in slot]
     if missing:
-        msgs.append(f"marker IDs {missing} of layout {layout.name!r} are not in the detections: "
-                    "joints that need them are NaN")
+        msgs.append((None, f"marker IDs {missing} of layout {layout.name!r} are not in the detections: "
+                           "joints that need them are NaN"))
     extra = sorted(set(int(m) for m in det.marker_ids) - set(layout.marker_ids))
     if extra:
-        msgs.append(f"marker IDs {extra} in the detections are not in layout {layout.name!r}: ignored")
+        msgs.append((None, f"marker IDs {extra} in the detections are not in layout {layout.name!r}: ignored"))
     for j, n in enumerate(det.camera_names):
         if not cam_seen[j]:
-            msgs.append(f"camera {n!r} detected no marker in any frame: it contributes nothing")
+            msgs.append((n, f"camera {n!r} detected no marker in any frame: it contributes nothing"))
         if n != rig.reference_camera and not rig.cameras[n].has_extrinsics:
-            msgs.append(f"camera {n!r} has no extrinsics in the rig: it is left out of Algorithm 1, pos, "
-                        "orient_x and fused, and nothing decides its pose solutions but manual overrides (and "
-                        "Algorithm 2 from them), so without overrides it contributes nothing; give it a board "
-                        "video or extrinsics")
+            msgs.append((n, f"camera {n!r} has no extrinsics in the rig: it is left out of Algorithm 1, pos, "
+                            "orient_x and fused, and nothing decides its pose solutions but manual overrides (and "
+                            "Algorithm 2 from them), so without overrides it contributes nothing; give it a board "
+                            "video or extrinsics"))
     slots = [slot.get(m, -1) for m in layout.marker_ids]
     return slots, msgs
 
@@ -262,8 +263,13 @@ def screen_detections(det: Detections, rig: Rig, source: str = "detections") \
 
 
 def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOptions | None = None,
-            source: str = "detections") -> tuple[SessionTensors, list[str]]:
-    """Poses and solution selection for a whole session (SPEC §4.2, §4.5)."""
+            source: str = "detections") -> tuple[SessionTensors, list[tuple[str | None, str]]]:
+    """Poses and solution selection for a whole session (SPEC §4.2, §4.5).
+
+    Returns:
+        ``(session tensors, problems)``: problems as ``(camera or None, message)`` pairs — returned, not warned
+        (the callers turn them into :class:`tensorhand.problems.Problem` entries or print them).
+    """
     opt = options or EngineOptions()
     if det.shape[0] == 0:
         raise InputError(f"{source}: the detections hold no frames (shape {tuple(det.corners.shape)}); "
@@ -271,9 +277,8 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
     det, screened, screen_msgs = screen_detections(det, rig, source)
     vis_all = corners_visible(torch.from_numpy(det.corners))  # (F, C, M) over all detected IDs, on the CPU
     slots, msgs = _validate(det, rig, layout, source, vis_all.any(2).any(0).tolist())
-    msgs = screen_msgs + msgs
-    for m in msgs:
-        warnings.warn(m, stacklevel=3)
+    dropped = [n for n, k in screened["dropped_per_camera"].items() if k]  # screen_msgs: one per such camera
+    msgs = list(zip(dropped, screen_msgs)) + msgs
     dev = torch.device(opt.device)
     F, C, _ = det.shape
     M = len(slots)
@@ -838,7 +843,7 @@ def run_engine(
     if rest:
         report["rest"] = _rest_report(rest, layout)
     report["screened"] = st.screened
-    report["warnings"] = msgs
+    report["warnings"] = [m for _, m in msgs]
     df = angles_table(ang, ncam, layout, opt, det.fps)
     return EngineResult(df, report, ang, ncam, zeros, st, layout, msgs, rest)
 

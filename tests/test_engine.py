@@ -135,8 +135,10 @@ def test_missing_reference_camera(small):
 def test_all_nan_camera_warns_and_is_ignored(small):
     c = small.detections.corners.copy()
     c[:, 0] = np.nan
-    with pytest.warns(UserWarning, match="camera 'cam0' detected no marker"):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # returned as data (EngineResult.problems), not warned
         res = run_engine(_det(small, corners=c), small.rig, small.layout)
+    assert any(cam == "cam0" and "camera 'cam0' detected no marker" in m for cam, m in res.problems)
     assert (res.session.choice[:, 0] == -1).all()
     assert np.isfinite(res.angles["angle_deg"]).any()
 
@@ -144,9 +146,8 @@ def test_all_nan_camera_warns_and_is_ignored(small):
 def test_marker_ids_not_in_layout_warn_and_missing_ids_give_nan(small):
     ids = small.detections.marker_ids.copy()
     ids[[22, 23]] = [100, 101]  # MC4's markers replaced by unknown IDs
-    with pytest.warns(UserWarning) as rec:
-        res = run_engine(_det(small, marker_ids=ids), small.rig, small.layout)
-    msgs = " ".join(str(w.message) for w in rec)
+    res = run_engine(_det(small, marker_ids=ids), small.rig, small.layout)
+    msgs = " ".join(m for cam, m in res.problems if cam is None)  # marker IDs concern no single camera
     assert "[100, 101]" in msgs and "not in layout" in msgs and "[22, 23]" in msgs
     # CS_hand needs MC4: the vector methods are not measurable (NaN, not 0), orient_mat still is
     assert torch.isnan(res.angle_tensors["pos"]).all() and torch.isnan(res.angle_tensors["orient_x"]).all()
@@ -178,8 +179,8 @@ def test_camera_without_extrinsics_still_feeds_orient_mat(small):
     c = small.detections.corners.copy()
     alone = slice(6, None)
     c[alone, [k for k in range(len(names)) if k != j]] = np.nan  # frames 6..: only `cam` sees the markers
-    with pytest.warns(UserWarning, match="has no extrinsics"):
-        res = run_engine(_det(small, corners=c), rig, small.layout, EngineOptions(zero="absolute"))
+    res = run_engine(_det(small, corners=c), rig, small.layout, EngineOptions(zero="absolute"))
+    assert any(c_ == cam and "has no extrinsics" in m for c_, m in res.problems)
     om = res.angle_tensors["orient_mat"].numpy()[alone]
     e = angle_errors(om, truth_angles(small.truth, "orient_mat", "mean")[alone], None)
     measured = np.isfinite(small.truth["angles_orient_mat"][alone]) & ~np.isnan(e)

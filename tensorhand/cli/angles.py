@@ -165,7 +165,7 @@ def _overrides(path: Path, det=None):
 
 def run(args: argparse.Namespace) -> int:
     from ..io.outputs import ANGLES_FILES, output_dir
-    from ..problems import OutcomeError, Problems, check_angles, check_detections, check_registration, \
+    from ..problems import OutcomeError, Problem, Problems, check_angles, check_detections, check_registration, \
         check_zero_window
     from . import print_problems
 
@@ -196,6 +196,7 @@ def run(args: argparse.Namespace) -> int:
 
             check, recal = hand_rig_check(det, rig, layout.marker_ids, problems, args.recalibrate_from_hand)
             if recal is not None:
+        problems.extend([Problem("engine", m, c) for c, m in res.problems])  # returned as data, not warned
                 with problems.capture("engine", det.camera_names):
                     res = run_engine(det, recal, layout, eopt, source=src)
                 from ..io.rig import rig_to_dict
@@ -203,6 +204,8 @@ def run(args: argparse.Namespace) -> int:
                 check["rig"] = rig_to_dict(recal)  # the recalibrated rig, in selection.json (rig.json format)
             res.selection_report["rig_check"] = check
         if spec is not None or getattr(args, "fill_gaps", 0):  # raw angle_deg kept, angle_filtered_deg added
+                known = {p.message for p in problems.items if p.stage == "engine"}
+                problems.extend([Problem("engine", m, c) for c, m in res.problems if m not in known])
             res.angles, res.selection_report["filter"] = filter_angles_table(res.angles, det.fps, spec,
                                                                              args.fill_gaps)
         rep = res.selection_report
