@@ -191,21 +191,21 @@ def run(args: argparse.Namespace) -> int:
             problems.add("output", None, note)
         with problems.capture("engine", det.camera_names):
             res = run_engine(det, rig, layout, eopt, source=src)
+        problems.extend([Problem("engine", m, c) for c, m in res.problems])  # returned as data, not warned
         if not fatal and len(det.camera_names) > 2:  # the rig against the hand session (tensorhand.rigcheck)
             from ..pipeline.camera_checks import hand_rig_check
 
             check, recal = hand_rig_check(det, rig, layout.marker_ids, problems, args.recalibrate_from_hand)
             if recal is not None:
-        problems.extend([Problem("engine", m, c) for c, m in res.problems])  # returned as data, not warned
                 with problems.capture("engine", det.camera_names):
                     res = run_engine(det, recal, layout, eopt, source=src)
+                known = {p.message for p in problems.items if p.stage == "engine"}
+                problems.extend([Problem("engine", m, c) for c, m in res.problems if m not in known])
                 from ..io.rig import rig_to_dict
 
                 check["rig"] = rig_to_dict(recal)  # the recalibrated rig, in selection.json (rig.json format)
             res.selection_report["rig_check"] = check
         if spec is not None or getattr(args, "fill_gaps", 0):  # raw angle_deg kept, angle_filtered_deg added
-                known = {p.message for p in problems.items if p.stage == "engine"}
-                problems.extend([Problem("engine", m, c) for c, m in res.problems if m not in known])
             res.angles, res.selection_report["filter"] = filter_angles_table(res.angles, det.fps, spec,
                                                                              args.fill_gaps)
         rep = res.selection_report

@@ -309,8 +309,8 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
     engine_rig = Rig(rig.reference_camera, rig.marker_size_mm, {n: rig.cameras[n] for n in hand_cams}, rig.extra)
     with problems.capture("engine", hand_cams):
         result = run_engine(det_h, engine_rig, layout, eopt, source=str(out / "detections.npz"))
-    rig_check: dict[str, Any] = {}
     problems.extend([Problem("engine", m, c) for c, m in result.problems])  # returned as data, not warned
+    rig_check: dict[str, Any] = {}
     if not fatal and len(hand_cams) > 2:  # 5b. the rig against the hand session (rigcheck, issue 15 item 4)
         rig_check, recal = hand_rig_check(det_h, engine_rig, layout.marker_ids, problems, opt.recalibrate_from_hand)
         if recal is not None:
@@ -320,9 +320,9 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
             save_rig(stage("rig.json"), rig)
             with problems.capture("engine", hand_cams):
                 result = run_engine(det_h, recal, layout, eopt, source=str(out / "detections.npz"))
-    if not fatal:  # (with nothing detected, every method is NaN: said once already)
             known = {p.message for p in problems.items if p.stage == "engine"}
             problems.extend([Problem("engine", m, c) for c, m in result.problems if m not in known])
+    if not fatal:  # (with nothing detected, every method is NaN: said once already)
         outcome += check_angles(result.angles, opt.max_nan_fraction,
                                 result.selection_report.get("undecided_fraction"))
     problems.extend(outcome)
