@@ -49,6 +49,13 @@ def _cpu_count() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _init_local_worker(parent_pid: int) -> None:
+    """A local worker ends with the batch that started it (a killed ``tensorhand batch`` leaves none)."""
+    from ..video.jobs import die_with_parent
+
+    die_with_parent(parent_pid)
+
+
 class LocalBackend:
     """A ``spawn`` :class:`~concurrent.futures.ProcessPoolExecutor` on this machine.
 
@@ -64,7 +71,8 @@ class LocalBackend:
             raise InputError(f"option --workers: expected a positive integer, got {workers}")
         self.workers = int(workers) if workers is not None else _cpu_count()
         self._pool = concurrent.futures.ProcessPoolExecutor(
-            max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
+            max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_local_worker, initargs=(os.getpid(),))
 
     def submit(self, fn: Callable[..., R], *args: Any) -> "concurrent.futures.Future[R]":
         return self._pool.submit(fn, *args)

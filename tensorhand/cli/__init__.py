@@ -39,6 +39,7 @@ SUBCOMMAND_MODULES = [
     "tensorhand.cli.report",
     "tensorhand.cli.compare",
     "tensorhand.cli.export",
+    "tensorhand.cli.batch",
 ]
 
 

@@ -56,10 +56,31 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..pipeline.process import process_session
+    from . import print_problems
+
+    opt = options_from_args(args)
+    rep = process_session(args.session, args.out, opt)
+    print(f"tensorhand process: {rep['n_frames']} frames, cameras {rep['cameras']}, "
+          f"offsets {json.dumps(rep['offsets'])}")
+    print_problems("process", rep["problems"])
+    if rep.get("camera_table"):
+        print(rep["camera_table"])
+    if rep.get("partial"):
+        print("tensorhand process: wrote a partial result (--allow-partial): see the errors above")
+    print(f"tensorhand process: rig from the board: {rep.get('rig_used') or 'none'}")
+    entries = sorted({Path(f).relative_to(args.out).parts[0] + ("/" if len(Path(f).relative_to(args.out).parts) > 1
+                                                                    else "") for f in rep.get("files", [])})
+    print(f"tensorhand process: wrote {args.out} ({', '.join(entries)})")
+    return 0
+
+
+def options_from_args(args: argparse.Namespace):
+    """The :class:`~tensorhand.pipeline.options.ProcessOptions` of parsed ``tensorhand process`` arguments
+    (also used by ``tensorhand batch`` for a study's options)."""
     from ..video.detect import DetectorSettings
     from ..export.result import parse_formats
-    from ..pipeline.process import ProcessOptions, process_session
-    from . import print_problems
+    from ..pipeline.process import ProcessOptions
     from .angles import engine_options
 
     eopt = engine_options(args, progress=not args.quiet, chunks=False)
@@ -77,16 +98,4 @@ def run(args: argparse.Namespace) -> int:
                          filter=args.filter, fill_gaps=args.fill_gaps,
                          export=parse_formats(args.export, "--export") if args.export else (),
                          export_method=args.export_method, report=args.report)
-    rep = process_session(args.session, args.out, opt)
-    print(f"tensorhand process: {rep['n_frames']} frames, cameras {rep['cameras']}, "
-          f"offsets {json.dumps(rep['offsets'])}")
-    print_problems("process", rep["problems"])
-    if rep.get("camera_table"):
-        print(rep["camera_table"])
-    if rep.get("partial"):
-        print("tensorhand process: wrote a partial result (--allow-partial): see the errors above")
-    print(f"tensorhand process: rig from the board: {rep.get('rig_used') or 'none'}")
-    entries = sorted({Path(f).relative_to(args.out).parts[0] + ("/" if len(Path(f).relative_to(args.out).parts) > 1
-                                                                    else "") for f in rep.get("files", [])})
-    print(f"tensorhand process: wrote {args.out} ({', '.join(entries)})")
-    return 0
+    return opt

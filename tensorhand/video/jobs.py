@@ -417,3 +417,24 @@ def assemble_detections(
                       fps=fps, extra={"frame_offsets": np.asarray([offsets[n] for n in camera_names], np.int64),
                                       "camera_frames": np.asarray([per_camera[n].shape[0] for n in camera_names],
                                                                   np.int64)})
+
+
+def prepare_detection_dir(path: str | os.PathLike, marker_ids: Sequence[int], settings: DetectorSettings,
+                          chunk_frames: int, cam_dir: str | os.PathLike) -> None:
+    """Create one camera's work folder as :func:`detect_cameras` does (wiping results of another video or
+    setting); called once per camera before its :func:`run_detection_task` ranges (``tensorhand batch``)."""
+    _prepare_dir(Path(path), [int(m) for m in marker_ids], settings, chunk_frames, Path(cam_dir))
+
+
+def run_detection_task(task: dict) -> int:
+    """Run one frame range of one camera (the keyword arguments of a :func:`detect_cameras` task: ``path``,
+    ``marker_ids``, ``cam_dir``, ``camera``, ``settings``, ``chunk_frames``, ``start``, ``stop``,
+    ``max_new_chunks``) in this process; returns the frames it covered (those already done included)."""
+    cv2.setNumThreads(1)
+    n = [0]
+
+    def prog(k: int) -> None:
+        n[0] += k
+
+    _detect_range(progress=prog, **task)
+    return n[0]
