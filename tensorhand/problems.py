@@ -83,6 +83,11 @@ class OutcomeError(TensorhandError):
         self.allow_partial_helps = allow_partial_helps
         super().__init__("; ".join(p.message for p in self.fatal))
 
+    def __reduce__(self):
+        # Pickled with its fields, not its message, so that it crosses process pools and Ray tasks
+        # (the default rebuilds it from args = (message,), which this __init__ cannot take).
+        return (type(self), (self.fatal, self.problems, self.allow_partial_helps))
+
 
 def _library_dirs() -> tuple[str, ...]:
     import sysconfig
