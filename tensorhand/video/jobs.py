@@ -23,6 +23,7 @@ import json
 import os
 import queue as queue_mod
 import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Sequence
@@ -30,9 +31,10 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from ..errors import InputError
 from ..io._atomic import atomic_path, write_text_atomic
 from .detect import DetectorSettings, detect_markers, make_detector
-from .media import iter_gray_frames, probe_video
+from .media import DecodeStats, DecoderThreading, iter_gray_frames, prefetch, probe_decoder_threading, probe_video
 
 __all__ = ["detect_video", "detect_cameras", "assemble_detections", "DetectionInterrupted", "die_with_parent"]
 
@@ -87,23 +89,43 @@ def _prepare_dir(path: Path, marker_ids: Sequence[int], settings: DetectorSettin
 def _detect_range(
     path: Path, marker_ids: Sequence[int], cam_dir: Path, camera: str, settings: DetectorSettings,
     chunk_frames: int, start: int = 0, stop: int | None = None, progress=None, max_new_chunks: int | None = None,
-    fps: float | None = None,
-) -> None:
+    fps: float | None = None, decoder: DecoderThreading | str | None = None, overlap: bool = True,
+    luma: str = "exact",
+) -> dict:
     """Detect the chunks starting in [start, stop) that are not written yet (stop None = to the end).
 
     The range that runs to the end of the video writes ``done.json`` with the frame count.
+    With ``overlap`` (default) a decoder thread (:func:`~tensorhand.video.media.prefetch`)
+    decodes ahead while this thread detects.
+
+    Args:
+        decoder: decoder threading; ``"probe"`` times the candidates on this video first
+            (:func:`~tensorhand.video.media.probe_decoder_threading`); None: ``DecoderThreading()``.
+        overlap: decode in a background thread (False: decode and detect in turn).
+        luma: grey-frame mode (:func:`~tensorhand.video.media.luma_frame`).
+
+    Returns:
+        Timings of this call: ``frames`` (frames detected now), ``decode_busy_s``,
+        ``detect_busy_s``, ``wall_s``, ``decoder`` (threading label), ``pix_fmt``, ``luma``.
     """
+    t_start = time.perf_counter()
+    timing = {"frames": 0, "decode_busy_s": 0.0, "detect_busy_s": 0.0, "wall_s": 0.0, "decoder": None,
+              "pix_fmt": None, "luma": None}
     M = len(marker_ids)
     done = _done_chunks(cam_dir)
     if stop is None and (cam_dir / "done.json").exists():
-        return
+        return timing
     first = start
     while first in done and (stop is None or first < stop):
         first += chunk_frames
     if progress is not None and first > start:
         progress(first - start)
     if stop is not None and first >= stop:
-        return
+        return timing
+    if decoder == "probe":
+        decoder, _ = probe_decoder_threading(path, camera)
+    elif isinstance(decoder, str):
+        raise InputError(f"decoder {decoder!r}: expected a DecoderThreading or 'probe'")
     detector = make_detector(settings)
     messages: list[str] = []
     buf: list[tuple[int, np.ndarray]] = []
@@ -119,34 +141,52 @@ def _detect_range(
             np.savez(tmp, corners=arr, first=np.int64(c0))
 
     n_seen = first
-    for idx, img in iter_gray_frames(path, camera, start_frame=first, fps=fps, on_error=messages):
-        while idx >= cur + chunk_frames:  # chunk complete
+    stats = DecodeStats()
+    frames = iter_gray_frames(path, camera, start_frame=first, fps=fps, on_error=messages, threading=decoder,
+                              luma=luma, stats=stats)
+    frames = prefetch(frames) if overlap else frames
+    det_s = 0.0
+    try:
+        for idx, img in frames:
+            while idx >= cur + chunk_frames:  # chunk complete
+                if stop is not None and cur >= stop:
+                    break  # the chunks from ``stop`` on belong to the next range
+                if cur not in done:
+                    flush(cur, buf)
+                    new_chunks += 1
+                    if max_new_chunks is not None and new_chunks >= max_new_chunks:
+                        raise DetectionInterrupted(f"{camera}: stopped after {new_chunks} chunk(s) (test hook)")
+                buf = []
+                cur += chunk_frames
             if stop is not None and cur >= stop:
-                break  # the chunks from ``stop`` on belong to the next range
-            if cur not in done:
-                flush(cur, buf)
-                new_chunks += 1
-                if max_new_chunks is not None and new_chunks >= max_new_chunks:
-                    raise DetectionInterrupted(f"{camera}: stopped after {new_chunks} chunk(s) (test hook)")
-            buf = []
-            cur += chunk_frames
-        if stop is not None and cur >= stop:
-            break
-        if cur in done:
+                break
+            if cur in done:
+                if progress is not None:
+                    progress(1)
+                continue
+            t = time.perf_counter()
+            buf.append((idx, detect_markers(img, detector, marker_ids, settings.downscale,
+                                            settings.corner_refinement)))
+            det_s += time.perf_counter() - t
+            timing["frames"] += 1
+            n_seen = idx + 1
             if progress is not None:
                 progress(1)
-            continue
-        buf.append((idx, detect_markers(img, detector, marker_ids, settings.downscale, settings.corner_refinement)))
-        n_seen = idx + 1
-        if progress is not None:
-            progress(1)
-    else:  # the video ended inside this range
-        if buf and cur not in done:
-            flush(cur, buf)
-        if stop is None:
-            write_text_atomic(cam_dir / "done.json", json.dumps({"n_frames": int(n_seen)}))
+        else:  # the video ended inside this range
+            if buf and cur not in done:
+                flush(cur, buf)
+            if stop is None:
+                write_text_atomic(cam_dir / "done.json", json.dumps({"n_frames": int(n_seen)}))
+    finally:
+        close = getattr(frames, "close", None)
+        if close is not None:
+            close()  # stops the decoder thread (and closes the file) before the stats are read
     if messages:
         write_text_atomic(cam_dir / f"messages_{start:08d}.json", json.dumps(messages))
+    timing.update(decode_busy_s=stats.busy_s, detect_busy_s=det_s, wall_s=time.perf_counter() - t_start,
+                  decoder=stats.threading.label() if stats.threading else None, pix_fmt=stats.pix_fmt,
+                  luma=stats.luma)
+    return timing
 
 
 def _collect(path: Path, marker_ids: Sequence[int], cam_dir: Path, camera: str, n_listed: int) \
@@ -266,7 +306,19 @@ def _worker(args: dict) -> None:
         if q is not None:
             q.put(n)
 
-    _detect_range(progress=prog, **args)
+    return _detect_range(progress=prog, **args)
+
+
+def _sum_timings(parts: list[dict]) -> dict:
+    """One camera's timings from those of its tasks (frame ranges): sums; ``worker_s`` = summed wall."""
+    out = {"frames": sum(p["frames"] for p in parts),
+           "decode_busy_s": sum(p["decode_busy_s"] for p in parts),
+           "detect_busy_s": sum(p["detect_busy_s"] for p in parts),
+           "worker_s": sum(p["wall_s"] for p in parts), "tasks": len(parts)}
+    for k in ("decoder", "pix_fmt", "luma"):
+        vals = sorted({str(p[k]) for p in parts if p.get(k)})
+        out[k] = ",".join(vals) if vals else None
+    return out
 
 
 def detect_cameras(
@@ -279,6 +331,8 @@ def detect_cameras(
     show_progress: bool = True,
     max_new_chunks: int | None = None,
     desc: str = "detect",
+    decoder: DecoderThreading | str | None = None,
+    timings: dict | None = None,
 ) -> dict[str, tuple[np.ndarray, list[str]]]:
     """Detect markers in several cameras' videos in parallel (one process per camera).
 
@@ -290,6 +344,14 @@ def detect_cameras(
             than cameras, each camera's video is split into frame ranges (each worker seeks
             to its range), so a 16-core machine keeps 16 detectors busy on 5 videos.
         max_new_chunks: test hook (see :func:`detect_video`).
+        decoder: decoder threading of every task; ``"probe"``: each task times the candidates
+            on its video (:func:`~tensorhand.video.media.probe_decoder_threading`); None
+            (default): :meth:`~tensorhand.video.media.DecoderThreading.for_workers` (AUTO with
+            each worker's share of the cores).
+        timings: if given, filled with camera → ``{frames, decode_busy_s, detect_busy_s,
+            worker_s, tasks, decoder, pix_fmt, luma}`` (frames detected in this call; busy
+            seconds of the decoder thread and of detection; ``worker_s``: wall seconds of the
+            camera's tasks, summed).
 
     Returns:
         camera name → (float32 (F_cam, M, 4, 2) corners, messages).
@@ -320,11 +382,16 @@ def detect_cameras(
                               settings=settings, chunk_frames=chunk_frames, start=a, stop=b,
                               max_new_chunks=max_new_chunks))
     jobs = min(jobs, len(tasks))
+    if decoder is None:
+        decoder = DecoderThreading.for_workers(jobs)
+    for t in tasks:
+        t["decoder"] = decoder
+    results: list[dict] = []
     bar = tqdm(total=total, desc=desc, unit="frame", disable=not show_progress, smoothing=0.1)
     try:
         if jobs == 1:
             for t in tasks:
-                _detect_range(progress=bar.update, **t)
+                results.append(_detect_range(progress=bar.update, **t))
         else:
             import multiprocessing as mp
 
@@ -350,7 +417,7 @@ def detect_cameras(
                     first_exc = None
                     for f in futs:
                         try:
-                            f.result()
+                            results.append(f.result())
                         except BaseException as e:  # let the others finish; re-raise the first
                             first_exc = first_exc or e
                     if first_exc is not None:
@@ -365,6 +432,9 @@ def detect_cameras(
                         break
     finally:
         bar.close()
+    if timings is not None:
+        for n in names:
+            timings[n] = _sum_timings([r for t, r in zip(tasks, results) if t["camera"] == n])
     return {n: _collect(Path(videos[n]), ids, work_dir / n, n, infos[n].n_frames) for n in names}
 
 
