@@ -26,6 +26,7 @@ that z stays dorsal.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -47,13 +48,16 @@ __all__ = [
     "relative_rotations",
     "combine_orient_mat",
     "orient_mat_angles",
+    "view_precision",
     "zero_reference",
     "ORIENT_MAT_VARIANTS",
     "VECTOR_VARIANTS",
 ]
 
 VECTOR_VARIANTS = ("paper", "projected")
-ORIENT_MAT_VARIANTS = ("mean", "rotavg", "median")
+ORIENT_MAT_VARIANTS = ("mean", "rotavg", "median", "weighted")
+#: ``weighted`` orient-mat reports a joint only where one camera sees both of its markers at least this tilted (°).
+WEIGHTED_MIN_TILT_DEG = 20.0
 
 
 class AngleIndices(NamedTuple):
@@ -275,7 +279,8 @@ def relative_rotations(R_prx: torch.Tensor, R_dis: torch.Tensor) -> torch.Tensor
 
 
 def combine_orient_mat(
-    J: torch.Tensor, ok: torch.Tensor, handedness_sign: float = 1.0, variant: str = "mean"
+    J: torch.Tensor, ok: torch.Tensor, handedness_sign: float = 1.0, variant: str = "mean",
+    weight: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Combine per-camera relative rotations into orient-mat angles (SPEC §4.6).
 
@@ -283,7 +288,9 @@ def combine_orient_mat(
         J: (F, C, J, 3, 3) per-camera ``R_prxᵀ R_dis``.
         ok: bool (F, C, J) cameras that see both markers (decided).
         handedness_sign: +1 right hand, −1 left (flips rad_uln and self_rot).
-        variant: ``"mean"``, ``"median"`` or ``"rotavg"`` (see :func:`orient_mat_angles`).
+        variant: ``"mean"``, ``"median"``, ``"rotavg"`` or ``"weighted"`` (see :func:`orient_mat_angles`).
+        weight: (F, C, J) ≥ 0 per-camera weights (inverse variances) for ``"weighted"`` (required there,
+            ignored otherwise); a joint whose cameras all weigh 0 falls back to the equal-weight mean.
 
     Returns:
         angles: (F, J, 3) degrees, NaN where no camera sees both markers;
@@ -312,6 +319,16 @@ def combine_orient_mat(
     if variant == "rotavg":
         Jm = torch.where(ok[..., None, None], J, torch.zeros_like(J)).sum(1) / n[..., None, None]
         ang = yzx_angles(project_to_so3(Jm))
+    elif variant == "weighted":
+        if weight is None:
+            raise ValueError("orient-mat variant 'weighted' needs per-camera weights")
+        check_shape(weight, "F C J", "weight", s)
+        a = yzx_angles(J)  # (F, C, J, 3)
+        w = torch.where(ok & torch.isfinite(weight) & (weight > 0), weight.to(J.dtype), torch.zeros((), dtype=J.dtype,
+                                                                                                      device=dev))
+        w = torch.where((w.sum(1, keepdim=True) > 0), w, ok.to(J.dtype))  # no usable weight: equal weights
+        ang = torch.where(w[..., None] > 0, a * w[..., None], torch.zeros_like(a)).sum(1) / w.sum(1)[..., None]
+        ang = torch.where((n > 0)[..., None], ang, nan)
     else:
         a = torch.where(ok[..., None], yzx_angles(J), nan)  # (F, C, J, 3)
         # nanquantile(0.5) averages the two middle values for an even camera count (nanmedian takes the lower)
@@ -320,9 +337,37 @@ def combine_orient_mat(
     return torch.rad2deg(ang) * flip, n
 
 
+def view_precision(R: torch.Tensor, t: torch.Tensor, min_tilt_deg: float = 8.0) -> torch.Tensor:
+    """Relative precision (inverse variance) of a single-view planar rotation: ``sin²(tilt) / |t|²``.
+
+    A square seen at tilt θ (angle between its normal and the line of sight) changes its image to first order
+    in ``sin θ`` when it tilts further, so the out-of-plane rotation error of IPPE grows as ``1 / sin θ`` towards
+    head-on (where the two solutions merge), and as the distance over the apparent size. Only ratios between
+    cameras matter (the focal lengths of one rig differ by a few per cent; they are left out). The tilt is
+    clipped below at ``min_tilt_deg``: nearer head-on the error stops growing as ``1 / sin θ`` (perspective still
+    constrains the rotation; with the better of the two IPPE solutions, 0.3 px noise, a 32 px square: 7.7° RMS
+    at 5°, 6.1° at 10°, 2.1° at 30° — ``tests/test_orient_weighted.py`` checks the model against OpenCV).
+
+    Args:
+        R: (..., 3, 3) marker → camera rotations; t: (..., 3) marker centres in the camera frame (any length unit).
+        min_tilt_deg: the smallest tilt the weight distinguishes.
+
+    Returns:
+        (...) ≥ 0, NaN where R or t is not finite.
+    """
+    check_shape(R, "* 3 3", "R")
+    check_shape(t, "* 3", "t")
+    z = R[..., :, 2]
+    d2 = (t * t).sum(-1)
+    cos = (-(z * t).sum(-1) / d2.sqrt()).clamp(-1.0, 1.0)
+    s_min = torch.sin(torch.deg2rad(torch.tensor(float(min_tilt_deg), dtype=R.dtype, device=R.device)))
+    sin2 = (1.0 - cos * cos).clamp(min=s_min * s_min)
+    return sin2 / d2
+
+
 def orient_mat_angles(
     R_seg: torch.Tensor, valid: torch.Tensor, idx: LayoutIndices | AngleIndices, variant: str = "mean",
-    J_ref: torch.Tensor | None = None,
+    J_ref: torch.Tensor | None = None, t_seg: torch.Tensor | None = None, min_tilt_deg: float = WEIGHTED_MIN_TILT_DEG,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """orient-mat-based angles (SPEC §4.6), per camera then combined.
 
@@ -331,11 +376,18 @@ def orient_mat_angles(
         valid: bool (F, C, S) visible and decided.
         idx: layout indices.
         variant: ``"mean"`` (the paper: mean of the per-camera angles),
-            ``"median"`` (per-DOF median over cameras) or ``"rotavg"``
-            (mean of J over cameras projected to SO(3), then decomposed).
+            ``"median"`` (per-DOF median over cameras), ``"rotavg"``
+            (mean of J over cameras projected to SO(3), then decomposed) or ``"weighted"`` (not the paper:
+            mean of the per-camera angles weighted by the inverse variance of each camera's ``J``,
+            ``1 / (1/p_prx + 1/p_dis)`` with ``p`` the markers' :func:`view_precision` — a head-on camera's
+            poorly determined rotation weighs little where a tilted view exists).
         J_ref: optional (J, 3, 3) reference rotations: each camera's ``J = R_prxᵀ R_dis`` becomes
             ``J_refᵀ J`` before it is decomposed (the rotation relative to a resting rotation,
             :func:`tensorhand.rest.rest_relative_rotations`); None = absolute.
+        t_seg: (F, C, S, 3) the same markers' centres in the camera frame; needed by ``"weighted"`` only.
+        min_tilt_deg: ``"weighted"`` only: a joint is reported (the others NaN) only where at least one of its
+            cameras sees both markers at least this far from head-on (0 = always); a joint seen only head-on has
+            a rotation that its one view does not determine (errors of 10–15° at 15° tilt on rendered video).
 
     Returns:
         angles: (F, J, 3) degrees, NaN where no camera sees both markers.
@@ -351,7 +403,23 @@ def orient_mat_angles(
         check_shape(J_ref, "J 3 3", "J_ref", {"J": J.shape[2]})
         J = relative_rotations(J_ref, J)
     ok = valid[:, :, ai.joint_prox] & valid[:, :, ai.joint_dist]  # (F, C, J)
-    return combine_orient_mat(J, ok, ai.handedness_sign, variant)
+    weight = None
+    if variant == "weighted":
+        if t_seg is None:
+            raise ValueError("orient-mat variant 'weighted' needs the markers' centres t_seg")
+        check_shape(t_seg, "F C S 3", "t_seg", s)
+        p = view_precision(R_seg, t_seg.to(R_seg.dtype))  # (F, C, S)
+        pp, pd = p[:, :, ai.joint_prox], p[:, :, ai.joint_dist]
+        weight = pp * pd / (pp + pd)  # 1 / (1/p_prx + 1/p_dis): the variances of the two markers add
+        if min_tilt_deg > 0:
+            z = R_seg[..., :, 2]
+            tt = t_seg.to(R_seg.dtype)
+            cos = -(z * tt).sum(-1) / torch.linalg.norm(tt, dim=-1)  # (F, C, S) cos of each marker's tilt
+            c_max = torch.maximum(cos[:, :, ai.joint_prox], cos[:, :, ai.joint_dist])  # the less tilted marker
+            tilted = c_max <= math.cos(math.radians(float(min_tilt_deg)))
+            seen = (ok & tilted).any(1)  # (F, J)
+            ok = ok & seen[:, None]
+    return combine_orient_mat(J, ok, ai.handedness_sign, variant, weight)
 
 
 def zero_reference(angles: torch.Tensor, mode: str | tuple[int, int] = "first") -> tuple[torch.Tensor, torch.Tensor]:

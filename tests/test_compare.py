@@ -89,7 +89,7 @@ def test_compare_truth_equals_an_independent_computation(sim_cli, angles_dir, tm
     est = pd.read_parquet(angles_dir / "angles.parquet")
     tr = pd.read_parquet(sim_cli / "truth_angles.parquet")
     checked = 0
-    for (method, variant), truth_key in {("orient_mat", "mean"): ("orient_mat", "mean"),
+    for (method, variant), truth_key in {("orient_mat", "weighted"): ("orient_mat", "mean"),
                                          ("pos", "paper"): ("pos", "paper"),
                                          ("orient_x", "paper"): ("orient_x", "paper")}.items():
         for b, tk in (("truth:marker", truth_key), ("truth:bone", ("kinematic", "true"))):
@@ -135,7 +135,7 @@ def test_bland_altman_plot_is_written(angles_dir, tmp_path):
     from tensorhand.compare import pair_points, plot_bland_altman
 
     df = load_angles(angles_dir / "angles.parquet")
-    pts = pair_points(df, "orient_x/paper", "orient_mat/mean")
+    pts = pair_points(df, "orient_x/paper", "orient_mat/weighted")
     assert set(pts) == {"flex_ext", "rad_uln"} and all(len(m) == len(d) > 0 for m, d in pts.values())
     p = plot_bland_altman(pts, tmp_path / "ba.png", "orient_x − orient_mat")
     assert p.stat().st_size > 1000

@@ -87,7 +87,7 @@ from ..layout import HandLayout
 __all__ = ["reference_poses", "reference_select", "reference_angles", "REFERENCE_METHODS"]
 
 REFERENCE_METHODS = ("pos", "orient_x", "orient_mat")
-_DEFAULT_VARIANTS = {"pos": "paper", "orient_x": "paper", "orient_mat": "mean"}
+_DEFAULT_VARIANTS = {"pos": "paper", "orient_x": "paper", "orient_mat": "weighted"}
 
 
 # --------------------------------------------------------------------------- small helpers
@@ -611,7 +611,21 @@ def reference_angles(
                     n[f, j] = len(Js)
                     if not Js:
                         continue
-                    if variant == "rotavg":
+                    if variant == "weighted":  # inverse-variance weights from each marker's tilt and distance
+                        def cos_tilt(c, m):
+                            tt = poses["t"][f, c, m, int(choice[f, c, m])]
+                            return -R_sel[f, c, m][:, 2] @ tt / np.linalg.norm(tt), tt @ tt
+
+                        def prec(c, m):
+                            cos, d2 = cos_tilt(c, m)
+                            return max(1.0 - cos * cos, np.sin(np.radians(8.0)) ** 2) / d2
+                        if not any(max(cos_tilt(c, mp)[0], cos_tilt(c, md)[0]) <= np.cos(np.radians(20.0))
+                                   for c in cs):
+                            n[f, j] = 0  # only head-on views: not reported
+                            continue
+                        w = np.array([1.0 / (1.0 / prec(c, mp) + 1.0 / prec(c, md)) for c in cs])
+                        a = np.sum([wc * _yzx(Jm) for wc, Jm in zip(w, Js)], axis=0) / w.sum()
+                    elif variant == "rotavg":
                         a = _yzx(_nearest_rotation(np.mean(Js, axis=0)))
                     elif variant == "median":
                         a = np.median([_yzx(Jm) for Jm in Js], axis=0)
