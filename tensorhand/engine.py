@@ -26,6 +26,7 @@ import torch
 
 from . import angles as A
 from . import fused as FU
+from . import segment_frame as SF
 from ._compile import CompiledOrEager
 from .errors import InputError
 from .geometry.camera import undistort_to_normalized
@@ -46,7 +47,7 @@ from .selection import (
 __all__ = ["EngineOptions", "EngineResult", "SessionTensors", "prepare", "run_engine", "METHODS"]
 
 METHODS = ("pos", "orient_x", "orient_mat", "fused")
-DEFAULT_VARIANTS = {"pos": "paper", "orient_x": "paper", "orient_mat": "weighted", "fused": "gn"}
+DEFAULT_VARIANTS = {"pos": "paper", "orient_x": "paper", "orient_mat": "mean", "fused": "gn"}
 FUSED_VARIANTS = ("gn",)
 
 
@@ -57,8 +58,7 @@ class EngineOptions:
     Attributes:
         methods: which of ``pos``, ``orient_x``, ``orient_mat``, ``fused`` to compute.
         variants: per method, ``paper``/``projected`` (vector methods),
-            ``mean``/``rotavg``/``median``/``weighted`` (orient_mat; default ``weighted``, the paper's ``mean`` with
-            ``--paper``) or ``gn`` (fused: robust
+            ``mean``/``rotavg``/``median`` (orient_mat) or ``gn`` (fused: robust
             Gauss–Newton, :mod:`tensorhand.fused`).
         zero: ``"rest"`` (default: median over each series' first well-measured
             frames, :func:`tensorhand.rest.rest_reference`), ``"first"`` (the
@@ -83,6 +83,9 @@ class EngineOptions:
             5-camera, 40-marker session).
         offset_frames: at most this many evenly spaced frames estimate the
             markers' offsets on their segments (fixed per session).
+        segment_frame: the fused method's segment frame: ``"proximal"`` (SPEC §2: the proximal marker's)
+            or ``"midpoint"`` (the geodesic midpoint of both markers' frames: their mounting errors
+            average, :mod:`tensorhand.segment_frame`).
     """
 
     methods: Sequence[str] = METHODS
@@ -100,6 +103,7 @@ class EngineOptions:
     fused_huber_px: float = 1.0
     fused_chunk_frames: int = 256
     offset_frames: int = 512
+    segment_frame: str = "proximal"
 
     def variant(self, method: str) -> str:
         return self.variants.get(method, DEFAULT_VARIANTS[method])
@@ -148,6 +152,7 @@ class SessionTensors:
     undistort_iters: int = 20
     fused: FU.FusedPoses | None = None
     screened: dict[str, Any] = field(default_factory=dict)
+    fused_offsets: tuple[torch.Tensor, torch.Tensor] | None = None  # (R_off, t_off) behind ``fused``
     _dense: PoseSolutions | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
@@ -379,11 +384,15 @@ def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOption
     # fused first: with zero="rest" its resting rotation also zeroes orient_mat (as a rotation, in the kernel)
     J_ref = None
     if "fused" in options.methods:
-        ang, ncam["fused"], J_fused = fused_angles(st, idx, options)
+        ang, ncam["fused"], J_fused, D = fused_angles(st, idx, options)
         if options.zero == "rest":  # relative rotation to rest (tensorhand.rest)
             out["fused"], rest["fused"] = rest_relative_rotations(J_fused, ncam["fused"], float(idx.handedness_sign))
             zeros["fused"] = rest["fused"].first
             J_ref = rest["fused"].rotation
+            if D is not None:  # orient_mat's joint rotations are between the proximal markers' frames
+                dev = J_ref.device
+                J_ref = SF.joint_rotation_to_proximal(J_ref, D, torch.as_tensor(idx.joint_prox, device=dev),
+                                                      torch.as_tensor(idx.joint_dist, device=dev))
         else:
             out["fused"], zeros["fused"], info = zero_series(ang, ncam["fused"], options.zero)
             if info is not None:
@@ -568,9 +577,11 @@ _UNDISTORT_KERNEL = CompiledOrEager(undistort_to_normalized, "the fused method's
 
 
 def fused_angles(st: SessionTensors, idx: LayoutIndices,
-                 options: EngineOptions) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                 options: EngineOptions) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Absolute angles (F, J, 3) degrees, n_cameras (F, J) and joint rotations ``R_seg_prxᵀ R_seg_dis``
-    (F, J, 3, 3; NaN where not measured) of the fused method, in chunks of frames."""
+    (F, J, 3, 3; NaN where not measured) of the fused method, in chunks of frames, in the segment frame of
+    ``options.segment_frame``; fourth, that frame's correction ``D`` (S, 3, 3) of the proximal marker's frame
+    (:func:`tensorhand.segment_frame.midpoint_correction`), None for ``"proximal"``."""
     dev = st.choice.device
     F = st.choice.shape[0]
     jp, jd = torch.as_tensor(idx.joint_prox, device=dev), torch.as_tensor(idx.joint_dist, device=dev)
@@ -578,17 +589,22 @@ def fused_angles(st: SessionTensors, idx: LayoutIndices,
     step = max(1, options.fused_chunk_frames)
     # many small ops per chunk: on the CPU one torch thread (several stall on a busy machine, see pose._one_thread)
     with _one_thread(dev.type == "cpu"):
-        if st.fused is None:
+        if st.fused is None or (SF.check_segment_frame(options.segment_frame) == "midpoint"
+                                and st.fused_offsets is None):
             R_off, t_off, _ = segment_offsets(st, idx, options.offset_frames, options.chunk_frames,
                                               options.fused_iters, options.fused_huber_px, options.compile)
+        else:
+            R_off, t_off = st.fused_offsets if st.fused_offsets is not None else (None, None)
+        D = SF.midpoint_correction(R_off) if options.segment_frame == "midpoint" else None
         for f0 in range(0, F, step):  # chunks bound the memory of the per-corner temporaries
             if st.fused is not None:  # fitted by select_from_fused for this selection
                 fp = st.fused.slice(f0, min(F, f0 + step))
             else:
                 fp = fused_poses(st, idx, (R_off, t_off), f0, min(F, f0 + step), options.fused_iters,
                                  options.fused_huber_px, options.compile)
-            a, n = FU.fused_joint_angles(fp.R, fp.n_cameras, jp, jd, float(idx.handedness_sign))
-            Jr = fp.R[:, jp].transpose(-1, -2) @ fp.R[:, jd]
+            R_seg = fp.R if D is None else SF.apply_segment_frame(fp.R, D)
+            a, n = FU.fused_joint_angles(R_seg, fp.n_cameras, jp, jd, float(idx.handedness_sign))
+            Jr = R_seg[:, jp].transpose(-1, -2) @ R_seg[:, jd]
             angs.append(a)
             ns.append(n)
             Js.append(torch.where(torch.isfinite(a).all(-1)[..., None, None], Jr, torch.full_like(Jr, float("nan"))))
@@ -596,8 +612,8 @@ def fused_angles(st: SessionTensors, idx: LayoutIndices,
         J = len(idx.joint_prox)
         return (torch.empty((0, J, 3), dtype=torch.float64, device=dev),
                 torch.empty((0, J), dtype=torch.long, device=dev),
-                torch.empty((0, J, 3, 3), dtype=torch.float64, device=dev))
-    return torch.cat(angs), torch.cat(ns), torch.cat(Js)
+                torch.empty((0, J, 3, 3), dtype=torch.float64, device=dev), D)
+    return torch.cat(angs), torch.cat(ns), torch.cat(Js), D
 
 
 def select_from_fused(st: SessionTensors, idx: LayoutIndices, options: EngineOptions,
@@ -659,7 +675,8 @@ def select_from_fused(st: SessionTensors, idx: LayoutIndices, options: EngineOpt
     choice, it = select_along_time(st.normals, st.visible, choice, delta=options.delta)
     decided_by = torch.where((choice >= 0) & (decided_by == STAGE_NONE), STAGE_TIME, decided_by).to(torch.int8)
     return replace(st, choice=choice, decided_by=decided_by, alg2_iterations=st.alg2_iterations + it,
-                   fused=FU.FusedPoses.cat(kept) if keep_poses and kept else None)
+                   fused=FU.FusedPoses.cat(kept) if keep_poses and kept else None,
+                   fused_offsets=(R_off, t_off) if keep_poses and kept else None)
 
 
 def _hypothesis_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Tensor, torch.Tensor],
@@ -740,8 +757,7 @@ def _angles_block(Rpk: torch.Tensor, tpk: torch.Tensor, slot: torch.Tensor, choi
             Xm, n = A.mean_x_axes(Rp, decp & regm, R_cam)
             out[method] = (A.orient_x_angles(Xm, ai, variant), vector_ncam(n))
         else:
-            tps = tpk[slot[:, :, sp], u[:, :, sp]] if variant == "weighted" else None  # (f, C, S, 3) weights' t
-            out[method] = A.orient_mat_angles(Rp, decp, ai, variant, J_ref, tps)
+            out[method] = A.orient_mat_angles(Rp, decp, ai, variant, J_ref)
     return out
 
 
@@ -825,6 +841,7 @@ def run_engine(
         if m not in METHODS or v not in allowed:
             raise InputError(f"unknown variant {m}={v}; variants: pos/orient_x {A.VECTOR_VARIANTS}, "
                              f"orient_mat {A.ORIENT_MAT_VARIANTS}, fused {FUSED_VARIANTS}")
+    SF.check_segment_frame(opt.segment_frame)
     st, msgs = prepare(det, rig, layout, opt, source)
     if opt.fused_selection:
         st = select_from_fused(st, layout.indices(st.marker_ids), opt, keep_poses="fused" in opt.methods)
@@ -842,6 +859,8 @@ def run_engine(
     if opt.zero == "rest" and {"fused", "orient_mat"} <= set(opt.methods):
         # orient_mat: yzx(J_restᵀ J) per camera, J_rest the fused resting rotation (_zero_on_fused_rest)
         report["zero"]["orient_mat"] = "rotation relative to the fused resting rotation"
+    if "fused" in opt.methods:
+        report["fused_segment_frame"] = opt.segment_frame
     if rest:
         report["rest"] = _rest_report(rest, layout)
     report["screened"] = st.screened

@@ -106,6 +106,9 @@ def add_engine_options(p: argparse.ArgumentParser, layout: bool = True, chunks: 
                         "methods and variants, first-frame zero" + (
                             "; with process also OpenCV sub-pixel corners, the closed-form rig (no bundle "
                             "adjustment) and whole-frame sync offsets" if not layout else ""))
+    p.add_argument("--segment-frame", choices=("proximal", "midpoint"), default=None,
+                   help="fused segment frame: the proximal marker's (SPEC §2; the default with --paper) or the "
+                        "midpoint of both markers' frames (their mounting errors average); default: the engine's")
     p.add_argument("--overrides", type=Path, help="manual-override CSV: camera,marker,first_frame,last_frame,u")
     p.add_argument("--delta", type=int_range(1), default=15,
                    help="Algorithm 2 half window in frames (default 15)")
@@ -150,6 +153,8 @@ def engine_options(args: argparse.Namespace, progress: bool = True, chunks: bool
     except argparse.ArgumentTypeError as e:
         raise InputError(f"--zero: {e}") from None
     extra = {"chunk_frames": args.chunk_frames} if chunks else {}
+    sf = getattr(args, "segment_frame", None) or ("proximal" if paper else None)
+    extra.update({"segment_frame": sf} if sf else {})
     return EngineOptions(
         methods=methods, variants=variants, zero=zero, fused_selection=not paper,
         overrides=_overrides(args.overrides, det) if args.overrides else (), delta=args.delta,

@@ -26,8 +26,8 @@ import pandas as pd
 from .._checks import check_shape
 from ..layout import DOFS
 
-__all__ = ["angle_arrays", "relative_truth", "marker_truth_key", "error_stats", "rig_errors", "true_corners",
-           "corner_errors", "sync_errors", "undecided_fraction", "evaluate_process_output"]
+__all__ = ["angle_arrays", "relative_truth", "marker_truth_key", "true_segment_frames", "error_stats", "rig_errors",
+           "true_corners", "corner_errors", "sync_errors", "undecided_fraction", "evaluate_process_output"]
 
 
 def angle_arrays(df: pd.DataFrame, joint_names: list[str], n_frames: int) -> dict[tuple[str, str], np.ndarray]:
@@ -85,6 +85,40 @@ def marker_truth_key(method: str, variant: str, truth_keys) -> str:
     """
     k = f"angles_{method}_{variant}"
     return k if k in truth_keys else "angles_orient_mat"
+
+
+def true_segment_frames(R_marker: np.ndarray, seg_prox: np.ndarray, seg_dist: np.ndarray,
+                        segment_frame: str = "proximal") -> np.ndarray:
+    """The true marker rotations with each segment's proximal marker replaced by the segment frame's definition.
+
+    ``proximal`` (SPEC §2) leaves them as they are; ``midpoint`` (:mod:`tensorhand.segment_frame`) turns each
+    segment's proximal marker rotation into the geodesic midpoint of its two markers' true rotations,
+    ``R_p exp(½ log(R_pᵀ R_d))`` (the bundled layouts glue both markers parallel), computed here with SciPy's
+    rotation vectors, independently of the engine's quaternion form.
+
+    Args:
+        R_marker: (F, M, 3, 3) true marker → common frame rotations.
+        seg_prox, seg_dist: int (S,) each segment's marker slots.
+
+    Returns:
+        (F, M, 3, 3) float64, the rows ``seg_prox`` replaced (a copy).
+    """
+    from scipy.spatial.transform import Rotation
+
+    check_shape(R_marker, "F M 3 3", "R_marker")
+    R = np.array(R_marker, np.float64)
+    if segment_frame == "proximal":
+        return R
+    if segment_frame != "midpoint":
+        raise ValueError(f"segment_frame: expected proximal or midpoint, got {segment_frame!r}")
+    sp, sd = np.asarray(seg_prox), np.asarray(seg_dist)
+    off = np.einsum("fsba,fsbc->fsac", R[:, sp], R[:, sd])  # R_pᵀ R_d
+    fin = np.isfinite(off).all((-1, -2))
+    rv = np.zeros(off.shape[:-1])
+    rv[fin] = Rotation.from_matrix(off[fin]).as_rotvec()
+    half = Rotation.from_rotvec(0.5 * rv.reshape(-1, 3)).as_matrix().reshape(off.shape)
+    R[:, sp] = R[:, sp] @ half
+    return R
 
 
 def _pad3(a: np.ndarray) -> np.ndarray:
@@ -315,7 +349,13 @@ def evaluate_process_output(out_dir: str | Path, render_dir: str | Path, head_on
 
             sc = info.get("sim_config", {})
             layout = layout or load_layout(sc.get("layout") or f"{sc.get('handedness', 'right')}_hand")
-            mt, key = rest_relative_truth(truth, layout, None), "R_marker (rotation relative to frame 0)"
+            tr, key = truth, "R_marker (rotation relative to frame 0)"
+            sf = sel.get("fused_segment_frame", "proximal") if m == "fused" else "proximal"
+            if sf != "proximal":  # the fused method's own segment frame on the true marker poses
+                ix = layout.indices([int(x) for x in truth["marker_ids"]])
+                tr = {**truth, "R_marker": true_segment_frames(truth["R_marker"], ix.seg_prox, ix.seg_dist, sf)}
+                key = f"R_marker, {sf} segment frames (rotation relative to frame 0)"
+            mt = rest_relative_truth(tr, layout, None)
         # bone_floor: the method's own definition on the TRUE marker poses against the bone truth
         # (what a perfect measurement of that definition would score against the bones)
         for tname, e, t in (("marker", est, mt), ("bone", est, bone), ("bone_floor", mt, bone)):
