@@ -9,6 +9,8 @@ stopping the run.
 from __future__ import annotations
 
 import json
+import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +20,7 @@ from ..errors import InputError
 from ..io.outputs import write_json
 from ..problems import Problems
 from ..video.detect import DetectorSettings
-from ..video.jobs import assemble_detections, detect_cameras
+from ..video.jobs import assemble_detections, detect_cameras, throughput_summary
 from ..video.intrinsics import Intrinsics, calibrate_from_video, load_intrinsics, save_intrinsics
 from ..video.media import probe_video
 from ..video.session import Session
@@ -177,12 +179,21 @@ def detector_settings(opt: ProcessOptions, dictionary: str) -> DetectorSettings:
 
 
 def detect_videos(kind: str, videos: dict[str, Path], offsets: dict[str, int], ids, dictionary: str,
-                  sess: Session, out: Path, opt: ProcessOptions, problems: Problems):
-    """Detections of ``ids`` in the synchronised ``videos`` (parallel, resumable under ``out/work/<kind>``)."""
+                  sess: Session, out: Path, opt: ProcessOptions, problems: Problems,
+                  throughput: dict | None = None):
+    """Detections of ``ids`` in the synchronised ``videos`` (parallel, resumable under ``out/work/<kind>``).
+
+    ``throughput``, if given, gets ``throughput[kind]``: frames/s of decoding and of decode +
+    detect per camera and in total (:func:`~tensorhand.video.jobs.throughput_summary`).
+    """
     settings = detector_settings(opt, dictionary)
     names = [n for n in sess.camera_names if n in videos and n in offsets]
+    timings: dict = {}
+    t0 = time.perf_counter()
     res = detect_cameras({n: videos[n] for n in names}, ids, out / "work" / kind, settings, opt.chunk_frames,
-                         opt.jobs, opt.progress, opt.max_new_chunks, desc=f"detect {kind}")
+                         opt.jobs, opt.progress, opt.max_new_chunks, desc=f"detect {kind}", timings=timings)
+    if throughput is not None:
+        throughput[kind] = throughput_summary(timings, time.perf_counter() - t0, opt.jobs or os.cpu_count() or 1)
     for n, (_, msgs) in res.items():
         for m in msgs:
             problems.add(f"detect-{kind}", n, m, videos[n])

@@ -212,6 +212,7 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
     t2 = time.perf_counter()
     det_b = None
     subframe: dict[str, Any] = {}
+    throughput: dict[str, Any] = {}
     if off_b:
         first = ref if ref in off_b else next(iter(off_b))  # the board spec against a few raw frames of one
         try:                                                   # camera (IDs, dictionary)
@@ -221,10 +222,11 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
                 raise InputError(f"{e}; --allow-partial goes on without the board stage") from None
             problems.add("board", first, str(e), str(board_videos[first]))
         det_b = detect_videos("board", board_videos, off_b, sess.board.marker_ids, sess.board.dictionary, sess,
-                              out, opt, problems)
+                              out, opt, problems, throughput)
         subframe["board"] = resample_subframe(det_b, rep_b, opt)
         save_detections(stage("board_detections.npz"), det_b)
-    det_h = detect_videos("hand", hand_videos, off_h, layout.marker_ids, sess.dictionary, sess, out, opt, problems)
+    det_h = detect_videos("hand", hand_videos, off_h, layout.marker_ids, sess.dictionary, sess, out, opt, problems,
+                          throughput)
     fatal = check_detections(
         det_h, layout.marker_ids, "the hand videos",
         hint=f"check `dictionary` in {sess.source} (now {sess.dictionary}: the hand markers must be printed from "
@@ -360,6 +362,7 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
         "detected_entries_per_camera": {n: int(vis[:, j].sum()) for j, n in enumerate(det_h.camera_names)},
         "problems": problems.as_dicts(), "suppressed_library_warnings": problems.suppressed,
         "partial": bool(outcome), "timings": timings, "files": files, "rig_check": rig_check,
+        "throughput": throughput,  # detection: frames/s of decoding vs decode + detect (video.jobs)
     }
     report["camera_table"] = camera_summary_table(
         det_h.camera_names, ref, intrinsics=intrinsics_table(intr),

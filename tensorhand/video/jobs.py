@@ -36,7 +36,8 @@ from ..io._atomic import atomic_path, write_text_atomic
 from .detect import DetectorSettings, detect_markers, make_detector
 from .media import DecodeStats, DecoderThreading, iter_gray_frames, prefetch, probe_decoder_threading, probe_video
 
-__all__ = ["detect_video", "detect_cameras", "assemble_detections", "DetectionInterrupted", "die_with_parent"]
+__all__ = ["detect_video", "detect_cameras", "assemble_detections", "DetectionInterrupted", "die_with_parent",
+           "throughput_summary"]
 
 
 class DetectionInterrupted(RuntimeError):
@@ -319,6 +320,38 @@ def _sum_timings(parts: list[dict]) -> dict:
         vals = sorted({str(p[k]) for p in parts if p.get(k)})
         out[k] = ",".join(vals) if vals else None
     return out
+
+
+def _rate(n: float, s: float) -> float | None:
+    return round(n / s, 2) if s > 0 else None
+
+
+def throughput_summary(timings: dict[str, dict], wall_s: float, workers: int) -> dict:
+    """Frames/s of each stage from :func:`detect_cameras`' ``timings`` (the ``throughput`` of process_report.json).
+
+    Per camera: ``decode_fps`` (frames / seconds the decoder thread was busy: decoding
+    alone, as fast as it ran beside detection), ``detect_fps`` (frames / seconds in
+    ``detect_markers``), ``decode_detect_fps`` (frames / the camera's worker wall seconds:
+    the pipeline) and ``decode_busy_fraction`` (decoder busy / worker wall: 1 when the
+    pipeline is bound by decoding). ``total``: the same over all cameras, with
+    ``decode_detect_fps`` = frames / the stage's wall seconds ``wall_s``, and ``workers``
+    (the worker processes asked for).
+    Frames detected in an earlier (resumed) run are not counted.
+    """
+    cams = {}
+    for n, t in timings.items():
+        cams[n] = {**t, "decode_fps": _rate(t["frames"], t["decode_busy_s"]),
+                   "detect_fps": _rate(t["frames"], t["detect_busy_s"]),
+                   "decode_detect_fps": _rate(t["frames"], t["worker_s"]),
+                   "decode_busy_fraction": _rate(t["decode_busy_s"], t["worker_s"])}
+    f = sum(t["frames"] for t in timings.values())
+    dec = sum(t["decode_busy_s"] for t in timings.values())
+    det = sum(t["detect_busy_s"] for t in timings.values())
+    wk = sum(t["worker_s"] for t in timings.values())
+    total = {"frames": f, "wall_s": round(wall_s, 3), "workers": int(workers),
+             "decode_fps_per_decoder": _rate(f, dec), "detect_fps_per_detector": _rate(f, det),
+             "decode_detect_fps": _rate(f, wall_s), "decode_busy_fraction": _rate(dec, wk)}
+    return {"cameras": cams, "total": total}
 
 
 def detect_cameras(
