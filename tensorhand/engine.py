@@ -444,10 +444,14 @@ def _zero_on_fused_rest(angles: torch.Tensor, n_cameras: torch.Tensor,
     return angles - torch.where(have, torch.zeros_like(own.value_deg), own.value_deg)[None], info.first, info
 
 
-def _selected_block(st: SessionTensors, f0: int, f1: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """As :func:`selected` for frames f0…f1−1, with the packed rows of those frames only (bounded memory)."""
-    choice = st.choice[f0:f1]
-    slot = st.packed.slots(f0, f1)
+def _selected_block(st: SessionTensors, f0: int, f1: int, choice: torch.Tensor | None = None,
+                    slot: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """As :func:`selected` for frames f0…f1−1, with the packed rows of those frames only (bounded memory).
+
+    ``choice``, ``slot``: (n, C, k) the entries' choices (default ``st.choice[f0:f1]``) and packed rows
+    (default ``st.packed.slots(f0, f1)``), camera second; the results are shaped like them."""
+    choice = st.choice[f0:f1] if choice is None else choice
+    slot = st.packed.slots(f0, f1) if slot is None else slot
     R, t = _gather_selected(st.packed, slot, choice)
     decided = choice >= 0
     R = torch.where(decided[..., None, None], R, float("nan"))
@@ -511,10 +515,15 @@ def segment_offsets(st: SessionTensors, idx: LayoutIndices, max_frames: int = 10
 
 def _fit_segments(st: SessionTensors, prox: torch.Tensor, dist: torch.Tensor | None,
                   offsets: tuple[torch.Tensor, torch.Tensor] | None, f0: int, f1: int, iters: int, huber_px: float,
-                  compile: bool, only: torch.Tensor | None = None) -> FU.FusedPoses:
+                  compile: bool, only: torch.Tensor | None = None,
+                  choice: torch.Tensor | None = None) -> FU.FusedPoses:
     """Rigid poses (f, S) of marker sets: each segment's markers ``prox`` (S,) and ``dist`` (S,) slots with the
     offsets, or the markers ``prox`` alone (``dist`` None: single-marker multi-view fits). ``only``: bool (f, S),
-    fit just these problems (the others get no observations: NaN, not ok)."""
+    fit just these problems (the others get no observations: NaN, not ok). ``choice``: int8 (f, C, M) the
+    choices to start from (default ``st.choice[f0:f1]``).
+
+    Everything per problem — the starting poses, the fit — runs on the problems with observations only,
+    gathered from the chunk (a two-hypothesis refit has a few of a chunk's thousands)."""
     if st.K is None or st.dist is None:
         raise InputError("the session tensors carry no intrinsics (K, dist): build them with prepare()")
     S = prox.shape[0]
@@ -526,7 +535,8 @@ def _fit_segments(st: SessionTensors, prox: torch.Tensor, dist: torch.Tensor | N
     else:
         both = torch.stack([prox, dist], 1)  # (S, 2)
         R_off, t_off = offsets
-    R, t, dec = _selected_block(st, f0, f1)
+    choice = st.choice[f0:f1] if choice is None else choice
+    slots = st.packed.slots(f0, f1)
     vis = st.visible[f0:f1]
     reg = st.registered[None, :, None]
     seen = (vis & reg)[:, :, both]  # (f, C, S, 2)
@@ -534,43 +544,48 @@ def _fit_segments(st: SessionTensors, prox: torch.Tensor, dist: torch.Tensor | N
         seen = seen & torch.tensor([True, False], device=dev)
     if only is not None:
         seen = seen & only[:, None, :, None]
-    ok = seen & dec[:, :, both]
-    R0, t0 = FU.initial_segment_poses(R[:, :, both], t[:, :, both], ok, R_off, t_off, st.R_cam, st.T_cam)
-    f = vis.shape[0]
+    f, C = vis.shape[0], vis.shape[1]
     # the observations: (frame, camera, segment, marker) seen by a registered camera
     fi, ci, si, ki = seen.nonzero(as_tuple=True)
+    # only the problems with observations enter the fit (all of a chunk's per-problem work — starting poses,
+    # solves, eigenvalues — would otherwise run for (frame, segment) pairs nobody sees, or that ``only`` leaves
+    # out): their (frame, segment) pf, ps, and the (P, C, 2) entries of their markers in every camera
+    pid = fi * S + si
+    has = torch.zeros(f * S, dtype=torch.bool, device=dev).index_fill_(0, pid, True)
+    rank = torch.cumsum(has, 0) - 1
+    pf, ps = has.view(f, S).nonzero(as_tuple=True)
+    e_f, e_c, e_m = pf[:, None, None], torch.arange(C, device=dev)[None, :, None], both[ps][:, None, :]
+    R, t, dec = _selected_block(st, f0, f1, choice[e_f, e_c, e_m], slots[e_f, e_c, e_m])  # (P, C, 2, …)
+    ok = seen[e_f, e_c, ps[:, None, None], torch.arange(2, device=dev)] & dec  # (P, C, 2)
+    tr = lambda x: x.transpose(0, 1)[None]  # noqa: E731  (P, C, …) → (1, C, P, …): P problems as segments
+    R0, t0 = FU.initial_segment_poses(tr(R), tr(t), tr(ok), R_off[ps], t_off[ps], st.R_cam, st.T_cam)
     if st.packed.xy is not None:  # the corners the poses were solved from, undistorted once by prepare()
-        xy = st.packed.xy[st.packed.slots(f0, f1)[fi, ci, both[si, ki]]].to(dt)  # (G, 4, 2)
+        xy = st.packed.xy[slots[fi, ci, both[si, ki]]].to(dt)  # (G, 4, 2)
     else:
         c = st.corners[f0:f1][fi, ci, both[si, ki]].to(dt)  # (G, 4, 2) raw pixels
         xy = (_UNDISTORT_KERNEL if compile else undistort_to_normalized)(c, st.K[ci], st.dist[ci],
                                                                           st.undistort_iters)
     X = FU.segment_points(R_off, t_off, st.marker_size_mm, st.size_factor)
     focal = torch.stack([st.K[:, 0, 0], st.K[:, 1, 1]], -1)
-    # only the problems with observations enter the fit (all of a chunk's per-problem work — solves,
-    # eigenvalues — would otherwise run for (frame, segment) pairs nobody sees, or that ``only`` leaves out)
-    pid = fi * S + si
-    has = torch.zeros(f * S, dtype=torch.bool, device=dev).index_fill_(0, pid, True)
-    rank = torch.cumsum(has, 0) - 1
-    fp = FU.fuse_segment_poses(xy, rank[pid], ci, ki, X, st.R_cam, st.T_cam, focal, R0.reshape(f * S, 3, 3)[has],
-                               t0.reshape(f * S, 3)[has], iters=iters, huber_px=huber_px, compile=compile,
-                               segment=si)
+    fp = FU.fuse_segment_poses(xy, rank[pid], ci, ki, X, st.R_cam, st.T_cam, focal, R0[0], t0[0], iters=iters,
+                               huber_px=huber_px, compile=compile, segment=si)
     return FU.FusedPoses.scatter(fp, has).reshape(f, S)
 
 
 def fused_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Tensor, torch.Tensor],
                 f0: int, f1: int, iters: int = 3, huber_px: float = 1.0, compile: bool = False,
-                only: torch.Tensor | None = None) -> FU.FusedPoses:
+                only: torch.Tensor | None = None, choice: torch.Tensor | None = None) -> FU.FusedPoses:
     """Fused segment poses (:func:`tensorhand.fused.fuse_segment_poses`) of frames f0…f1−1, (f, S).
 
     Inputs: the raw corners of each segment's two markers in every registered camera (undistorted here, with
     the session's intrinsics), the selected IPPE solutions as the starting point, the rig, and the markers'
     offsets on their segments (:func:`segment_offsets`). Cameras without extrinsics do not contribute.
-    ``only``: bool (f, S), fit just these (frame, segment) problems.
+    ``only``: bool (f, S), fit just these (frame, segment) problems; ``choice``: int8 (f, C, M) the choices to
+    start from (default ``st.choice[f0:f1]``).
     """
     dev = st.choice.device
     return _fit_segments(st, torch.as_tensor(idx.seg_prox, device=dev), torch.as_tensor(idx.seg_dist, device=dev),
-                         offsets, f0, f1, iters, huber_px, compile, only)
+                         offsets, f0, f1, iters, huber_px, compile, only, choice)
 
 
 _UNDISTORT_KERNEL = CompiledOrEager(undistort_to_normalized, "the fused method's undistortion")
@@ -692,10 +707,11 @@ def _hypothesis_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[tor
     both solutions reproject its four corners about equally — the IPPE ambiguity itself; ``ok`` False).
     """
     fits = []
+    ch0, und0 = st.choice[f0:f1], und[f0:f1]  # the chunk's frames only (a whole-session copy per chunk: O(F²))
     for v in (0, 1):
-        ch = torch.where(und, torch.full_like(st.choice, v), st.choice)
-        fits.append(fused_poses(replace(st, choice=ch), idx, offsets, f0, f1, options.fused_iters,
-                                options.fused_huber_px, options.compile, only=lost))
+        ch = torch.where(und0, torch.full_like(ch0, v), ch0)
+        fits.append(fused_poses(st, idx, offsets, f0, f1, options.fused_iters, options.fused_huber_px,
+                                options.compile, only=lost, choice=ch))
     a, b = fits
     ra = torch.where(a.ok, a.rms_px, torch.full_like(a.rms_px, float("inf")))
     rb = torch.where(b.ok, b.rms_px, torch.full_like(b.rms_px, float("inf")))

@@ -122,7 +122,12 @@ def rest_reference(
     frames = torch.arange(F, device=A.device)[:, None]
     cand = mask & (frames >= first[None]) & (frames < first[None] + span)
     used = cand & (torch.cumsum(cand.to(torch.int32), 0) <= window)
-    masked = torch.where(used, A, torch.full_like(A, float("nan")))
+    # the medians over the span frames from each series' first (``used`` lies there), not over all F frames
+    # (a median along a whole session is a sort of it); frames past the end are masked, not repeated
+    k = first.clamp(min=0)[None] + torch.arange(span, device=A.device)[:, None]  # (span, S)
+    inside = k < F
+    k = k.clamp(max=F - 1)
+    masked = torch.where(used.gather(0, k) & inside, A.gather(0, k), torch.full_like(A[:1], float("nan")))
     ref = masked.nanmedian(0).values
     spread = (masked - ref[None]).abs().nanmedian(0).values
     last = torch.where(has_any, torch.where(used, frames, torch.full_like(frames, -1)).amax(0), none)
