@@ -21,6 +21,7 @@ from __future__ import annotations
 import concurrent.futures
 import logging
 import os
+import socket
 import threading
 from collections import deque
 from typing import Any, Callable, TypeVar
@@ -39,6 +40,23 @@ def _import_ray():
     except ImportError:
         raise InputError("option --backend ray: Ray is not installed; pip install tensorhand[ray]") from None
     return ray
+
+
+def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
+    """Raises InputError unless ``HOST:PORT`` (or ``ray://HOST:PORT``) accepts a TCP connection.
+
+    Ray itself keeps retrying an unreachable head node for minutes; ``auto``
+    and other forms are left to Ray.
+    """
+    rest = address.split("://", 1)[1] if "://" in address else address
+    host, sep, port = rest.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        raise InputError(f"option --address {address}: no Ray head node answers there ({e}); "
+                         "start one with `ray start --head` or give its HOST:PORT") from None
 
 
 def _call(fn: Callable[..., R], args: tuple) -> R:
@@ -95,6 +113,7 @@ class RayBackend:
                 n = int(workers) if workers is not None else max(1, os.cpu_count() or 1)
                 kw.update(num_cpus=n, include_dashboard=False, object_store_memory=OBJECT_STORE_BYTES)
             else:
+                _check_reachable(address)
                 kw.update(address=address, logging_level=logging.WARNING)
             try:
                 ray.init(**kw)

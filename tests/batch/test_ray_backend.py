@@ -12,7 +12,7 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from tensorhand.batch.backends import Backend, make_backend  # noqa: E402
-from tensorhand.batch.ray_backend import RayBackend  # noqa: E402
+from tensorhand.batch.ray_backend import RayBackend, _check_reachable  # noqa: E402
 from tensorhand.errors import InputError, ShapeError  # noqa: E402
 from tensorhand.problems import OutcomeError, Problem  # noqa: E402
 
@@ -143,3 +143,75 @@ def test_ray_missing_is_an_input_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
     with pytest.raises(InputError, match=r"pip install tensorhand\[ray\]"):
         make_backend("ray", 1, None)
+
+
+def test_unreachable_address_is_an_input_error():
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    for address in (f"127.0.0.1:{port}", f"ray://127.0.0.1:{port}"):
+        with pytest.raises(InputError, match=f"--address {address}: no Ray head node"):
+            _check_reachable(address)  # what RayBackend(w, address) does before ray.init
+
+
+# ---- a study on Ray and on the local pool: the same outputs -------------------------------------------------
+
+#: The study's shared process options (as in tests/batch/test_batch.py).
+STUDY_DEFAULTS = {"no-refine": True, "plots": False, "report": False, "chunk_frames": 8}
+#: Study-report keys that legitimately differ between two runs (timings, the output folder).
+_RUN_KEYS = ("out", "stage_wall_s", "batch_detection_s", "batch_session_s")
+
+
+@pytest.fixture(scope="module")
+def sessions(tmp_path_factory):
+    """Two rendered sessions (24 hand / 24 board frames, seeds 5 and 6) and a broken one (its reference camera's hand
+    video replaced by a few bytes that are not a video)."""
+    import shutil
+
+    import yaml
+
+    from tensorhand.synth.rendered import RenderConfig, render_session
+
+    root = tmp_path_factory.mktemp("ray_study")
+    for name, seed in (("s5", 5), ("s6", 6)):
+        render_session(root / name, render=RenderConfig(n_frames=24, board_frames=24, seed=seed))
+    shutil.copytree(root / "s5", root / "bad")
+    doc = yaml.safe_load((root / "bad" / "session.yaml").read_text())
+    (root / "bad" / doc["cameras"][doc["reference_camera"]]["hand_video"]).write_bytes(b"not a video")
+    return [root / n / "session.yaml" for n in ("s5", "s6", "bad")]
+
+
+def _rows(out) -> dict:
+    rows = json.loads((out / "study_report.json").read_text())
+    rows = rows["sessions"] if isinstance(rows, dict) else rows
+    return {r["session"]: {k: (v.replace(str(out), "<out>") if isinstance(v, str) else v) for k, v in r.items()
+                           if k not in _RUN_KEYS and not k.startswith("wall_")} for r in rows}
+
+
+@pytest.mark.slow  # two studies of three small rendered sessions (~2 min on 2 loaded cores)
+def test_study_on_ray_equals_local(backend, sessions, tmp_path):
+    import pandas as pd
+
+    from tensorhand.batch import LocalBackend, load_study, run_study, study_from_paths
+
+    study = study_from_paths(sessions, STUDY_DEFAULTS)
+    on_ray = run_study(study, tmp_path / "ray", backend, quiet=True)
+    local = LocalBackend(2)
+    try:
+        on_local = run_study(study, tmp_path / "local", local, quiet=True)
+    finally:
+        local.shutdown()
+    for res in (on_ray, on_local):
+        assert {s.name: s.status for s in res.sessions} == {"s5": "done", "s6": "done", "bad": "failed"}
+        assert sum(s.detection_tasks for s in res.sessions) > 2  # the detection ran as tasks
+    for name in ("s5", "s6"):
+        a = pd.read_parquet(tmp_path / "ray" / name / "angles.parquet")
+        b = pd.read_parquet(tmp_path / "local" / name / "angles.parquet")
+        assert a["angle_deg"].notna().any()
+        pd.testing.assert_frame_equal(a, b)
+    pd.testing.assert_frame_equal(load_study(tmp_path / "ray"), load_study(tmp_path / "local"))
+    ray_rows, local_rows = _rows(tmp_path / "ray"), _rows(tmp_path / "local")
+    assert ray_rows == local_rows
+    assert ray_rows["bad"]["reason"]  # the broken session says why, on both backends
