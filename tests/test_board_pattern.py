@@ -11,8 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-from tensorhand.board import (BoardSpec, check_board_images, check_board_video, detect_board_pattern,
-                              layout_residual_px)
+from tensorhand.board import BoardSpec
+from tensorhand.board_pattern import detect_board_pattern, layout_residual_px
+from tensorhand.video.board_check import check_board_images, check_board_video
 from tensorhand.errors import InputError
 from tensorhand.synth.render import (DistortionMap, RenderCamera, background_texture, board_quad, board_texture,
                                      render_view, write_video)

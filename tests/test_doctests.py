@@ -15,6 +15,7 @@ MODULES = [
     "tensorhand.geometry.square",
     "tensorhand.geometry.camera_graph",
     "tensorhand.geometry.camera",
+    "tensorhand.geometry.planar",
     "tensorhand.pose",
     "tensorhand.angles",
     "tensorhand.intercalib",

@@ -26,13 +26,17 @@ UNITS = {
     # stages: maths (pure tensor code), video (media, sync, detection), ba (bundle adjustment)
     "geometry": "maths", "pose": "maths", "selection": "maths", "angles": "maths", "intercalib": "maths",
     "screen": "maths", "rest": "maths", "fused": "maths", "rigcheck": "maths", "filtering": "maths",
-    "compare": "maths", "rig_tensors": "maths", "_compile": "maths",
+    "compare": "maths", "rig_tensors": "maths", "_compile": "maths", "registration": "maths", "rig_resection": "maths",
+    "board_pattern": "maths", "segment_frame": "maths",
     "video": "video",
     "ba": "ba",
     # pipeline: detections/videos → rig and angles, and what is built on whole runs
     "pipeline": "pipeline", "engine": "pipeline", "synth": "pipeline", "testing": "pipeline",
     "report": "pipeline", "export": "pipeline",
     "cli": "cli", "__main__": "cli",
+    # batch: studies of many sessions, each a ``process`` run with its command-line options (parsed by
+    # cli.process's own parser), so it sits with the command line
+    "batch": "cli",
 }
 GROUP_LAYER = {"io": "io", "maths": "stage", "video": "stage", "ba": "stage", "pipeline": "pipeline", "cli": "cli"}
 #: within the stage layer: video/ uses no maths of the other stages and no ba; maths uses neither
@@ -40,23 +44,10 @@ GROUP_LAYER = {"io": "io", "maths": "stage", "video": "stage", "ba": "stage", "p
 STAGE_MAY_IMPORT = {"maths": {"maths"}, "video": {"video"}, "ba": {"ba", "maths"}}
 
 #: imports that break the rules today, each with the reason and who is to fix it (keep this short;
-#: an entry that no longer occurs fails the test, so the list cannot go stale)
-KNOWN = {
-    ("tensorhand.ba.api", "tensorhand.pipeline.calibration"):
-        "refine_board_session starts from calibrate_rig_from_board when the rig lacks extrinsics and reports "
-        "board_registration_residuals; the pipeline / cli refine should pass those in (ba/api.py: h4)",
-    ("tensorhand.board", "tensorhand.video.media"):
-        "check_board_video reads frames: belongs to video/ or pipeline/ (board.py: h3)",
-    ("tensorhand.board", "tensorhand.geometry.camera"):
-        "detect_board_pattern's undistortion: pattern detection is maths over detections, not a board record "
-        "(board.py: h3)",
-}
+#: an entry that no longer occurs fails the test, so the list cannot go stale). Empty: the rules hold.
+KNOWN: dict[tuple[str, str], str] = {}
 #: the same for cycles (sorted module lists)
-KNOWN_CYCLES = {
-    ("tensorhand.ba.api", "tensorhand.pipeline.calibration"):
-        "board_registration_residuals uses ba.api.planar_poses while ba.api calls it and calibrate_rig_from_board "
-        "(inherited from intercalib.py <-> ba/api.py); fix: planar_poses into geometry/ and the start rig passed in",
-}
+KNOWN_CYCLES: dict[tuple[str, ...], str] = {}
 
 
 def _module_name(path: Path, root: Path) -> str:

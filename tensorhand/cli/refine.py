@@ -8,7 +8,7 @@ Hand session::
 
     tensorhand refine --hand DETECTIONS.npz --rig RIG.json --out RIG_REFINED.json [--joint-limits]
 
-The refined rig is written only when :func:`tensorhand.ba.api.refinement_verdict` accepts it (the solver
+The refined rig is written only when :func:`tensorhand.ba.verdict.refinement_verdict` accepts it (the solver
 converged, the robust cost fell, no camera's reprojection RMS or registered-board residuals rose beyond
 noise); otherwise the reasons and the likely causes (legacy pattern, board spec, sync) are printed, no
 rig is written and the exit code is 2 — unless ``--force`` (written, exit 1). The before/after table is
@@ -64,7 +64,7 @@ def format_table(report: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from .. import ba
-    from ..ba.api import refinement_verdict
+    from ..ba.verdict import refinement_verdict
     from .intercalibrate import load_board
 
     rig = load_rig(args.rig)
@@ -85,10 +85,14 @@ def run(args: argparse.Namespace) -> int:
         else:
             if args.board_detections is None:
                 raise InputError("give BOARD_DETECTIONS (a board session) or --hand DETECTIONS")
+            from ..pipeline.calibration import board_start_rig
             det = load_detections(args.board_detections)
-            res = ba.refine_board_session(det, rig, load_board(args.board), refine_sizes=not args.keep_sizes,
+            board = load_board(args.board)
+            start, start_warnings = board_start_rig(det, rig, board)   # closed form where extrinsics lack
+            res = ba.refine_board_session(det, start, board, refine_sizes=not args.keep_sizes,
                                           loss=args.loss, loss_scale_px=args.loss_scale_px,
-                                          max_steps=args.max_steps, source=str(args.board_detections))
+                                          max_steps=args.max_steps, source=str(args.board_detections),
+                                          start_warnings=start_warnings)
     for w in caught:
         print(f"warning: {w.message}")
     for w in res.report["warnings"]:

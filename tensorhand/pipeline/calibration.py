@@ -4,7 +4,8 @@ Orchestration over :mod:`tensorhand.intercalib` (pure tensor maths): picks
 the board's markers out of the :class:`~tensorhand.io.Detections`, solves their
 poses at the board's true marker side, refuses detections that are not of
 this board, and writes the size factors and extrinsics into a new
-:class:`~tensorhand.io.Rig`. :func:`board_registration_residuals` measures a
+:class:`~tensorhand.io.Rig`. :func:`board_start_rig` gives a board bundle adjustment its start.
+:func:`board_registration_residuals` (re-exported from :mod:`tensorhand.registration`) measures a
 rig's extrinsics on whole-board poses.
 
 Convention: extrinsics map camera-j coordinates to the reference camera's,
@@ -26,10 +27,11 @@ from ..intercalib import (board_distance_spread, intercalibrate, marker_size_fac
 from ..io.detections import Detections
 from ..io.rig import CameraModel, Rig
 from ..pose import solve_marker_poses
+from ..registration import board_registration_residuals
 from ..rig_tensors import rig_tensors
 
-__all__ = ["calibrate_rig_from_board", "board_registration_residuals", "BOARD_MAX_DISTANCE_SPREAD",
-           "BOARD_FACTOR_RANGE"]
+__all__ = ["calibrate_rig_from_board", "board_start_rig", "board_registration_residuals",
+           "BOARD_MAX_DISTANCE_SPREAD", "BOARD_FACTOR_RANGE"]
 
 #: Median relative deviation of the distances between adjacent board markers (each camera's
 #: distances over their median) above which board detections are refused as not showing the
@@ -192,69 +194,23 @@ def calibrate_rig_from_board(
     return new, report
 
 
-def board_registration_residuals(det: Detections, rig: Rig, board: BoardSpec,
-                                 min_markers: int = 6) -> list[dict[str, float]]:
-    """Registration residuals of a rig from whole-board poses (a sharper Table 2).
+def board_start_rig(det: Detections, rig: Rig, board: BoardSpec, **kwargs: Any) -> tuple[Rig, list[str]]:
+    """The rig a board bundle adjustment starts from: ``rig`` itself, or its closed-form calibration.
 
-    Like :func:`registration_residuals`, but each camera's view of the board is
-    one planar pose fitted to the centres of all markers it sees (homography of
-    the undistorted marker centres against the board's true centres) instead of
-    one pose per marker: the centres (the intersection of the undistorted
-    corners' diagonals, exactly the projected centre of a square) do not depend
-    on the marker-size factor (a marker shrunk about its centre keeps it), and a pose from 6–40 points
-    spread over the board has a fraction of a single 9 mm marker's depth noise
-    and view-dependent bias, which the closed-form Kabsch fit absorbs into the
-    extrinsics. So these residuals measure the extrinsics themselves.
-
-    For every frame where camera j and the reference both have a board pose:
-    the mean distance (mm) between the board's marker centres mapped to the
-    reference by the two, and the angle (deg) between the two board rotations.
-
-    Args:
-        det: board detections; rig: extrinsics (cameras without get NaN rows).
-        board: the board (true spacing from ``spacing_mm``).
-        min_markers: markers a view needs for a board pose.
+    Where a camera of ``det`` other than the reference has no extrinsics,
+    :func:`calibrate_rig_from_board` (``kwargs`` passed on) gives every camera its
+    closed-form ones first; :func:`tensorhand.ba.api.refine_board_session` refines
+    only cameras that have extrinsics.
 
     Returns:
-        One dict per camera of ``det``: ``n`` frames, ``mean_mm``, ``sd_mm``,
-        ``mean_deg``, ``sd_deg`` (the reference: NaN).
+        ``(rig, warnings)``: the starting rig and what was done (empty when ``rig`` is used as it is),
+        for ``refine_board_session(..., start_warnings=warnings)``.
     """
-    from ..ba.api import planar_poses
-    from ..geometry.camera import undistort_to_normalized
-
-    ids = board.marker_ids
-    slot = {int(m): i for i, m in enumerate(det.marker_ids)}
-    keep = [k for k, m in enumerate(ids) if int(m) in slot]
-    names = list(det.camera_names)
-    rt = rig_tensors(rig, names, source="rig")
-    corners = np.asarray(det.corners, np.float64)[:, :, [slot[int(ids[k])] for k in keep]]
-    F, C, M = corners.shape[:3]
-    px = torch.as_tensor(np.moveaxis(corners, 1, 0).reshape(C, -1, 2))
-    xy = undistort_to_normalized(px, rt.K.to(px.dtype), rt.dist.to(px.dtype)).numpy()
-    q = np.concatenate([xy.reshape(C, F, M, 4, 2), np.ones((C, F, M, 4, 1))], -1)
-    c3 = np.cross(np.cross(q[..., 0, :], q[..., 2, :]), np.cross(q[..., 1, :], q[..., 3, :]))
-    ctr = np.moveaxis(c3[..., :2] / c3[..., 2:], 0, 1)   # (F, C, M, 2): diagonals' intersection = projected centre
-    scale = board.true_spacing_mm / (2.0 * board.square_mm)
-    X = board.marker_centres()[keep] * scale                                # (M, 3), z = 0
-    vis = np.isfinite(ctr).all(-1)
-    R, t = planar_poses(ctr.reshape(F * C, M, 2), X[:, :2], vis.reshape(F * C, M).astype(np.float64))
-    ok = (vis.sum(-1) >= min_markers).reshape(-1) & np.isfinite(R).all((-1, -2)) & np.isfinite(t).all(-1)
-    R, t = R.reshape(F, C, 3, 3), t.reshape(F, C, 3)
-    ok = ok.reshape(F, C) & rt.has_extrinsics.numpy()[None, :]
-    Rr = np.einsum("cij,fcjk->fcik", rt.R.numpy(), np.nan_to_num(R))       # board → reference
-    P = np.einsum("fcij,mj->fcmi", Rr, X) + (np.einsum("cij,fcj->fci", rt.R.numpy(), np.nan_to_num(t))
-                                              - rt.T.numpy()[None])[:, :, None]
-    ref = rt.reference
-    both = ok & ok[:, ref:ref + 1]
-    d = np.linalg.norm(P - P[:, ref:ref + 1], axis=-1).mean(-1)            # (F, C)
-    tr = np.einsum("fcij,fij->fc", Rr, Rr[:, ref])
-    ang = np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
-    out = []
-    for j in range(C):
-        m = both[:, j] if j != ref else np.zeros(F, bool)
-        dj, aj = d[m, j], ang[m, j]
-        nan = float("nan")
-        out.append({"n": int(m.sum()), "mean_mm": float(dj.mean()) if dj.size else nan,
-                    "sd_mm": float(dj.std()) if dj.size else nan,
-                    "mean_deg": float(aj.mean()) if aj.size else nan, "sd_deg": float(aj.std()) if aj.size else nan})
-    return out
+    missing = [n for n in det.camera_names if n != rig.reference_camera and n in rig.cameras
+               and not rig.cameras[n].has_extrinsics]
+    if not missing:
+        return rig, []
+    new, report = calibrate_rig_from_board(det, rig, board, **kwargs)
+    # the cameras the closed form could not use come back in the report (returned, not warned)
+    return new, [f"cameras {missing} had no extrinsics: started from the closed-form calibration",
+                 *report["warnings"]]

@@ -59,7 +59,7 @@ from typing import Any
 
 import numpy as np
 
-from ..board import check_board_video, detect_board_pattern
+from ..board_pattern import detect_board_pattern
 from ..errors import InputError
 from ..io import CameraModel, Rig, save_detections, save_rig
 from ..io.outputs import PROCESS_FILES, OutputSet, describe_os_error, output_dir, write_json
@@ -67,6 +67,7 @@ from ..problems import (
     OutcomeError, Problem, Problems, check_angles, check_cameras_left, check_detections, check_registration,
     check_zero_window,
 )
+from ..video.board_check import check_board_video
 from ..video.intrinsics import intrinsics_coverage_warnings
 from ..video.media import probe_video
 from ..video.session import Session, load_session
