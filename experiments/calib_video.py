@@ -94,8 +94,9 @@ def rmse_vs_truth(df, truth, method):
 
 def coverage_experiment(out: Path | None) -> dict:
     from tensorhand.synth.render import RenderCamera, checkerboard_poses, project_truth
-    from tensorhand.video.intrinsics import (DISTORTION_MODELS, PROBE_NAMES, _probes, calibrate_views,
-                                             calibration_coverage, coverage_warning, model_error_px)
+    from tensorhand.video.intrinsics import (DISTORTION_MODELS, PROBE_NAMES, calibrate_views, calibration_coverage,
+                                             coverage_warning, model_error_px)
+    from tensorhand.video.intrinsics.coverage import _probes
 
     inner, sq = (9, 6), 20.0
     obj = np.array([[(i + 1) * sq, (j + 1) * sq, 0] for j in range(inner[1]) for i in range(inner[0])], float)
