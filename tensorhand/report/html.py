@@ -4,6 +4,12 @@ The page is self-contained: plotly's JavaScript is embedded once in the
 ``<head>`` (about 4.8 MB, the bulk of the file), no CDN, no web fonts, no
 MathJax, so it opens offline and can be mailed or archived with the results.
 Each section that has no data says "not available" and why.
+
+One module over the ~400 lines by choice: one private function per section of the
+page (summary, sync, intrinsics, rig, selection, markers, angles, problems), in
+page order, mirroring :mod:`tensorhand.report.gather`'s readers; a reader looking
+for how a section is drawn finds it here, next to the small table/figure helpers
+they all share.
 """
 
 from __future__ import annotations

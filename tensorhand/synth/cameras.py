@@ -156,7 +156,7 @@ def project_points(p_cam: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.nda
     """Project camera-frame points with the OpenCV 5-coefficient model.
 
     The same formula as ``cv2.projectPoints`` (tested against it), written in
-    NumPy because cv2's version is ~50× slower on millions of points.
+    NumPy because cv2's version is many times slower on millions of points.
 
     Args:
         p_cam: (N, 3) points in camera coordinates (mm), z > 0.

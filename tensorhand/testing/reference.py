@@ -10,6 +10,10 @@ engine can be checked against it (``tests/test_reference_match.py``) and timed
 against it (``experiments/bench_engine.py``). Explicit Python loops are the
 point here: it is slow (the README's Speed section has the figures) and not
 meant for real sessions.
+It is one long file on purpose (over the ~400 lines a module should keep to):
+the whole independent pipeline (poses, selection, angles) reads top to bottom
+in one place, and splitting it into modules would invite sharing them with the
+engine, which would end its independence.
 
 Pipeline, per visible (frame, camera, marker) entry (four finite corners):
 
@@ -606,8 +610,8 @@ def reference_angles(
                 for j, joint in enumerate(layout.joints):
                     mp = slot[segs[seg_i[joint.proximal]].proximal_marker]
                     md = slot[segs[seg_i[joint.distal]].proximal_marker]
-                    Js = [R_sel[f, c, mp].T @ R_sel[f, c, md]
-                          for c in range(C) if choice[f, c, mp] >= 0 and choice[f, c, md] >= 0]
+                    cs = [c for c in range(C) if choice[f, c, mp] >= 0 and choice[f, c, md] >= 0]
+                    Js = [R_sel[f, c, mp].T @ R_sel[f, c, md] for c in cs]
                     n[f, j] = len(Js)
                     if not Js:
                         continue
