@@ -660,6 +660,12 @@ def select_from_fused(st: SessionTensors, idx: LayoutIndices, options: EngineOpt
     step = max(1, options.fused_chunk_frames)
     frames_und = und.any(2).any(1)
     kept: list[FU.FusedPoses] = []
+    # each marker's segment and role (a marker both distal and proximal counts as distal), camera rotations
+    seg_of = torch.full((M,), -1, dtype=torch.long, device=dev)
+    is_dist = torch.zeros(M, dtype=torch.bool, device=dev)
+    seg_of[sp], seg_of[sd] = torch.arange(sp.shape[0], device=dev), torch.arange(sd.shape[0], device=dev)
+    is_dist[sd] = True
+    Rc_t = st.R_cam.transpose(-1, -2)  # (C, 3, 3) RCS → camera
     with _one_thread(dev.type == "cpu"):
         R_off, t_off, _ = segment_offsets(st, idx, options.offset_frames, options.chunk_frames, options.fused_iters,
                                           options.fused_huber_px, options.compile)
@@ -676,14 +682,15 @@ def select_from_fused(st: SessionTensors, idx: LayoutIndices, options: EngineOpt
             if keep_poses:
                 kept.append(fp)
             R_seg = torch.where(fp.ok[..., None, None], fp.R, torch.full_like(fp.R, float("nan")))  # (f, S, 3, 3)
-            Rc_t = st.R_cam.transpose(-1, -2)[None, :, None]  # (1, C, 1, 3, 3) RCS → camera
-            pred = torch.full((f1 - f0, C, M, 3, 3), float("nan"), dtype=torch.float64, device=dev)
-            pred[:, :, sp] = Rc_t @ R_seg[:, None]
-            pred[:, :, sd] = Rc_t @ (R_seg @ R_off)[:, None]
+            # each undecided entry's predicted rotation, RCS → camera: its segment's pose (distal: with the offset)
             fi, ci, mi = und[f0:f1].nonzero(as_tuple=True)
+            sk = seg_of[mi].clamp(min=0)
+            Rk = R_seg[fi, sk]  # (k, 3, 3)
+            Rk = torch.where(is_dist[mi][:, None, None], Rk @ R_off[sk], Rk)
+            pred = torch.where((seg_of[mi] >= 0)[:, None, None], Rc_t[ci] @ Rk, float("nan"))
             slot = st.packed.slots(f0, f1)[fi, ci, mi]
             R_sol = _packed_rows(st.packed)[0][slot.clamp(min=0)]  # (k, 2, 3, 3)
-            u = select_from_predicted(R_sol, pred[fi, ci, mi])
+            u = select_from_predicted(R_sol, pred)
             new = u >= 0
             choice[f0 + fi[new], ci[new], mi[new]] = u[new]
             decided_by[f0 + fi[new], ci[new], mi[new]] = STAGE_PREDICTED
