@@ -71,7 +71,18 @@ class BoardSpec:
 
     @property
     def true_spacing_mm(self) -> float:
+        """Spacing of adjacent markers as printed (mm): the caliper's ``spacing_mm``, else two squares."""
         return float(self.spacing_mm) if self.spacing_mm is not None else 2.0 * self.square_mm
+
+    @property
+    def true_scale(self) -> float:
+        """Printed over nominal size: :attr:`true_spacing_mm` over the nominal spacing (two squares)."""
+        return self.true_spacing_mm / (2.0 * self.square_mm)
+
+    @property
+    def true_marker_mm(self) -> float:
+        """Side of the printed markers (mm): ``marker_mm`` scaled as :attr:`true_scale` says."""
+        return self.marker_mm * self.true_spacing_mm / (2.0 * self.square_mm)
 
     def cv_board(self) -> "cv2.aruco.CharucoBoard":
         b = cv2.aruco.CharucoBoard((self.squares_x, self.squares_y), self.square_mm, self.marker_mm,

@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ._checks import check_shape
 from .board import BoardSpec
 from .geometry.camera import undistort_to_normalized
 from .geometry.planar import planar_poses
@@ -28,7 +29,33 @@ from .io.rig import Rig
 from .pose import solve_marker_poses
 from .rig_tensors import rig_tensors
 
-__all__ = ["registration_table", "board_registration_residuals"]
+__all__ = ["board_marker_poses", "registration_table", "board_registration_residuals"]
+
+
+def board_marker_poses(corners: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, board: BoardSpec
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each board marker's planar pose at the printed side, the solution the board's flatness picks.
+
+    :func:`tensorhand.pose.solve_marker_poses` at :attr:`BoardSpec.true_marker_mm`
+    (so a camera's apparent size shows as its size factor, SPEC §4.3), then of
+    the two IPPE solutions the one :func:`tensorhand.intercalib.select_board_solutions`
+    chooses (all markers of a view share the board's normal).
+
+    Args:
+        corners: (F, C, M, 4, 2) board-marker corners (px), NaN where not seen.
+        K: (C, 3, 3) camera matrices; dist: (C, D) distortion.
+        board: the board (its printed marker side).
+
+    Returns:
+        ``t`` (F, C, M, 3) marker → camera translations (mm), ``R`` (F, C, M, 3, 3) rotations, and
+        ``visible`` bool (F, C, M).
+    """
+    check_shape(corners, "F C M 4 2", "corners")
+    sol = solve_marker_poses(corners, K, dist, board.true_marker_mm)
+    u = select_board_solutions(sol.R, sol.visible)
+    t = torch.take_along_dim(sol.t, u[..., None, None], dim=3)[..., 0, :]
+    R = torch.take_along_dim(sol.R, u[..., None, None, None], dim=3)[..., 0, :, :]
+    return t, R, sol.visible
 
 
 def registration_table(det: Detections, rig: Rig, board: BoardSpec) -> list[dict[str, float]] | None:
@@ -43,13 +70,9 @@ def registration_table(det: Detections, rig: Rig, board: BoardSpec) -> list[dict
     slot = {int(m): i for i, m in enumerate(det.marker_ids)}
     keep = [slot[int(m)] for m in board.marker_ids if int(m) in slot]
     rt = rig_tensors(rig, names)
-    s_board = board.marker_mm * board.true_spacing_mm / (2.0 * board.square_mm)   # true printed side
-    sol = solve_marker_poses(torch.as_tensor(det.corners[:, :, keep]), rt.K, rt.dist, s_board)
-    u = select_board_solutions(sol.R, sol.visible)
-    t = torch.take_along_dim(sol.t, u[..., None, None], dim=3)[..., 0, :]
-    Rs = torch.take_along_dim(sol.R, u[..., None, None, None], dim=3)[..., 0, :, :]
+    t, Rs, visible = board_marker_poses(torch.as_tensor(det.corners[:, :, keep]), rt.K, rt.dist, board)
     pos = t * rt.size_factor[None, :, None, None]
-    return registration_residuals(pos, sol.visible, rt.R, rt.T, rt.reference, Rs)
+    return registration_residuals(pos, visible, rt.R, rt.T, rt.reference, Rs)
 
 
 def board_registration_residuals(det: Detections, rig: Rig, board: BoardSpec,
@@ -91,8 +114,7 @@ def board_registration_residuals(det: Detections, rig: Rig, board: BoardSpec,
     q = np.concatenate([xy.reshape(C, F, M, 4, 2), np.ones((C, F, M, 4, 1))], -1)
     c3 = np.cross(np.cross(q[..., 0, :], q[..., 2, :]), np.cross(q[..., 1, :], q[..., 3, :]))
     ctr = np.moveaxis(c3[..., :2] / c3[..., 2:], 0, 1)   # (F, C, M, 2): diagonals' intersection = projected centre
-    scale = board.true_spacing_mm / (2.0 * board.square_mm)
-    X = board.marker_centres()[keep] * scale                                # (M, 3), z = 0
+    X = board.marker_centres()[keep] * board.true_scale                               # (M, 3), z = 0
     vis = np.isfinite(ctr).all(-1)
     R, t = planar_poses(ctr.reshape(F * C, M, 2), X[:, :2], vis.reshape(F * C, M).astype(np.float64))
     ok = (vis.sum(-1) >= min_markers).reshape(-1) & np.isfinite(R).all((-1, -2)) & np.isfinite(t).all(-1)

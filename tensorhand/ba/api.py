@@ -83,7 +83,7 @@ def board_problem(det: Detections, rig: Rig, board: BoardSpec, *, refine_sizes: 
     check_shape(det.corners, "F C M 4 2", f"{source}: corners", {"C": C})
     corners = np.asarray(det.corners, np.float64)[:, :, [slot[int(bids[i])] for i in keep_b]]
     F, _, M = corners.shape[:3]
-    scale = board.true_spacing_mm / (2.0 * board.square_mm)
+    scale = board.true_scale
     G = board.marker_corners()[keep_b] * scale
     G = G - board.marker_corners().reshape(-1, 3).mean(0) * scale     # centroid of the full board
     s_true = board.marker_mm * scale

@@ -22,12 +22,10 @@ import torch
 
 from ..board import BoardSpec
 from ..errors import InputError
-from ..intercalib import (board_distance_spread, intercalibrate, marker_size_factors, registration_residuals,
-                          select_board_solutions)
+from ..intercalib import board_distance_spread, intercalibrate, marker_size_factors, registration_residuals
 from ..io.detections import Detections
 from ..io.rig import CameraModel, Rig
-from ..pose import solve_marker_poses
-from ..registration import board_registration_residuals
+from ..registration import board_marker_poses, board_registration_residuals
 from ..rig_tensors import rig_tensors
 
 __all__ = ["calibrate_rig_from_board", "board_start_rig", "board_registration_residuals",
@@ -107,14 +105,10 @@ def calibrate_rig_from_board(
     rt = rig_tensors(rig, det.camera_names, device=device, source="rig")
     corners = torch.as_tensor(det.corners[:, :, keep], device=device)
     # planar poses at the board markers' true side: the factor is then apparent / true side (module doc)
-    s_board = board.marker_mm * board.true_spacing_mm / (2.0 * board.square_mm)
-    sol = solve_marker_poses(corners, rt.K, rt.dist, s_board)
-    u = select_board_solutions(sol.R, sol.visible)
-    t = torch.take_along_dim(sol.t, u[..., None, None], dim=3)[..., 0, :]
-    Rsel = torch.take_along_dim(sol.R, u[..., None, None, None], dim=3)[..., 0, :, :]
+    t, Rsel, visible = board_marker_poses(corners, rt.K, rt.dist, board)
     warn: list[tuple[str, str]] = []  # (camera, message)
     C = len(det.camera_names)
-    n_vis = sol.visible.sum((0, 2)).cpu()
+    n_vis = visible.sum((0, 2)).cpu()
     causes = (f"likely causes: the board's dictionary ({board.dictionary}) or squares ({board.squares_x}x"
               f"{board.squares_y}) differ from the printed board's, a board printed with OpenCV < 4.6 needs "
               "legacy: true, or the board was out of view")
@@ -125,7 +119,7 @@ def calibrate_rig_from_board(
             warn.append((det.camera_names[j], f"{cam(det.camera_names[j])} never saw the board: no size factor, "
                                               f"no extrinsics ({causes})"))
     pairs_t = torch.as_tensor(pairs, dtype=torch.long).reshape(-1, 2)
-    ratio, spread, n_obs = board_distance_spread(t, sol.visible, pairs_t, board.true_spacing_mm)
+    ratio, spread, n_obs = board_distance_spread(t, visible, pairs_t, board.true_spacing_mm)
     if n_obs >= 20 and float(spread) > BOARD_MAX_DISTANCE_SPREAD:
         have = np.asarray(det.marker_ids).reshape(-1)
         raise InputError(
@@ -135,7 +129,7 @@ def calibrate_rig_from_board(
             f"hold marker IDs {int(have.min())}..{int(have.max())}; the board's are {int(ids.min())}.."
             f"{int(ids.max())}), or is the {spec} wrong?")
     if estimate_sizes:
-        factor, n_pairs = marker_size_factors(t, sol.visible, pairs_t, board.true_spacing_mm)
+        factor, n_pairs = marker_size_factors(t, visible, pairs_t, board.true_spacing_mm)
         lo, hi = BOARD_FACTOR_RANGE
         bad = [j for j in range(C) if torch.isfinite(factor[j]) and not lo <= float(factor[j]) <= hi]
         if bad:
@@ -154,8 +148,8 @@ def calibrate_rig_from_board(
         factor = rt.size_factor
         n_pairs = torch.zeros(C, dtype=torch.long)
     positions = t * factor[None, :, None, None]
-    ic = intercalibrate(positions, sol.visible, rt.reference, min_shared=min_shared)
-    res = registration_residuals(positions, sol.visible, torch.nan_to_num(ic.R), torch.nan_to_num(ic.T), rt.reference,
+    ic = intercalibrate(positions, visible, rt.reference, min_shared=min_shared)
+    res = registration_residuals(positions, visible, torch.nan_to_num(ic.R), torch.nan_to_num(ic.T), rt.reference,
                                  Rsel)
     cams: dict[str, CameraModel] = {}
     report_cams: dict[str, Any] = {}
