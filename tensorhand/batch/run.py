@@ -11,7 +11,9 @@
   done; session tasks go before waiting detection tasks, so sessions finish one
   after another instead of all at the end.
 - A session that raises (bad input, a failed outcome check, any exception) is
-  recorded as failed with its reason; the others go on.
+  recorded as failed with its reason; the others go on. A rerun retries a
+  failed session unless it failed on its input (``InputError``,
+  ``OutcomeError``) and that input is unchanged (``--rerun`` retries it anyway).
 
 This module is imported by backend workers: it must not import torch at module level.
 """
@@ -104,7 +106,8 @@ def _session_task(session_yaml: str, out: str, argv: Sequence[str]) -> dict[str,
         return {"status": "done", "reason": "", "wall_s": time.perf_counter() - t0,
                 "partial": bool(rep.get("partial"))}
     except TensorhandError as e:  # bad input or a failed outcome check: the user's to fix
-        return {"status": "failed", "reason": f"{type(e).__name__}: {e}", "wall_s": time.perf_counter() - t0}
+        return {"status": "failed", "reason": f"{type(e).__name__}: {e}", "wall_s": time.perf_counter() - t0,
+                "input_error": True}
     except Exception as e:  # an internal error: recorded with its traceback, the study goes on
         return {"status": "failed", "reason": f"internal error: {type(e).__name__}: {e}",
                 "traceback": traceback.format_exc(), "wall_s": time.perf_counter() - t0}
@@ -167,14 +170,18 @@ def run_study(study: Study, out_dir: str | Path, backend: Backend | None = None,
         fp = session_fingerprint(ss)
         fps[ss.name] = fp
         prev = _read_state(sdir)
-        if (not rerun and prev is not None and prev.get("status") in ("done", "skipped")
-                and prev.get("fingerprint") == fp and (sdir / "process_report.json").is_file()):
+        same = not rerun and prev is not None and prev.get("fingerprint") == fp
+        if same and prev.get("status") == "done" and (sdir / "process_report.json").is_file():
             outcomes[ss.name] = SessionOutcome(ss.name, "skipped", f"unchanged since {prev.get('finished_utc')}")
+            continue
+        if same and prev.get("status") == "failed" and prev.get("input_error"):  # the same input fails again
+            outcomes[ss.name] = SessionOutcome(ss.name, "failed", f"unchanged since it failed at "
+                                                                  f"{prev.get('finished_utc')}: {prev['reason']}")
             continue
         plan = plan_session(ss, sdir, task_frames, max_new_chunks)
         if plan.error is not None:
             outcomes[ss.name] = o = SessionOutcome(ss.name, "failed", plan.error)
-            _write_state(sdir, fp, o)
+            _write_state(sdir, fp, o, {"input_error": True})
             continue
         outcomes[ss.name] = SessionOutcome(ss.name, "running")
         plans.append(plan)
@@ -236,8 +243,8 @@ def run_study(study: Study, out_dir: str | Path, backend: Backend | None = None,
                         r = {"status": "failed", "reason": f"session task lost: {type(e).__name__}: {e}",
                              "wall_s": 0.0}
                     o.status, o.reason, o.wall_s = r["status"], r["reason"], float(r.get("wall_s", 0.0))
-                    _write_state(by_name[obj].out, fps[obj], o,
-                                 {"traceback": r["traceback"]} if "traceback" in r else None)
+                    _write_state(by_name[obj].out, fps[obj], o, {k: r[k] for k in ("traceback", "input_error")
+                                                                  if k in r})
                     finished += 1
                     bar.set_postfix_str(f"sessions {finished}/{n_sessions}")
             if interrupted is not None:

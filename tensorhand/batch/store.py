@@ -118,7 +118,7 @@ def write_study_outputs(out: Path, study, outcomes) -> list[dict[str, Any]]:
 
     rows = [session_row(o.name, out / o.name, o.status, o.reason, o.wall_s, o.detection_wall_s) for o in outcomes]
     ok = [o.name for o in outcomes if o.status in ("done", "skipped") and (out / o.name / "angles.parquet").is_file()]
-    changed = any(o.status != "skipped" for o in outcomes)
+    changed = any(o.status == "done" for o in outcomes)  # processed in this run (skipped ones are as they were)
     if changed or _parquet_sessions(out) != set(ok):
         _write_parquet(out, ok)
     flat = [{k: v for k, v in r.items() if k != "stage_wall_s"} for r in rows]
