@@ -15,6 +15,11 @@ Same simulated input (``tensorhand.synth``, C = 5 cameras, M = 40 markers, 0.3 p
    fresh child process: wall time and peak RSS (``ru_maxrss`` of the child: input, torch and every tensor).
    The input is simulated in another child and handed over as ``detections.npz`` in a temporary folder.
 
+3. ``--stages 20000,100000``: instead of 1 and 2, the default engine on the first n frames of one simulated
+   session for each n, in one child process, with each stage's inclusive and exclusive seconds (the engine's
+   stage functions wrapped by a timer): where the time beyond linear goes. Writes
+   ``bench_fused_stages.json``; the child's stderr passes through (``TORCH_LOGS=recompiles`` shows there).
+
 Usage::
 
     .venv/bin/python experiments/bench_fused.py                          # 10k ratio + 100k child (minutes)
@@ -133,6 +138,93 @@ def _child_engine(args) -> None:
                       "peak_rss_gb": _maxrss_gb(), "methods": list(res.angle_tensors)}))
 
 
+#: engine stages timed by ``--stages`` (module attribute names the engine calls through)
+_STAGES = {
+    "tensorhand.engine": ["screen_detections", "corners_visible", "solve_visible_poses", "across_cameras_from_normals",
+                          "select_along_time", "select_from_fused", "segment_offsets", "fused_poses",
+                          "_hypothesis_poses", "select_from_predicted", "compute_angles", "fused_angles",
+                          "_chunk_angles", "rest_relative_rotations", "zero_series", "_zero_on_fused_rest",
+                          "selection_report", "angles_table", "_fit_segments", "_selected_block"],
+    "tensorhand.fused": ["fuse_segment_poses", "initial_segment_poses", "marker_offsets"],
+}
+
+
+class _StageTimer:
+    """Wraps the engine's stage functions: inclusive and exclusive (minus nested timed calls) seconds, calls."""
+
+    def __init__(self) -> None:
+        self.incl: dict[str, float] = {}
+        self.excl: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self._stack: list[list[float]] = []
+        import importlib
+        for mod, names in _STAGES.items():
+            m = importlib.import_module(mod)
+            for n in names:
+                setattr(m, n, self._wrap(n, getattr(m, n)))
+
+    def _wrap(self, name, fn):
+        def timed(*a, **k):
+            self._stack.append([0.0])
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                dt = time.perf_counter() - t0
+                nested = self._stack.pop()[0]
+                if self._stack:
+                    self._stack[-1][0] += dt
+                self.incl[name] = self.incl.get(name, 0.0) + dt
+                self.excl[name] = self.excl.get(name, 0.0) + dt - nested
+                self.calls[name] = self.calls.get(name, 0) + 1
+        return timed
+
+    def take(self) -> dict:
+        out = {n: {"incl_s": round(self.incl[n], 3), "excl_s": round(self.excl[n], 3), "calls": self.calls[n]}
+               for n in sorted(self.incl, key=lambda n: -self.excl[n])}
+        self.incl, self.excl, self.calls = {}, {}, {}
+        return out
+
+
+def _child_stages(args) -> None:
+    """Stage timings of the default engine on the first n frames of the session, for each n of ``--stages``
+    (one process: ratios between stages and sizes are comparable on a loaded machine)."""
+    d = Path(args.child_dir)
+    det, rig = load_detections(d / "detections.npz"), load_rig(d / "rig.json")
+    layout = load_layout(args.layout)
+    opt = EngineOptions(device=args.device, compile=args.compile)
+    sizes = [int(x) for x in args.stages.split(",")]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        warm = _warm(det, rig, layout, opt) if args.compile else 0.0
+        timer = _StageTimer()
+        rows = []
+        for n in sizes:
+            sub = _subset(det, min(n, det.shape[0]))
+            _sync(args.device)
+            t0 = time.perf_counter()
+            run_engine(sub, rig, layout, opt)
+            _sync(args.device)
+            rows.append({"frames": sub.shape[0], "engine_s": time.perf_counter() - t0, "stages": timer.take(),
+                         "peak_rss_gb": _maxrss_gb()})
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    print(json.dumps({"warmup_s": warm, "runs": rows}))
+
+
+def bench_stages(args) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        base = [sys.executable, __file__, "--child-dir", tmp, "--big-frames", str(max(int(x) for x in
+                args.stages.split(","))), "--cameras", str(args.cameras), "--seed", str(args.seed), "--device",
+                args.device, "--threads", str(args.threads), "--stages", args.stages]
+        if not args.compile:
+            base.append("--no-compile")
+        gen = subprocess.run(base + ["--child", "generate"], capture_output=True, text=True, check=True)
+        layout = json.loads(gen.stdout.strip().splitlines()[-1])["layout"]
+        out = subprocess.run(base + ["--child", "stages", "--layout", layout], stdout=subprocess.PIPE, text=True,
+                             check=True)  # stderr passes through: per-run lines, TORCH_LOGS=recompiles
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def bench_big(args) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         base = [sys.executable, __file__, "--child-dir", tmp, "--big-frames", str(args.big_frames), "--cameras",
@@ -157,7 +249,9 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     ap.add_argument("--no-compile", dest="compile", action="store_false")
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
-    ap.add_argument("--child", choices=["generate", "engine"])
+    ap.add_argument("--stages", help="comma-separated frame counts: per-stage timings of the default engine "
+                    "(one child process), written to bench_fused_stages.json instead of the benchmark")
+    ap.add_argument("--child", choices=["generate", "engine", "stages"])
     ap.add_argument("--child-dir")
     ap.add_argument("--layout")
     a = ap.parse_args(argv)
@@ -168,6 +262,19 @@ def main(argv=None) -> int:
         return 0
     if a.child == "engine":
         _child_engine(a)
+        return 0
+    if a.child == "stages":
+        _child_stages(a)
+        return 0
+    if a.stages:
+        rep = {"stages": bench_stages(a), "compile": a.compile, "threads": a.threads, "torch": torch.__version__,
+               "load_average_1_5_15": list(os.getloadavg()),
+               "command": "python experiments/bench_fused.py " + " ".join(argv if argv is not None else sys.argv[1:])}
+        for r in rep["stages"]["runs"]:
+            print(f"{r['frames']} frames: {r['engine_s']:.1f} s; " + ", ".join(
+                f"{k} {v['excl_s']:.2f}" for k, v in list(r["stages"].items())[:8]), flush=True)
+        a.out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(a.out / "bench_fused_stages.json", json.dumps(rep, indent=2) + "\n")
         return 0
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
