@@ -7,7 +7,12 @@ output is judged by :func:`tensorhand.testing.evaluate_video.evaluate_process_ou
 truth (bones; the method's own definition on the true marker poses; and the floor: that definition on the
 true poses against the bones). Writes ``experiments/results/segment_frame.json`` and ``.md``.
 
-    python experiments/segment_frame.py            # 3 seeds x 2 frames, ~10 s per engine run
+A second table repeats the floor over ``--draws`` fresh draws of the markers' mounting rotations (the
+renderer's distribution: ``SimConfig.mounting_rot_deg`` RMS, independent per marker) on each session's true
+bone trajectories: how often and by how much the midpoint frame beats the proximal one when only the mounting
+draw changes (the three rendered sessions are three draws).
+
+    python experiments/segment_frame.py            # 3 seeds x 2 frames, ~10 s per engine run; 200 draws
 """
 
 from __future__ import annotations
@@ -32,12 +37,47 @@ def run_angles(src: Path, out: Path, frame: str, threads: int) -> None:
     subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True)
 
 
+def mounting_draws(rd: Path, draws: int, seed: int = 0) -> dict:
+    """Floors (fused definition on true marker poses vs the bones) of proximal and midpoint frames over fresh
+    mounting draws on the session's true bone trajectories: per DOF the RMSE (D, 2) arrays."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from tensorhand.layout import load_layout
+    from tensorhand.testing.evaluate import rest_relative_truth
+    from tensorhand.testing.evaluate_video import relative_truth, true_segment_frames
+
+    with np.load(rd / "truth.npz") as z:
+        truth = {k: z[k] for k in z.files}
+    sc = json.loads((rd / "truth_render.json").read_text())["sim_config"]
+    layout = load_layout(sc.get("layout") or f"{sc.get('handedness', 'right')}_hand")
+    if layout.handedness != "right":
+        raise SystemExit("mounting_draws: right-hand sessions only (mounting applies before the mirror)")
+    idx = layout.indices([int(m) for m in truth["marker_ids"]])
+    sp, sd = np.asarray(idx.seg_prox), np.asarray(idx.seg_dist)
+    Rb = np.asarray(truth["R_segment"], np.float64)  # (F, S, 3, 3) bone frames
+    bone = relative_truth(truth["joint_angles_kinematic"])
+    rms_deg = float(sc.get("mounting_rot_deg", 2.0))
+    rng = np.random.default_rng(seed)
+    out = np.zeros((draws, 2, 3))
+    R = np.array(truth["R_marker"], np.float64)
+    for k in range(draws):  # an experiment's repetitions, not a hot path
+        rv = rng.normal(0.0, np.deg2rad(rms_deg) / np.sqrt(3.0), (2, len(sp), 3))
+        Mp, Md = (Rotation.from_rotvec(v).as_matrix() for v in rv)
+        R[:, sp], R[:, sd] = Rb @ Mp, Rb @ Md
+        for i, f in enumerate(FRAMES):
+            t = rest_relative_truth({**truth, "R_marker": true_segment_frames(R, sp, sd, f)}, layout, None)
+            out[k, i] = np.sqrt(np.nanmean((t - bone) ** 2, axis=(0, 1)))
+    return {"mounting_rot_deg": rms_deg, "draws": draws, "rmse": out.tolist()}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, default=Path("/work/renders/accuracy_video"))
     ap.add_argument("--runs", type=Path, default=Path("/work/renders/h7"), help="engine outputs (outside the repo)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--reuse", action="store_true", help="evaluate existing engine outputs in --runs")
+    ap.add_argument("--draws", type=int, default=200, help="mounting draws per session (0: skip)")
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
     a = ap.parse_args(argv)
     from tensorhand.testing.evaluate_video import evaluate_process_output
@@ -57,9 +97,11 @@ def main(argv=None) -> int:
                         k: r[k] for k in ("method", "variant", "truth", "dof", "rmse_deg", "worst_bias_deg",
                                           "worst_bias_series", "coverage")}})
             print(f"{rd.name} {f}: done", file=sys.stderr)
+    mc = {rd.name.rsplit("_s", 1)[-1]: mounting_draws(rd, a.draws, seed=i) for i, rd in enumerate(sessions)} \
+        if a.draws > 0 else {}
     res = {"command": "python experiments/segment_frame.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "git_head": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                                      text=True).stdout.strip(), "rows": rows}
+                                      text=True).stdout.strip(), "rows": rows, "mounting_draws": mc}
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "segment_frame.json").write_text(json.dumps(res, indent=1))
     (a.out / "segment_frame.md").write_text(markdown(res))
@@ -82,7 +124,8 @@ def markdown(res: dict) -> str:
          "definition on the true poses against the bones.", ""]
     for method in METHODS:
         for truth in ("bone", "marker", "bone_floor"):
-            L += [f"## {method} vs {truth}", "", "| dof | segment frame | " + " | ".join(f"seed {s}" for s in seeds)
+            var = sorted({r["variant"] for r in rows if r["method"] == method})
+            L += [f"## {method} ({', '.join(var)}) vs {truth}", "", "| dof | segment frame | " + " | ".join(f"seed {s}" for s in seeds)
                   + " | mean | worst bias ° (series) |", "| --- | --- | " + " | ".join("---" for _ in seeds)
                   + " | --- | --- |"]
             for dof in ("flex_ext", "rad_uln", "self_rot"):
@@ -100,6 +143,21 @@ def markdown(res: dict) -> str:
                              + (f"{_f(wb['worst_bias_deg'])} ({wb['worst_bias_series']}, seed {wb['seed']})" if wb
                                 else "–") + " |")
             L.append("")
+    mc = res.get("mounting_draws") or {}
+    if mc:
+        import numpy as np
+
+        L += ["## Floor over fresh mounting draws (true bone trajectories of each session)", "",
+              "| session seed | draws | dof | proximal RMSE ° mean [p90] | midpoint RMSE ° mean [p90] | "
+              "midpoint better in % of draws | mean change ° |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for s, m in mc.items():
+            x = np.asarray(m["rmse"])  # (D, 2, 3)
+            for di, dof in enumerate(("flex_ext", "rad_uln", "self_rot")):
+                p, q = x[:, 0, di], x[:, 1, di]
+                L.append(f"| {s} | {m['draws']} | {dof} | {p.mean():.2f} [{np.percentile(p, 90):.2f}] | "
+                         f"{q.mean():.2f} [{np.percentile(q, 90):.2f}] | {100 * (q < p).mean():.0f} | "
+                         f"{(q - p).mean():+.2f} |")
+        L.append("")
     return "\n".join(L) + "\n"
 
 

@@ -83,9 +83,9 @@ class EngineOptions:
             5-camera, 40-marker session).
         offset_frames: at most this many evenly spaced frames estimate the
             markers' offsets on their segments (fixed per session).
-        segment_frame: the fused method's segment frame: ``"proximal"`` (SPEC §2: the proximal marker's)
-            or ``"midpoint"`` (the geodesic midpoint of both markers' frames: their mounting errors
-            average, :mod:`tensorhand.segment_frame`).
+        segment_frame: the fused method's segment frame: ``"midpoint"`` (default: the geodesic midpoint
+            of both markers' frames, so that their mounting errors average, :mod:`tensorhand.segment_frame`)
+            or ``"proximal"`` (SPEC §2, the paper's: the proximal marker's frame).
     """
 
     methods: Sequence[str] = METHODS
@@ -103,7 +103,7 @@ class EngineOptions:
     fused_huber_px: float = 1.0
     fused_chunk_frames: int = 256
     offset_frames: int = 512
-    segment_frame: str = "proximal"
+    segment_frame: str = "midpoint"
 
     def variant(self, method: str) -> str:
         return self.variants.get(method, DEFAULT_VARIANTS[method])

@@ -10,6 +10,8 @@ import torch
 import tensorhand.fused as FU
 from tensorhand.engine import EngineOptions, fused_poses, run_engine, segment_offsets
 from tensorhand.testing.evaluate import angle_errors, oracle_angles, oracle_choice, truth_angles
+from tensorhand.testing.evaluate_video import true_segment_frames
+from tensorhand.synth.truth import orient_mat_angles
 from tensorhand.io import Detections
 from tensorhand.synth import SimConfig, simulate_session
 
@@ -73,10 +75,15 @@ def test_fused_poses_recover_the_true_segment_poses(session):
 def test_fused_beats_the_oracle_selection_orient_mat(session):
     """The issue's acceptance criterion on clean simulated corners: fused beats the per-camera floor."""
     sim, res, idx = session
-    truth = truth_angles(sim.truth, "orient_mat", "mean")  # fused measures the same proximal-marker rotations
+    truth = truth_angles(sim.truth, "orient_mat", "mean")  # orient_mat: the proximal markers' rotations
     oracle = oracle_choice(res.session, sim.truth["R_marker_cam"])
     oang = oracle_angles(res, oracle, EngineOptions(methods=("orient_mat",), zero="absolute"))[0]
-    e_fused = angle_errors(res.angle_tensors["fused"].numpy(), truth, None)  # absolute angles vs absolute truth
+    # fused: its own segment frames (EngineOptions.segment_frame) on the true marker poses
+    R = true_segment_frames(sim.truth["R_marker"], idx.seg_prox, idx.seg_dist,
+                            res.selection_report["fused_segment_frame"])
+    jp, jd = idx.seg_prox[idx.joint_prox], idx.seg_prox[idx.joint_dist]
+    truth_f = orient_mat_angles(R[:, jp], R[:, jd], float(sim.layout.handedness_sign))
+    e_fused = angle_errors(res.angle_tensors["fused"].numpy(), truth_f, None)  # absolute angles vs absolute truth
     e_oracle = angle_errors(oang["orient_mat"].numpy(), truth, None)
     rf = np.sqrt(np.nanmean(e_fused ** 2, axis=(0, 1)))
     ro = np.sqrt(np.nanmean(e_oracle ** 2, axis=(0, 1)))

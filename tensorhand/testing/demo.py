@@ -97,10 +97,15 @@ def run_accuracy(cfg, extrinsics: str = "board", device: str = "cpu", board_fram
         ang, _, zeros, rest = compute_angles(res.session, sim.layout, o, with_rest=True)
         oang, _, ozeros, orest = oracle_angles(res, oracle, o, with_rest=True)
         if method == "fused" and o.zero == "rest":  # relative rotations to rest: the truth's own
+            from .evaluate_video import true_segment_frames  # the fused segment frame's definition on the truth
+
+            ix = sim.layout.indices([int(m) for m in sim.truth["marker_ids"]])
+            tf = {**sim.truth, "R_marker": true_segment_frames(sim.truth["R_marker"], ix.seg_prox, ix.seg_dist,
+                                                               o.segment_frame)}
             errors[(method, variant)] = ang[method].cpu().numpy() - rest_relative_truth(
-                sim.truth, sim.layout, _used(rest, method))
+                tf, sim.layout, _used(rest, method))
             oracle_errors[(method, variant)] = oang[method].cpu().numpy() - rest_relative_truth(
-                sim.truth, sim.layout, _used(orest, method))
+                tf, sim.layout, _used(orest, method))
             continue
         tru = truth_angles(sim.truth, method, variant)
         errors[(method, variant)] = angle_errors(ang[method].cpu().numpy(), tru, zeros[method].cpu().numpy(),
