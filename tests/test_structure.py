@@ -180,3 +180,41 @@ def test_the_checks_catch_a_violation_and_a_cycle(tmp_path):
     graph = import_graph(root)
     assert ("tensorhand.video.media", "tensorhand.engine") in violations(graph)
     assert cycles(graph) == [["tensorhand.engine", "tensorhand.pose"]]
+
+
+#: a module longer than this says why in its docstring, in a paragraph starting "Why one module:"
+MAX_MODULE_LINES = 400
+#: long modules without that paragraph today (shorten the list as they are split or explained; an entry whose
+#: module is short again is harmless, but remove it)
+KNOWN_LONG = {  # module → who changes it this session (split it, or say why, when no one else is in it)
+    "tensorhand/engine.py": "h4", "tensorhand/fused.py": "h4", "tensorhand/pose.py": "h4",
+    "tensorhand/angles.py": "h5", "tensorhand/video/jobs.py": "h3", "tensorhand/video/media.py": "h3",
+    "tensorhand/pipeline/process.py": "h1, h3, h4 (small hunks)", "tensorhand/testing/evaluate_video.py": "h7",
+}
+
+
+def long_modules(root: Path = PACKAGE, limit: int = MAX_MODULE_LINES) -> dict[str, int]:
+    """Modules over ``limit`` lines whose docstring gives no reason (``Why one module:``) → their length."""
+    out = {}
+    for p in sorted(root.rglob("*.py")):
+        text = p.read_text()
+        n = text.count("\n")
+        doc = ast.get_docstring(ast.parse(text, str(p))) or ""
+        if n > limit and "Why one module:" not in doc:
+            out[p.relative_to(root.parent).as_posix()] = n
+    return out
+
+
+def test_long_modules_say_why():
+    new = {m: n for m, n in long_modules().items() if m not in KNOWN_LONG}
+    assert not new, (f"modules over {MAX_MODULE_LINES} lines: split them where a reader would look, or say why "
+                     f"in a 'Why one module:' paragraph of the docstring: {new}")
+
+
+def test_the_size_rule_catches_a_long_module(tmp_path):
+    root = tmp_path / "tensorhand"
+    root.mkdir()
+    (root / "long.py").write_text('"""A module."""\n' + "x = 1\n" * 500)
+    (root / "why.py").write_text('"""A module.\n\nWhy one module: it is a table.\n"""\n' + "x = 1\n" * 500)
+    (root / "short.py").write_text('"""A module."""\n' + "x = 1\n" * 50)
+    assert long_modules(root) == {"tensorhand/long.py": 501}

@@ -10,7 +10,7 @@ Long series are thinned for display (every ``stride``-th frame, so at most
 ``max_points`` per series); the stride is kept in the data and shown in the
 report. The full series stay in ``angles.parquet`` and ``detections.npz``.
 
-One module over the ~400 lines by choice: one private reader per section (per
+Why one module: one private reader per section (per
 result file), in the order :mod:`tensorhand.report.html` draws them, sharing the
 JSON loading and number cleaning at the top; :func:`gather_report` is the only
 public entry.

@@ -5,7 +5,7 @@ The page is self-contained: plotly's JavaScript is embedded once in the
 MathJax, so it opens offline and can be mailed or archived with the results.
 Each section that has no data says "not available" and why.
 
-One module over the ~400 lines by choice: one private function per section of the
+Why one module: one private function per section of the
 page (summary, sync, intrinsics, rig, selection, markers, angles, problems), in
 page order, mirroring :mod:`tensorhand.report.gather`'s readers; a reader looking
 for how a section is drawn finds it here, next to the small table/figure helpers

@@ -10,8 +10,7 @@ engine can be checked against it (``tests/test_reference_match.py``) and timed
 against it (``experiments/bench_engine.py``). Explicit Python loops are the
 point here: it is slow (the README's Speed section has the figures) and not
 meant for real sessions.
-It is one long file on purpose (over the ~400 lines a module should keep to):
-the whole independent pipeline (poses, selection, angles) reads top to bottom
+Why one module: the whole independent pipeline (poses, selection, angles) reads top to bottom
 in one place, and splitting it into modules would invite sharing them with the
 engine, which would end its independence.
 
