@@ -53,8 +53,9 @@ def fused_rmse(sim, rig) -> float:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = run_engine(sim.detections, rig, sim.layout, EngineOptions(zero="absolute", methods=("fused",),
-                                                                        progress=False))
-    e = res.angle_tensors["fused"].numpy() - sim.truth["angles_orient_mat"]   # absolute angles, true marker poses
+                                                                        progress=False, segment_frame="proximal"))
+    # absolute angles, true marker poses (the proximal markers' frames, as segment_frame above)
+    e = res.angle_tensors["fused"].numpy() - sim.truth["angles_orient_mat"]
     return float(np.sqrt(np.nanmean(e**2)))
 
 
