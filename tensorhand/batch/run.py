@@ -139,8 +139,8 @@ def run_study(study: Study, out_dir: str | Path, backend: Backend | None = None,
         out_dir: the study folder ``DIR`` (created).
         backend: where tasks run (default: a :class:`~tensorhand.batch.backends.LocalBackend`, shut down at
             the end; a backend passed in is left running).
-        rerun: process every session again, even unchanged finished ones (detection chunks of unchanged
-            videos and settings are still reused).
+        rerun: process every session again, even unchanged finished ones and those that failed on unchanged
+            input (detection chunks of unchanged videos and settings are still reused).
         quiet: no progress bar.
         task_frames: frames per detection task.
         max_new_chunks: test hook: a detection task stops with
@@ -172,7 +172,10 @@ def run_study(study: Study, out_dir: str | Path, backend: Backend | None = None,
         prev = _read_state(sdir)
         same = not rerun and prev is not None and prev.get("fingerprint") == fp
         if same and prev.get("status") == "done" and (sdir / "process_report.json").is_file():
-            outcomes[ss.name] = SessionOutcome(ss.name, "skipped", f"unchanged since {prev.get('finished_utc')}")
+            outcomes[ss.name] = SessionOutcome(
+                ss.name, "skipped", f"unchanged since {prev.get('finished_utc')}", float(prev.get("wall_s") or 0),
+                float(prev.get("detection_wall_s") or 0), int(prev.get("detection_tasks") or 0),
+                int(prev.get("frames_detected") or 0))  # the figures of the run that made the outputs
             continue
         if same and prev.get("status") == "failed" and prev.get("input_error"):  # the same input fails again
             outcomes[ss.name] = SessionOutcome(ss.name, "failed", f"unchanged since it failed at "

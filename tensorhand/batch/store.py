@@ -8,7 +8,9 @@
 - ``study_report.csv``/``.json``: one row per session of the study: status
   (``done``/``failed``/``skipped``), reason, frames, cameras, sync confidence
   (the weakest camera's), board residuals (the worst camera's), undecided
-  percentage, problem count and the wall time of each stage, read from the
+  percentage, problem count and the wall time of each stage (``wall_<stage>_s``:
+  process's ``timings``; ``batch_detection_s``: the session's detection tasks,
+  summed over workers; ``batch_session_s``: its process task), read from the
   session's ``process_report.json``, ``sync.json``, ``board_report.json`` and
   ``selection.json``.
 """
@@ -45,7 +47,7 @@ def _finite_max(values) -> float | None:
 
 
 def session_row(name: str, sdir: Path, status: str, reason: str = "", wall_s: float = 0.0,
-                detection_wall_s: float = 0.0) -> dict[str, Any]:
+                detection_wall_s: float = 0.0, frames_detected: int = 0) -> dict[str, Any]:
     """The study-report row of one session, from the files in its folder ``sdir`` (None where absent)."""
     from ..pipeline.camera_checks import board_residuals
 
@@ -69,7 +71,8 @@ def session_row(name: str, sdir: Path, status: str, reason: str = "", wall_s: fl
         "undecided_pct": None if und is None else 100.0 * float(und),
         "problems": len(rep.get("problems") or []) if rep else None,
         "partial": rep.get("partial"),
-        "batch_detection_s": detection_wall_s or None, "batch_session_s": wall_s or None,
+        "batch_frames_detected": frames_detected or None, "batch_detection_s": detection_wall_s or None,
+        "batch_session_s": wall_s or None,
     })
     stage = dict(rep.get("stage_wall_s") or rep.get("timings") or {})
     row["stage_wall_s"] = stage
@@ -116,7 +119,8 @@ def write_study_outputs(out: Path, study, outcomes) -> list[dict[str, Any]]:
     from ..io._atomic import write_text_atomic
     from ..io.outputs import write_json
 
-    rows = [session_row(o.name, out / o.name, o.status, o.reason, o.wall_s, o.detection_wall_s) for o in outcomes]
+    rows = [session_row(o.name, out / o.name, o.status, o.reason, o.wall_s, o.detection_wall_s, o.frames_detected)
+            for o in outcomes]
     ok = [o.name for o in outcomes if o.status in ("done", "skipped") and (out / o.name / "angles.parquet").is_file()]
     changed = any(o.status == "done" for o in outcomes)  # processed in this run (skipped ones are as they were)
     if changed or _parquet_sessions(out) != set(ok):

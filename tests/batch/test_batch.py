@@ -98,9 +98,13 @@ def test_good_sessions_match_process_alone(study, runs):
 
 def test_process_found_detection_done(study, runs):
     """Each session task's process run found every chunk written by the detection tasks: its detection stage
-    wrote no chunk after the detection tasks had finished."""
+    decoded no frame (process_report's throughput) and wrote no chunk after the detection tasks had finished."""
+    import json
+
     for name in ("good_a", "good_b"):
         sdir = study["out"] / name
+        thr = json.loads((sdir / "process_report.json").read_text())["throughput"]
+        assert thr["hand"]["total"]["frames"] == 0 and thr["board"]["total"]["frames"] == 0
         last_chunk = max(p.stat().st_mtime_ns for p in sdir.glob("work/*/*/chunk_*.npz"))
         assert last_chunk <= (sdir / "process_report.json").stat().st_mtime_ns
         assert runs["resumed"].sessions[[s.name for s in runs["resumed"].sessions].index(name)].detection_tasks > 0
