@@ -141,10 +141,11 @@ def _child_engine(args) -> None:
 #: engine stages timed by ``--stages`` (module attribute names the engine calls through)
 _STAGES = {
     "tensorhand.engine": ["screen_detections", "corners_visible", "solve_visible_poses", "across_cameras_from_normals",
-                          "select_along_time", "select_from_fused", "segment_offsets", "fused_poses",
-                          "_hypothesis_poses", "select_from_predicted", "compute_angles", "fused_angles",
+                          "select_along_time", "select_from_fused", "compute_angles", "fused_angles",
                           "_chunk_angles", "rest_relative_rotations", "zero_series", "_zero_on_fused_rest",
-                          "selection_report", "angles_table", "_fit_segments", "_selected_block"],
+                          "selection_report", "angles_table"],
+    "tensorhand.fused_stage": ["segment_offsets", "fused_poses", "_hypothesis_poses", "select_from_predicted",
+                               "_fit_segments", "_selected_block", "select_along_time"],
     "tensorhand.fused": ["fuse_segment_poses", "initial_segment_poses", "marker_offsets"],
 }
 

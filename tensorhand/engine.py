@@ -13,6 +13,15 @@ entries, docs/DESIGN.md "Poses"): a dense NaN-padded (F, C, M, 2, …) table cos
 and scatter into than the poses cost to solve. Algorithms 1 and 2 read a
 dense (F, C, M, 2, 3) table of the solutions' normals; the angle stage
 gathers the selected solutions from the packed rows.
+
+The session tensors and the gathers of the selected solutions are in :mod:`tensorhand.session_tensors`; the
+fused stages (marker offsets, fused fits, the fused selection and the fused angles) in
+:mod:`tensorhand.fused_stage`. Both are re-exported here.
+
+Why one module: what is left is one run in the order it happens — options, input validation and
+screening, :func:`prepare` (poses, Algorithms 1 and 2), the per-camera angle kernel and the zero stage,
+the long table, :func:`run_engine` — each step short and called once; a reader follows a run top to
+bottom here, and splitting it further would scatter one sequence over several files.
 """
 
 from __future__ import annotations
@@ -25,23 +34,23 @@ import pandas as pd
 import torch
 
 from . import angles as A
-from . import fused as FU
 from . import segment_frame as SF
 from ._compile import CompiledOrEager
 from .errors import InputError
-from .geometry.camera import undistort_to_normalized
 from .io.detections import Detections
 from .io.overrides import Override
 from .io.rig import Rig
 from .layout import DOFS, HandLayout, LayoutIndices
 from .rest import (REST_MIN_CAMERAS, REST_WINDOW, RestReference, rest_reference, rest_relative_rotations,
                    zero_series)
-from .pose import PackedPoses, PoseSolutions, _one_thread, corners_visible, solve_visible_poses
+from .pose import PackedPoses, corners_visible, solve_visible_poses
 from .rig_tensors import rig_tensors
+from .session_tensors import SessionTensors, _gather_selected, _packed_rows, _selected_block, selected  # noqa: F401
+from .fused_stage import _UNDISTORT_KERNEL, fused_angles, fused_poses, segment_offsets, select_from_fused  # noqa: F401
 from .screen import REASONS, screen_corners
 from .selection import (
-    STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_PREDICTED, STAGE_TIME, across_cameras_from_normals,
-    apply_overrides, select_along_time, select_from_predicted, selection_report,
+    STAGE_ACROSS, STAGE_NONE, STAGE_OVERRIDE, STAGE_TIME, across_cameras_from_normals, apply_overrides,
+    select_along_time, selection_report,
 )
 
 __all__ = ["EngineOptions", "EngineResult", "SessionTensors", "prepare", "run_engine", "METHODS"]
@@ -107,65 +116,6 @@ class EngineOptions:
 
     def variant(self, method: str) -> str:
         return self.variants.get(method, DEFAULT_VARIANTS[method])
-
-
-@dataclass
-class SessionTensors:
-    """The session's block on the engine's device, restricted to layout markers.
-
-    Attributes:
-        corners: (F, C, M, 4, 2) raw pixel corners (float32, NaN = not detected).
-        packed: both solutions of the visible entries (:class:`~tensorhand.pose.PackedPoses`), float64.
-        normals: (F, C, M, 2, 3) both solutions' z-axes in the camera frame (NaN where not visible): what
-            Algorithms 1 and 2 compare.
-        choice: int8 (F, C, M) selected u, −1 undecided.
-        decided_by: int8 (F, C, M) stage codes (:mod:`tensorhand.selection`).
-        R_cam, T_cam: (C, 3, 3), (C, 3) extrinsics; registered: bool (C,).
-        size_factor: (C,) s_j / s0.
-        screened: what :func:`screen_detections` dropped (``dropped_per_camera``, ``reasons``).
-        fused: the fused segment poses of every frame, (F, S) :class:`tensorhand.fused.FusedPoses`, when
-            :func:`select_from_fused` fitted them (the fused method then reuses them; they belong to this
-            ``choice``: replace it and set ``fused=None``).
-        K, dist: (C, 3, 3), (C, D) intrinsics; marker_size_mm: nominal side s0; undistort_iters: as
-            :class:`EngineOptions` (the fused method reprojects the raw corners).
-
-    ``poses`` gives the dense (F, C, M, 2, …) NaN-padded form, built on first use (26 float64 per entry:
-    0.4 GB per 10,000 frames of 5 cameras × 40 markers).
-    """
-
-    corners: torch.Tensor
-    packed: PackedPoses
-    normals: torch.Tensor
-    choice: torch.Tensor
-    decided_by: torch.Tensor
-    R_cam: torch.Tensor
-    T_cam: torch.Tensor
-    registered: torch.Tensor
-    size_factor: torch.Tensor
-    marker_ids: list[int]
-    camera_names: list[str]
-    fps: float
-    alg2_iterations: int = 0
-    K: torch.Tensor | None = None
-    dist: torch.Tensor | None = None
-    marker_size_mm: float = float("nan")
-    undistort_iters: int = 20
-    fused: FU.FusedPoses | None = None
-    screened: dict[str, Any] = field(default_factory=dict)
-    fused_offsets: tuple[torch.Tensor, torch.Tensor] | None = None  # (R_off, t_off) behind ``fused``
-    _dense: PoseSolutions | None = field(default=None, init=False, repr=False, compare=False)
-
-    @property
-    def visible(self) -> torch.Tensor:
-        """bool (F, C, M) entries with four finite corners."""
-        return self.packed.visible
-
-    @property
-    def poses(self) -> PoseSolutions:
-        """Both solutions as dense (F, C, M, 2, …) tables, NaN where not visible (built once, on first use)."""
-        if self._dense is None:
-            self._dense = self.packed.dense()
-        return self._dense
 
 
 @dataclass
@@ -332,34 +282,6 @@ def prepare(det: Detections, rig: Rig, layout: HandLayout, options: EngineOption
     return st, msgs
 
 
-def selected(st: SessionTensors, frames: slice = slice(None)) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Selected rotations (f, C, M, 3, 3) (NaN where undecided), size-scaled
-    translations (f, C, M, 3) (mm; u = 0 where undecided — the two solutions'
-    positions barely differ; NaN where not visible) and the decided mask (f, C, M), for ``frames``."""
-    choice = st.choice[frames]
-    slot = st.packed.slots()[frames]
-    R, t = _gather_selected(st.packed, slot, choice)
-    decided = choice >= 0
-    R = torch.where(decided[..., None, None], R, float("nan"))
-    t = torch.where((slot >= 0)[..., None], t, float("nan"))
-    return R, t * st.size_factor[None, :, None, None], decided
-
-
-def _gather_selected(pk: PackedPoses, slot: torch.Tensor, choice: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """R (..., 3, 3), t (..., 3) of solution max(u, 0) at packed rows ``slot`` (...) (row 0 where slot < 0)."""
-    R, t = _packed_rows(pk)
-    g, u = slot.clamp(min=0), (choice == 1).long()
-    return R[g, u], t[g, u]
-
-
-def _packed_rows(pk: PackedPoses) -> tuple[torch.Tensor, torch.Tensor]:
-    """``pk.R, pk.t``, or one NaN row of each when nothing is visible (a gather needs a row; all are masked)."""
-    if pk.R.shape[0] > 0:
-        return pk.R, pk.t
-    return (torch.full((1, 2, 3, 3), float("nan"), dtype=pk.R.dtype, device=pk.R.device),
-            torch.full((1, 2, 3), float("nan"), dtype=pk.t.dtype, device=pk.t.device))
-
-
 def compute_angles(st: SessionTensors, layout: HandLayout, options: EngineOptions,
                    with_rest: bool = False) -> tuple[dict, ...]:
     """Angles of every requested method, (F, J, 3) degrees, relative as requested.
@@ -442,290 +364,6 @@ def _zero_on_fused_rest(angles: torch.Tensor, n_cameras: torch.Tensor,
                          spread_deg=pick(fused_rest.spread_deg, own.spread_deg),
                          used=torch.where(have[None], fused_rest.used, own.used))
     return angles - torch.where(have, torch.zeros_like(own.value_deg), own.value_deg)[None], info.first, info
-
-
-def _selected_block(st: SessionTensors, f0: int, f1: int, choice: torch.Tensor | None = None,
-                    slot: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """As :func:`selected` for frames f0…f1−1, with the packed rows of those frames only (bounded memory).
-
-    ``choice``, ``slot``: (n, C, k) the entries' choices (default ``st.choice[f0:f1]``) and packed rows
-    (default ``st.packed.slots(f0, f1)``), camera second; the results are shaped like them."""
-    choice = st.choice[f0:f1] if choice is None else choice
-    slot = st.packed.slots(f0, f1) if slot is None else slot
-    R, t = _gather_selected(st.packed, slot, choice)
-    decided = choice >= 0
-    R = torch.where(decided[..., None, None], R, float("nan"))
-    t = torch.where((slot >= 0)[..., None], t, float("nan"))
-    return R, t * st.size_factor[None, :, None, None], decided
-
-
-def segment_offsets(st: SessionTensors, idx: LayoutIndices, max_frames: int = 1024, chunk_frames: int = 2048,
-                    iters: int = 3, huber_px: float = 1.0, compile: bool = False,
-                    min_samples: int = 10) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Each segment's distal marker in its proximal marker's frame, from the session (fixed: glued markers).
-
-    Two stages, each robust (:func:`tensorhand.fused.marker_offsets`), over at most ``max_frames`` frames:
-
-    1. per camera, the selected IPPE solutions of both markers (every camera that sees both decided; evenly
-       spaced frames) — a start, and the fallback;
-    2. each marker's own multi-view pose (its 4 corners in every registered camera, the same robust fit as
-       the fused method, started from stage 1), in 8 evenly spaced blocks of frames: samples where both
-       markers are fitted by ≥ 2 cameras, weighted by the inverse of their fits' rotation variances. A
-       head-on single-camera IPPE rotation errs by several degrees; these do not. Segments with fewer than
-       ``min_samples`` such samples keep stage 1.
-
-    Returns:
-        R_off (S, 3, 3), t_off (S, 3) mm, n_used int (S,) (samples behind the estimate).
-    """
-    dev = st.choice.device
-    F = st.choice.shape[0]
-    stride = max(1, -(-F // max(1, max_frames)))
-    sp = torch.as_tensor(idx.seg_prox, device=dev)
-    sd = torch.as_tensor(idx.seg_dist, device=dev)
-    keep: list[tuple[torch.Tensor, ...]] = []
-    step = max(stride, chunk_frames - chunk_frames % stride)  # a multiple of the stride
-    for f0 in range(0, F, step):  # chunks of frames (bounded memory), each subsampled
-        R, t, dec = _selected_block(st, f0, min(F, f0 + step))
-        R, t, dec = R[::stride], t[::stride], dec[::stride]
-        ok = (dec[:, :, sp] & dec[:, :, sd]).flatten(0, 1)
-        keep.append((R[:, :, sp].flatten(0, 1), t[:, :, sp].flatten(0, 1), R[:, :, sd].flatten(0, 1),
-                     t[:, :, sd].flatten(0, 1), ok))
-    Rp, tp, Rd, td, ok = (torch.cat(x) for x in zip(*keep))
-    R1, t1, n1 = FU.marker_offsets(Rp, tp, Rd, td, ok)
-    # stage 2: multi-view single-marker fits in evenly spaced blocks of frames
-    n_blocks = 8
-    L = max(1, -(-min(F, max_frames) // n_blocks))
-    starts = sorted(set(int(round(x)) for x in np.linspace(0, max(0, F - L), n_blocks))) if F > 0 else []
-    fits = []
-    for f0 in starts:  # a few blocks, not a loop over frames
-        f1 = min(F, f0 + L)
-        fits.append([_fit_segments(st, m, None, None, f0, f1, iters, huber_px, compile) for m in (sp, sd)])
-    if not fits:
-        return R1, t1, n1
-    Pp = [f[0] for f in fits]
-    Pd = [f[1] for f in fits]
-    cat = lambda ps, a: torch.cat([getattr(p, a) for p in ps])  # noqa: E731
-    two = (cat(Pp, "n_cameras") >= 2) & (cat(Pd, "n_cameras") >= 2)
-    w = 1.0 / (torch.deg2rad(cat(Pp, "rot_std_deg")) ** 2 + torch.deg2rad(cat(Pd, "rot_std_deg")) ** 2)
-    R2, t2, n2 = FU.marker_offsets(cat(Pp, "R"), cat(Pp, "t"), cat(Pd, "R"), cat(Pd, "t"), two, weight=w)
-    use2 = (n2 >= min_samples) & torch.isfinite(R2).all(-1).all(-1) & torch.isfinite(t2).all(-1)
-    return (torch.where(use2[:, None, None], R2, R1), torch.where(use2[:, None], t2, t1),
-            torch.where(use2, n2, n1))
-
-
-def _fit_segments(st: SessionTensors, prox: torch.Tensor, dist: torch.Tensor | None,
-                  offsets: tuple[torch.Tensor, torch.Tensor] | None, f0: int, f1: int, iters: int, huber_px: float,
-                  compile: bool, only: torch.Tensor | None = None,
-                  choice: torch.Tensor | None = None) -> FU.FusedPoses:
-    """Rigid poses (f, S) of marker sets: each segment's markers ``prox`` (S,) and ``dist`` (S,) slots with the
-    offsets, or the markers ``prox`` alone (``dist`` None: single-marker multi-view fits). ``only``: bool (f, S),
-    fit just these problems (the others get no observations: NaN, not ok). ``choice``: int8 (f, C, M) the
-    choices to start from (default ``st.choice[f0:f1]``).
-
-    Everything per problem — the starting poses, the fit — runs on the problems with observations only,
-    gathered from the chunk (a two-hypothesis refit has a few of a chunk's thousands)."""
-    if st.K is None or st.dist is None:
-        raise InputError("the session tensors carry no intrinsics (K, dist): build them with prepare()")
-    S = prox.shape[0]
-    dt, dev = torch.float64, st.choice.device
-    if dist is None:
-        both = torch.stack([prox, prox], 1)
-        R_off = torch.full((S, 3, 3), float("nan"), dtype=dt, device=dev)
-        t_off = torch.full((S, 3), float("nan"), dtype=dt, device=dev)
-    else:
-        both = torch.stack([prox, dist], 1)  # (S, 2)
-        R_off, t_off = offsets
-    choice = st.choice[f0:f1] if choice is None else choice
-    slots = st.packed.slots(f0, f1)
-    vis = st.visible[f0:f1]
-    reg = st.registered[None, :, None]
-    seen = (vis & reg)[:, :, both]  # (f, C, S, 2)
-    if dist is None:
-        seen = seen & torch.tensor([True, False], device=dev)
-    if only is not None:
-        seen = seen & only[:, None, :, None]
-    f, C = vis.shape[0], vis.shape[1]
-    # the observations: (frame, camera, segment, marker) seen by a registered camera
-    fi, ci, si, ki = seen.nonzero(as_tuple=True)
-    # only the problems with observations enter the fit (all of a chunk's per-problem work — starting poses,
-    # solves, eigenvalues — would otherwise run for (frame, segment) pairs nobody sees, or that ``only`` leaves
-    # out): their (frame, segment) pf, ps, and the (P, C, 2) entries of their markers in every camera
-    pid = fi * S + si
-    has = torch.zeros(f * S, dtype=torch.bool, device=dev).index_fill_(0, pid, True)
-    rank = torch.cumsum(has, 0) - 1
-    pf, ps = has.view(f, S).nonzero(as_tuple=True)
-    e_f, e_c, e_m = pf[:, None, None], torch.arange(C, device=dev)[None, :, None], both[ps][:, None, :]
-    R, t, dec = _selected_block(st, f0, f1, choice[e_f, e_c, e_m], slots[e_f, e_c, e_m])  # (P, C, 2, …)
-    ok = seen[e_f, e_c, ps[:, None, None], torch.arange(2, device=dev)] & dec  # (P, C, 2)
-    tr = lambda x: x.transpose(0, 1)[None]  # noqa: E731  (P, C, …) → (1, C, P, …): P problems as segments
-    R0, t0 = FU.initial_segment_poses(tr(R), tr(t), tr(ok), R_off[ps], t_off[ps], st.R_cam, st.T_cam)
-    if st.packed.xy is not None:  # the corners the poses were solved from, undistorted once by prepare()
-        xy = st.packed.xy[slots[fi, ci, both[si, ki]]].to(dt)  # (G, 4, 2)
-    else:
-        c = st.corners[f0:f1][fi, ci, both[si, ki]].to(dt)  # (G, 4, 2) raw pixels
-        xy = (_UNDISTORT_KERNEL if compile else undistort_to_normalized)(c, st.K[ci], st.dist[ci],
-                                                                          st.undistort_iters)
-    X = FU.segment_points(R_off, t_off, st.marker_size_mm, st.size_factor)
-    focal = torch.stack([st.K[:, 0, 0], st.K[:, 1, 1]], -1)
-    fp = FU.fuse_segment_poses(xy, rank[pid], ci, ki, X, st.R_cam, st.T_cam, focal, R0[0], t0[0], iters=iters,
-                               huber_px=huber_px, compile=compile, segment=si)
-    return FU.FusedPoses.scatter(fp, has).reshape(f, S)
-
-
-def fused_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Tensor, torch.Tensor],
-                f0: int, f1: int, iters: int = 3, huber_px: float = 1.0, compile: bool = False,
-                only: torch.Tensor | None = None, choice: torch.Tensor | None = None) -> FU.FusedPoses:
-    """Fused segment poses (:func:`tensorhand.fused.fuse_segment_poses`) of frames f0…f1−1, (f, S).
-
-    Inputs: the raw corners of each segment's two markers in every registered camera (undistorted here, with
-    the session's intrinsics), the selected IPPE solutions as the starting point, the rig, and the markers'
-    offsets on their segments (:func:`segment_offsets`). Cameras without extrinsics do not contribute.
-    ``only``: bool (f, S), fit just these (frame, segment) problems; ``choice``: int8 (f, C, M) the choices to
-    start from (default ``st.choice[f0:f1]``).
-    """
-    dev = st.choice.device
-    return _fit_segments(st, torch.as_tensor(idx.seg_prox, device=dev), torch.as_tensor(idx.seg_dist, device=dev),
-                         offsets, f0, f1, iters, huber_px, compile, only, choice)
-
-
-_UNDISTORT_KERNEL = CompiledOrEager(undistort_to_normalized, "the fused method's undistortion")
-
-
-def fused_angles(st: SessionTensors, idx: LayoutIndices,
-                 options: EngineOptions) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """Absolute angles (F, J, 3) degrees, n_cameras (F, J) and joint rotations ``R_seg_prxᵀ R_seg_dis``
-    (F, J, 3, 3; NaN where not measured) of the fused method, in chunks of frames, in the segment frame of
-    ``options.segment_frame``; fourth, that frame's correction ``D`` (S, 3, 3) of the proximal marker's frame
-    (:func:`tensorhand.segment_frame.midpoint_correction`), None for ``"proximal"``."""
-    dev = st.choice.device
-    F = st.choice.shape[0]
-    jp, jd = torch.as_tensor(idx.joint_prox, device=dev), torch.as_tensor(idx.joint_dist, device=dev)
-    angs, ns, Js = [], [], []
-    step = max(1, options.fused_chunk_frames)
-    # many small ops per chunk: on the CPU one torch thread (several stall on a busy machine, see pose._one_thread)
-    with _one_thread(dev.type == "cpu"):
-        if st.fused is None or (SF.check_segment_frame(options.segment_frame) == "midpoint"
-                                and st.fused_offsets is None):
-            R_off, t_off, _ = segment_offsets(st, idx, options.offset_frames, options.chunk_frames,
-                                              options.fused_iters, options.fused_huber_px, options.compile)
-        else:
-            R_off, t_off = st.fused_offsets if st.fused_offsets is not None else (None, None)
-        D = SF.midpoint_correction(R_off) if options.segment_frame == "midpoint" else None
-        for f0 in range(0, F, step):  # chunks bound the memory of the per-corner temporaries
-            if st.fused is not None:  # fitted by select_from_fused for this selection
-                fp = st.fused.slice(f0, min(F, f0 + step))
-            else:
-                fp = fused_poses(st, idx, (R_off, t_off), f0, min(F, f0 + step), options.fused_iters,
-                                 options.fused_huber_px, options.compile)
-            R_seg = fp.R if D is None else SF.apply_segment_frame(fp.R, D)
-            a, n = FU.fused_joint_angles(R_seg, fp.n_cameras, jp, jd, float(idx.handedness_sign))
-            Jr = R_seg[:, jp].transpose(-1, -2) @ R_seg[:, jd]
-            angs.append(a)
-            ns.append(n)
-            Js.append(torch.where(torch.isfinite(a).all(-1)[..., None, None], Jr, torch.full_like(Jr, float("nan"))))
-    if not angs:
-        J = len(idx.joint_prox)
-        return (torch.empty((0, J, 3), dtype=torch.float64, device=dev),
-                torch.empty((0, J), dtype=torch.long, device=dev),
-                torch.empty((0, J, 3, 3), dtype=torch.float64, device=dev), D)
-    return torch.cat(angs), torch.cat(ns), torch.cat(Js), D
-
-
-def select_from_fused(st: SessionTensors, idx: LayoutIndices, options: EngineOptions,
-                      keep_poses: bool = False) -> SessionTensors:
-    """Decide the entries Algorithms 1 and 2 left undecided from the fused segment poses (SPEC §8).
-
-    An entry is undecided when one camera sees the marker and no decided neighbour lies within ±δ frames. Its
-    segment's fused pose (:func:`fused_poses`: both markers' corners in every registered camera) predicts its
-    rotation in that camera — ``R_camᵀ R_seg`` for the proximal marker, ``R_camᵀ R_seg R_off`` for the distal
-    one — and :func:`tensorhand.selection.select_from_predicted` takes the solution nearer to it (or abstains).
-    Algorithm 2 then runs again, so that the neighbours of newly decided entries can follow. Only frames that
-    hold an undecided entry of a registered camera are fitted.
-
-    With ``keep_poses`` every frame is fitted and the poses are kept in the result's ``fused`` (the fused
-    method then reuses them instead of fitting again; segments fitted by the two-hypothesis test keep the
-    winner's pose).
-
-    Returns:
-        The session tensors with the new ``choice`` and ``decided_by`` (stage ``STAGE_PREDICTED``).
-    """
-    und = st.visible & (st.choice < 0) & st.registered[None, :, None]
-    if not bool(und.any()) and not keep_poses:
-        return st
-    dev = st.choice.device
-    F, C, M = st.choice.shape
-    sp = torch.as_tensor(idx.seg_prox, device=dev)
-    sd = torch.as_tensor(idx.seg_dist, device=dev)
-    choice, decided_by = st.choice.clone(), st.decided_by.clone()
-    step = max(1, options.fused_chunk_frames)
-    frames_und = und.any(2).any(1)
-    kept: list[FU.FusedPoses] = []
-    # each marker's segment and role (a marker both distal and proximal counts as distal), camera rotations
-    seg_of = torch.full((M,), -1, dtype=torch.long, device=dev)
-    is_dist = torch.zeros(M, dtype=torch.bool, device=dev)
-    seg_of[sp], seg_of[sd] = torch.arange(sp.shape[0], device=dev), torch.arange(sd.shape[0], device=dev)
-    is_dist[sd] = True
-    Rc_t = st.R_cam.transpose(-1, -2)  # (C, 3, 3) RCS → camera
-    with _one_thread(dev.type == "cpu"):
-        R_off, t_off, _ = segment_offsets(st, idx, options.offset_frames, options.chunk_frames, options.fused_iters,
-                                          options.fused_huber_px, options.compile)
-        for f0 in range(0, F, step):  # chunks bound the memory; chunks without undecided entries are skipped
-            f1 = min(F, f0 + step)
-            if not keep_poses and not bool(frames_und[f0:f1].any()):
-                continue
-            fp = fused_poses(st, idx, (R_off, t_off), f0, f1, options.fused_iters, options.fused_huber_px,
-                             options.compile)
-            lost = ~fp.ok & (und[f0:f1][:, :, sp] | und[f0:f1][:, :, sd]).any(1)  # (f, S) no decided start
-            if bool(lost.any()):
-                fp = FU.FusedPoses.where(lost, _hypothesis_poses(st, idx, (R_off, t_off), f0, f1, und, options, lost),
-                                         fp)
-            if keep_poses:
-                kept.append(fp)
-            R_seg = torch.where(fp.ok[..., None, None], fp.R, torch.full_like(fp.R, float("nan")))  # (f, S, 3, 3)
-            # each undecided entry's predicted rotation, RCS → camera: its segment's pose (distal: with the offset)
-            fi, ci, mi = und[f0:f1].nonzero(as_tuple=True)
-            sk = seg_of[mi].clamp(min=0)
-            Rk = R_seg[fi, sk]  # (k, 3, 3)
-            Rk = torch.where(is_dist[mi][:, None, None], Rk @ R_off[sk], Rk)
-            pred = torch.where((seg_of[mi] >= 0)[:, None, None], Rc_t[ci] @ Rk, float("nan"))
-            slot = st.packed.slots(f0, f1)[fi, ci, mi]
-            R_sol = _packed_rows(st.packed)[0][slot.clamp(min=0)]  # (k, 2, 3, 3)
-            u = select_from_predicted(R_sol, pred)
-            new = u >= 0
-            choice[f0 + fi[new], ci[new], mi[new]] = u[new]
-            decided_by[f0 + fi[new], ci[new], mi[new]] = STAGE_PREDICTED
-    choice, it = select_along_time(st.normals, st.visible, choice, delta=options.delta)
-    decided_by = torch.where((choice >= 0) & (decided_by == STAGE_NONE), STAGE_TIME, decided_by).to(torch.int8)
-    return replace(st, choice=choice, decided_by=decided_by, alg2_iterations=st.alg2_iterations + it,
-                   fused=FU.FusedPoses.cat(kept) if keep_poses and kept else None,
-                   fused_offsets=(R_off, t_off) if keep_poses and kept else None)
-
-
-def _hypothesis_poses(st: SessionTensors, idx: LayoutIndices, offsets: tuple[torch.Tensor, torch.Tensor],
-                      f0: int, f1: int, und: torch.Tensor, options: EngineOptions, lost: torch.Tensor,
-                      min_ratio: float = 1.5, min_gap_px: float = 0.2) -> FU.FusedPoses:
-    """Segment poses (f, S) for segments none of whose entries is decided: fit both hypotheses.
-
-    The fused fit starts from a decided solution; where a segment has none (``lost`` (f, S): only those
-    problems are fitted), it is fitted twice, from every
-    undecided entry's solution 0 and from its solution 1, and the hypothesis whose fit reprojects clearly
-    better (RMS lower by ``min_ratio`` and ``min_gap_px``) is kept: the segment's other marker, or another
-    camera, disagrees with the wrong one. NaN where neither is clearly better (e.g. one marker in one camera:
-    both solutions reproject its four corners about equally — the IPPE ambiguity itself; ``ok`` False).
-    """
-    fits = []
-    ch0, und0 = st.choice[f0:f1], und[f0:f1]  # the chunk's frames only (a whole-session copy per chunk: O(F²))
-    for v in (0, 1):
-        ch = torch.where(und0, torch.full_like(ch0, v), ch0)
-        fits.append(fused_poses(st, idx, offsets, f0, f1, options.fused_iters, options.fused_huber_px,
-                                options.compile, only=lost, choice=ch))
-    a, b = fits
-    ra = torch.where(a.ok, a.rms_px, torch.full_like(a.rms_px, float("inf")))
-    rb = torch.where(b.ok, b.rms_px, torch.full_like(b.rms_px, float("inf")))
-    a_wins = (rb > min_ratio * ra) & (rb > ra + min_gap_px)
-    b_wins = (ra > min_ratio * rb) & (ra > rb + min_gap_px)
-    neither = replace(a, R=torch.full_like(a.R, float("nan")), ok=torch.zeros_like(a.ok))
-    return FU.FusedPoses.where(a_wins, a, FU.FusedPoses.where(b_wins, b, neither))
 
 
 def _angles_block(Rpk: torch.Tensor, tpk: torch.Tensor, slot: torch.Tensor, choice: torch.Tensor,

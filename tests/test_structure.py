@@ -31,7 +31,8 @@ UNITS = {
     "video": "video",
     "ba": "ba",
     # pipeline: detections/videos → rig and angles, and what is built on whole runs
-    "pipeline": "pipeline", "engine": "pipeline", "synth": "pipeline", "testing": "pipeline",
+    "pipeline": "pipeline", "engine": "pipeline", "session_tensors": "pipeline", "fused_stage": "pipeline",
+    "synth": "pipeline", "testing": "pipeline",
     "report": "pipeline", "export": "pipeline",
     "cli": "cli", "__main__": "cli",
     # batch: studies of many sessions, each a ``process`` run with its command-line options (parsed by
