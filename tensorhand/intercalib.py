@@ -23,6 +23,7 @@ Convention: extrinsics map camera-j coordinates to the reference camera's,
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -34,6 +35,7 @@ from .errors import InputError
 
 __all__ = [
     "marker_size_factors",
+    "hand_size_factors",
     "pairwise_kabsch",
     "Intercalibration",
     "intercalibrate",
@@ -74,6 +76,67 @@ def marker_size_factors(
     n = both.sum((0, 2))
     mean_d = d.sum((0, 2)) / n
     return true_spacing_mm / mean_d, n
+
+
+def hand_size_factors(
+    t: torch.Tensor, visible: torch.Tensor, R: torch.Tensor, T: torch.Tensor, registered: torch.Tensor,
+    min_angle_deg: float = 10.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-camera size factor from a multi-camera session of single markers (e.g. the hand), given the rig.
+
+    The direction of a PnP translation does not depend on the assumed side, only its length does (linearly).
+    For camera j and each (frame, marker) it sees, the marker centre is triangulated from the rays of the other
+    registered cameras that see it (least squares over the rays' perpendicular distances; with one other camera,
+    camera j's own ray is added — the depth along j's ray then comes from the other ray). The ratio of the
+    distance from camera j's centre to that point along its ray to ``|t_j|`` is camera j's apparent side over
+    ``s``; ``σ_j`` is its median (robust to the few wrong detections). This measures the size factor in the
+    session it is used on, with the corners' bias there, and needs no board (SPEC §4.3's factor from a board
+    carries the board's own corner bias and, for a camera that saw little of the board, its noise).
+
+    Args:
+        t: (F, C, M, 3) marker centres in camera coordinates from PnP at side ``s`` (any length unit; either
+            IPPE solution: their translations nearly agree).
+        visible: bool (F, C, M).
+        R, T: (C, 3, 3), (C, 3) extrinsics, ``P_ref = R @ p − T`` (mm).
+        registered: bool (C,) cameras with extrinsics (the others neither contribute rays nor get a factor).
+        min_angle_deg: a triangulation is used only where its rays span at least about this angle
+            (the smallest eigenvalue of the summed ray projectors ≥ ``sin²(angle) / 2``).
+
+    Returns:
+        factor: (C,) σ_j, the side camera j's corners describe over the side ``s`` that ``t`` was solved at
+            (``t`` and the rig in the same unit), NaN without observations;
+        n: int (C,) observations behind each median;
+        spread: (C,) half the inter-quartile range of the per-observation ratios (≈ 0.67 SD), NaN without.
+    """
+    s = check_shape(t, "F C M 3", "t")
+    check_shape(visible, "F C M", "visible", s)
+    check_shape(R, "C 3 3", "R", s)
+    check_shape(T, "C 3", "T", s)
+    check_shape(registered, "C", "registered", s)
+    t = t.to(torch.float64)
+    R, T = R.to(t), T.to(t)
+    vis = visible & registered.to(visible.device)[None, :, None] & torch.isfinite(t).all(-1)
+    o = -T                                                                # (C, 3) camera centres in the RCS
+    d = torch.einsum("cij,fcmj->fcmi", R, torch.nan_to_num(t))
+    d = d / torch.linalg.norm(d, dim=-1, keepdim=True).clamp(min=1e-12)   # (F, C, M, 3) unit rays in the RCS
+    eye = torch.eye(3, dtype=t.dtype, device=t.device)
+    A = torch.where(vis[..., None, None], eye - d[..., :, None] * d[..., None, :], torch.zeros((), dtype=t.dtype,
+                                                                                              device=t.device))
+    b = torch.einsum("fcmij,cj->fcmi", A, o)
+    n_vis = vis.sum(1, keepdim=True)                                      # (F, 1, M)
+    n_oth = n_vis - vis.long()                                            # (F, C, M) other cameras seeing it
+    own = (n_oth == 1)[..., None, None]
+    Ao = A.sum(1, keepdim=True) - torch.where(own, torch.zeros_like(A), A)  # others' rays (+ j's own with one)
+    bo = b.sum(1, keepdim=True) - torch.where(own[..., 0], torch.zeros_like(b), b)
+    cond = torch.linalg.eigvalsh(Ao)[..., 0]
+    ok = vis & (n_oth >= 1) & (cond > math.sin(math.radians(min_angle_deg)) ** 2 / 2)
+    P = torch.linalg.solve(torch.where(ok[..., None, None], Ao, eye), torch.where(ok[..., None], bo,
+                                                                                  torch.zeros_like(bo)))
+    ratio = ((P - o[None, :, None]) * d).sum(-1) / torch.linalg.norm(torch.nan_to_num(t), dim=-1).clamp(min=1e-12)
+    r = torch.where(ok, ratio, torch.full_like(ratio, float("nan"))).permute(1, 0, 2).reshape(s["C"], -1)
+    n = ok.sum((0, 2))
+    q = torch.nanquantile(r, torch.tensor([0.25, 0.5, 0.75], dtype=r.dtype, device=r.device), dim=1)  # (3, C)
+    return q[1], n, 0.5 * (q[2] - q[0])
 
 
 def pairwise_kabsch(

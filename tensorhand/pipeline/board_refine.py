@@ -1,4 +1,5 @@
-"""The board bundle adjustment in ``process``: refine the closed-form rig, keep it only where it is better."""
+"""The board bundle adjustment in ``process`` (refine the closed-form rig, keep it only where it is better) and the
+marker-size factors from the hand session."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from ..errors import InputError
 from ..io import Rig
 from ..problems import is_own_warning
 
-__all__ = ["refine_board_rig", "refinement_regressions", "jax_compilation_cache"]
+__all__ = ["refine_board_rig", "refinement_regressions", "jax_compilation_cache", "hand_marker_sizes"]
 
 
 def jax_compilation_cache(path: Path) -> None:
@@ -78,3 +79,58 @@ def refine_board_rig(det_b, rig_cf: Rig, board, max_steps: int = 60) -> tuple[Ri
         return rig_cf, report, found + [(c, f"{m}; the closed-form rig is kept") for c, m in verdict.reasons] + \
             [(None, verdict.message("rig.json is the closed-form rig"))]
     return res.rig, report, found
+
+
+def hand_marker_sizes(det_h, rig: Rig, max_frames: int = 3000, min_observations: int = 200,
+                      min_angle_deg: float = 10.0) -> tuple[Rig, dict[str, Any]]:
+    """Each registered camera's marker side from the hand session itself (:func:`tensorhand.intercalib.hand_size_factors`).
+
+    The board's factors (closed form or bundle adjustment) describe how a camera sees the *board's* markers:
+    corners on a ChArUco board (black squares at the marker corners, other distances and blur) sit differently
+    from those of a marker on paper on skin, and a camera that saw the board in a few frames only gets a noisy
+    factor (rendered video: board factors up to 1.2 % off, hand factors within 0.15 %). The engine uses the
+    factor on hand markers, so it is measured there: each marker's PnP depth in camera j against its
+    position triangulated from the other cameras with the rig. Cameras with fewer than ``min_observations``
+    usable (frame, marker) entries keep the rig's factor.
+
+    Args:
+        det_h: hand :class:`~tensorhand.io.Detections` (the corners the engine uses).
+        rig: the rig the engine will use (extrinsics needed; the reference counts as registered).
+        max_frames: frames used, evenly spaced (the median settles after a few hundred observations).
+        min_observations, min_angle_deg: see above and :func:`~tensorhand.intercalib.hand_size_factors`.
+
+    Returns:
+        ``(rig, report)``: the rig with the hand factors as ``marker_size_mm`` where measured; the report has,
+        per camera, ``board_marker_size_mm`` (the rig's), ``hand_marker_size_mm``, ``n``, ``spread_mm``
+        (≈ 0.67 SD of one observation), ``used`` (``"hand"`` or ``"rig"``).
+    """
+    import dataclasses
+
+    import numpy as np
+    import torch
+
+    from ..intercalib import hand_size_factors
+    from ..pose import solve_marker_poses
+    from ..rig_tensors import rig_tensors
+
+    names = list(det_h.camera_names)
+    rt = rig_tensors(rig, names)
+    F = det_h.corners.shape[0]
+    frames = np.unique(np.linspace(0, F - 1, min(F, max_frames)).round().astype(np.int64)) if F else \
+        np.zeros(0, np.int64)
+    s0 = float(rig.marker_size_mm)
+    sol = solve_marker_poses(torch.as_tensor(np.asarray(det_h.corners)[frames]), rt.K, rt.dist, s0)
+    fac, n, spread = hand_size_factors(sol.t[..., 0, :], sol.visible, rt.R, rt.T, rt.has_extrinsics, min_angle_deg)
+    cams = dict(rig.cameras)
+    report: dict[str, Any] = {"frames_used": int(frames.size), "min_observations": int(min_observations),
+                              "cameras": {}}
+    for j, name in enumerate(names):
+        old = rig.marker_size_of(name)
+        ok = bool(n[j] >= min_observations and torch.isfinite(fac[j]))
+        new = float(fac[j]) * s0 if torch.isfinite(fac[j]) else None
+        report["cameras"][name] = {"board_marker_size_mm": old, "hand_marker_size_mm": new, "n": int(n[j]),
+                                   "spread_mm": float(spread[j]) * s0 if new is not None else None,
+                                   "used": "hand" if ok else "rig"}
+        if ok:
+            cams[name] = dataclasses.replace(cams[name], marker_size_mm=new)
+    return Rig(rig.reference_camera, rig.marker_size_mm, cams, rig.extra), report

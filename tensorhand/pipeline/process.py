@@ -71,7 +71,7 @@ from ..video.board_check import check_board_video
 from ..video.intrinsics import intrinsics_coverage_warnings
 from ..video.media import probe_video
 from ..video.session import Session, load_session
-from .board_refine import jax_compilation_cache, refine_board_rig
+from .board_refine import hand_marker_sizes, jax_compilation_cache, refine_board_rig
 from .camera_checks import board_residuals, camera_summary_table, hand_rig_check, intrinsics_table, sync_summary
 from .frontend import check_videos, detect_videos, log, resample_subframe, session_intrinsics, sync_videos
 from .options import ProcessOptions
@@ -299,6 +299,8 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
         problems.add("board", None, "no usable board videos: no marker-size factors and no extrinsics; only "
                                     "orient_mat angles are meaningful")
     hand_cams = list(det_h.camera_names)
+    if opt.refine and det_b is not None and len(hand_cams) > 1:  # marker sizes as the hand session shows them
+        rig, board_report["hand_marker_sizes"] = hand_marker_sizes(det_h, rig)
     outcome = check_cameras_left(hand_cams, [n for n in sess.camera_names if sess.cameras[n].hand_video is not None],
                                  ref, problems.items)
     outcome += check_registration(rig, hand_cams, hint=_board_hint(sess, [n for n in hand_cams if n != ref],
