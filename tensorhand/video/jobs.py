@@ -11,6 +11,13 @@ detection settings; a rerun skips the chunks already written and a changed
 video or setting starts the camera afresh. ``done.json`` marks a camera whose
 video was read to the end. The final ``detections.npz`` is written atomically.
 
+Within each worker a decoder thread (:func:`~tensorhand.video.media.prefetch`) decodes
+ahead into a small bounded queue while the worker's thread detects (PyAV and OpenCV
+release the GIL); grey frames are the luma plane (:func:`~tensorhand.video.media.luma_frame`,
+bit-identical to swscale's grey for 8-bit video). Every task reports its frames and the
+busy seconds of decoding and of detection (:func:`throughput_summary`: the
+``throughput`` of ``process_report.json``).
+
 Convention: session frame k of camera j is camera frame ``k + offset_j``
 (SPEC §4.1); ``corners`` are raw (distorted) pixels in ArUco order TL, TR, BR,
 BL, NaN where a marker was not detected.
