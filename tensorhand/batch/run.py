@@ -151,17 +151,29 @@ def run_study(study: Study, out_dir: str | Path, backend: Backend | None = None,
         :class:`StudyResult`; ``DIR/study.parquet``, ``DIR/study_report.csv`` and ``.json`` are written
         (:mod:`tensorhand.batch.store`).
     """
+    from ..io.output_lock import OutputLock
+
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"--out {out}: cannot create the study folder ({e})") from None
+    lock = OutputLock(out, f"tensorhand batch {study.source or ' '.join(str(s.session_yaml) for s in study.sessions)}")
+    lock.acquire()  # one batch at a time per study folder (each session's process run locks its own folder)
+    try:
+        return _run_study(study, out, backend, rerun, quiet, task_frames, max_new_chunks)
+    finally:
+        lock.release()
+
+
+def _run_study(study: Study, out: Path, backend: Backend | None, rerun: bool, quiet: bool, task_frames: int,
+               max_new_chunks: int | None) -> StudyResult:
     from tqdm.auto import tqdm
 
     from ..video.jobs import DetectionInterrupted
     from .store import write_study_outputs
 
     t_start = time.perf_counter()
-    out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"--out {out}: cannot create the study folder ({e})") from None
     outcomes: dict[str, SessionOutcome] = {}
     fps: dict[str, dict] = {}
     plans: list[SessionPlan] = []

@@ -41,7 +41,7 @@ class Counting:
 
 def _snapshot(root: Path) -> dict[str, int]:
     return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file()
-            and not p.name.startswith("study_report")}
+            and not p.name.startswith(("study_report", ".tensorhand.lock"))}
 
 
 @pytest.fixture(scope="module")
@@ -225,6 +225,20 @@ def test_bad_study_file(tmp_path, doc, words):
     assert str(p) in msg
     for w in words:
         assert w in msg
+
+
+def test_second_batch_on_the_same_folder_refused(tmp_path):
+    from tensorhand.io.output_lock import OutputLock
+
+    _session(tmp_path / "a", "s1")
+    held = OutputLock(tmp_path / "out", "another tensorhand batch")
+    (tmp_path / "out").mkdir()
+    held.acquire()
+    try:
+        with pytest.raises(InputError, match="lock"):
+            run_study(study_from_paths([tmp_path / "a" / "s1"]), tmp_path / "out", quiet=True)
+    finally:
+        held.release()
 
 
 def test_cli_bad_input_exit_2(tmp_path, capsys):
