@@ -97,7 +97,8 @@ def add_engine_options(p: argparse.ArgumentParser, layout: bool = True, chunks: 
                    help=f"comma-separated subset of {','.join(METHODS)} (default: all; with --paper: "
                         f"{','.join(PAPER_METHODS)})")
     p.add_argument("--variant", action="append", default=[], metavar="METHOD=VARIANT", type=parse_variant,
-                   help="pos/orient_x: paper|projected; orient_mat: mean|rotavg|median (repeatable)")
+                   help="pos/orient_x: paper|projected; orient_mat: weighted (default)|mean (the paper)|rotavg|"
+                        "median (repeatable)")
     p.add_argument("--zero", default=None, type=parse_zero,
                    help="resting pose: rest (default: median over the first well-measured frames of each series), "
                         "first (the paper: the first measured frame; default with --paper), absolute, or F0:F1")
