@@ -169,7 +169,8 @@ def _build(entries: list[tuple[Path, str | None, dict[str, Any], str]], defaults
                              "(set `name:` for this session)")
         if name in seen:
             raise InputError(f"{where}: session name {name!r} is used by both {seen[name]} and {path}; "
-                             "give one of them a `name:`")
+                             + ("give one of them a `name:`" if source is not None else
+                                "list them in a study file and give one of them a `name:`"))
         seen[name] = path
         opts = {**defaults, **over}
         argv = _argv(opts, parser, where)

@@ -263,3 +263,18 @@ def test_detection_task_worker_does_not_import_torch(study, runs):
         b.shutdown()
     assert isinstance(frames, int)
     assert "tensorhand.video.jobs" in mods and "torch" not in mods
+
+
+def test_cli_session_files_with_one_name_exit_2(tmp_path, capsys):
+    a, b = _session(tmp_path / "a", "s1"), _session(tmp_path / "b", "s1")
+    assert main(["batch", str(a), str(b), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert str(a) in err and str(b) in err and "study file" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_study_file_must_be_alone(tmp_path, capsys):
+    a = _session(tmp_path / "a", "s1")
+    (tmp_path / "study.yaml").write_text("sessions: [a/s1/session.yaml]\n")
+    assert main(["batch", str(tmp_path / "study.yaml"), str(a), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    assert "study file" in capsys.readouterr().err
