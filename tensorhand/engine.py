@@ -56,7 +56,7 @@ from .selection import (
 __all__ = ["EngineOptions", "EngineResult", "SessionTensors", "prepare", "run_engine", "METHODS"]
 
 METHODS = ("pos", "orient_x", "orient_mat", "fused")
-DEFAULT_VARIANTS = {"pos": "paper", "orient_x": "paper", "orient_mat": "mean", "fused": "gn"}
+DEFAULT_VARIANTS = {"pos": "paper", "orient_x": "paper", "orient_mat": "weighted", "fused": "gn"}
 FUSED_VARIANTS = ("gn",)
 
 
@@ -67,7 +67,8 @@ class EngineOptions:
     Attributes:
         methods: which of ``pos``, ``orient_x``, ``orient_mat``, ``fused`` to compute.
         variants: per method, ``paper``/``projected`` (vector methods),
-            ``mean``/``rotavg``/``median`` (orient_mat) or ``gn`` (fused: robust
+            ``mean``/``rotavg``/``median``/``weighted`` (orient_mat; default ``weighted``, the paper's ``mean`` with
+            ``--paper``) or ``gn`` (fused: robust
             Gauss–Newton, :mod:`tensorhand.fused`).
         zero: ``"rest"`` (default: median over each series' first well-measured
             frames, :func:`tensorhand.rest.rest_reference`), ``"first"`` (the
@@ -418,7 +419,8 @@ def _angles_block(Rpk: torch.Tensor, tpk: torch.Tensor, slot: torch.Tensor, choi
             Xm, n = A.mean_x_axes(Rp, decp & regm, R_cam)
             out[method] = (A.orient_x_angles(Xm, ai, variant), vector_ncam(n))
         else:
-            out[method] = A.orient_mat_angles(Rp, decp, ai, variant, J_ref)
+            tps = tpk[slot[:, :, sp], u[:, :, sp]] if variant == "weighted" else None  # (f, C, S, 3) weights' t
+            out[method] = A.orient_mat_angles(Rp, decp, ai, variant, J_ref, tps)
     return out
 
 
