@@ -23,6 +23,11 @@ Translations from IPPE (solved at the nominal size s₀) are scaled by the camer
 engine does (SPEC §4.3): camera j sees a marker of side s₀·s_j/s₀ at the scaled translation, so its corner
 model uses that side; the marker-to-marker offset is in those (physical) mm. Residuals are reprojection errors
 in pixels of the undistorted image (normalised error × focal length).
+
+Why one module: the fit's inputs (offsets, segment points, starting poses), the fit itself and its outputs
+(:class:`FusedPoses`, joint angles) are one method, read together and tested together; much of the length is
+the normal equations written out from the Jacobian's structure (:func:`_evaluate`). The session-level
+orchestration (chunks, selection, angles) is :mod:`tensorhand.fused_stage`.
 """
 
 from __future__ import annotations

@@ -26,6 +26,10 @@ in the camera frame in mm. Solution order: ``u = 0`` has the lower
 reprojection error (RMS over the 8 coordinates, in pixels of the undistorted
 image — IPPE's own criterion, scaled by the focal length), ``u = 1`` the
 other.
+
+Why one module: the closed-form kernel (steps 1–4 above) and its batched drivers (cache-sized blocks of the
+visible entries, the packed result :class:`PackedPoses`) are one computation, read in the order it runs; the
+kernel alone is over half of it.
 """
 
 from __future__ import annotations
