@@ -171,6 +171,7 @@ def _run_study(study: Study, out: Path, backend: Backend | None, rerun: bool, qu
     from tqdm.auto import tqdm
 
     from ..video.jobs import DetectionInterrupted
+    from ..video.media import DecoderThreading
     from .store import write_study_outputs
 
     t_start = time.perf_counter()
@@ -218,6 +219,12 @@ def _run_study(study: Study, out: Path, backend: Backend | None, rerun: bool, qu
     interrupted: BaseException | None = None
     try:
         limit = 2 * max(1, backend.workers) if plans else 0
+        # each decoder its worker's share of the cores (process's rule); elsewhere than here (a cluster) the
+        # workers are counted as cores: one decoder thread each
+        decoder = None
+        if plans:
+            w = max(1, backend.workers)
+            decoder = DecoderThreading.for_workers(w, None if backend.name == "local" else w)
         while (pending or ready or inflight) and plans:
             while interrupted is None and len(inflight) < limit and (ready or pending):
                 if ready:
@@ -227,7 +234,7 @@ def _run_study(study: Study, out: Path, backend: Backend | None, rerun: bool, qu
                     inflight[fut] = ("session", name)
                 else:
                     t = pending.popleft()
-                    inflight[backend.submit(_detect, t.kwargs)] = ("detect", t)
+                    inflight[backend.submit(_detect, {**t.kwargs, "decoder": decoder})] = ("detect", t)
                 submitted += 1
             if not inflight:
                 break
