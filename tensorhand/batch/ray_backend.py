@@ -115,9 +115,11 @@ class RayBackend:
             else:
                 _check_reachable(address)
                 kw.update(address=address, logging_level=logging.WARNING)
+            from ray.exceptions import AuthenticationError
+
             try:
                 ray.init(**kw)
-            except (ConnectionError, ValueError, RuntimeError, TimeoutError) as e:
+            except (ConnectionError, ValueError, RuntimeError, TimeoutError, AuthenticationError) as e:
                 where = f"--address {address}" if address is not None else "a local Ray instance"
                 raise InputError(f"option --backend ray: could not start or reach {where}: {e}") from None
             self._owns = True
