@@ -111,7 +111,9 @@ class RayBackend:
             if address is None:  # Ray's own start-up messages off; the tasks' warnings still shown
                 kw.update(logging_level=logging.ERROR)
                 n = int(workers) if workers is not None else max(1, os.cpu_count() or 1)
-                kw.update(num_cpus=n, include_dashboard=False, object_store_memory=OBJECT_STORE_BYTES)
+                # "local": a new instance even where `ray start` left a cluster address behind
+                kw.update(address="local", num_cpus=n, include_dashboard=False,
+                          object_store_memory=OBJECT_STORE_BYTES)
             else:
                 _check_reachable(address)
                 kw.update(address=address, logging_level=logging.WARNING)
