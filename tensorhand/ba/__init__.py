@@ -14,6 +14,7 @@ JAX + optimistix, float64: importing this package turns on
 ``session``            shared by both sessions: rig ↔ state, camera graph, report
 ``api``                board session: :func:`board_problem`, :func:`refine_board_session`
 ``hand``               hand session: :func:`hand_problem`, :func:`refine_hand_session`
+``verdict``            whether a refinement replaces its start: :func:`~tensorhand.ba.verdict.refinement_verdict`
 =====================  ====================================================
 """
 

@@ -65,7 +65,7 @@ def format_table(report: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     from .. import ba
     from ..ba.verdict import refinement_verdict
-    from .intercalibrate import load_board
+    from ..board import load_board
 
     rig = load_rig(args.rig)
     with warnings.catch_warnings(record=True) as caught:
