@@ -1,4 +1,5 @@
-"""The import structure of the package: ``cli → pipeline → {maths, video, ba} → io``, and no cycles.
+"""The structure of the package: imports run ``cli → pipeline → {maths, video, ba} → io``, no cycles, and
+no module over 400 lines without a reason in its docstring.
 
 Parsed from the source (``ast``), lazy imports inside functions included: a
 function-level import is as much a dependency as a module-level one.
