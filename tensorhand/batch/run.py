@@ -252,6 +252,8 @@ def _run_study(study: Study, out: Path, backend: Backend | None, rerun: bool, qu
                     except Exception as e:  # process detects this range again and reports what is wrong
                         o.detection_errors.append(f"{obj.kind} {obj.camera} from frame {obj.kwargs['start']}: "
                                                   f"{type(e).__name__}: {e}")
+                        # a later range of this camera may have marked it read to the end: not so now
+                        (Path(obj.kwargs["cam_dir"]) / "done.json").unlink(missing_ok=True)
                     o.detection_tasks += 1
                     bar.update(obj.frames)
                     remaining[obj.session] -= 1

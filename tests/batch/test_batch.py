@@ -76,13 +76,14 @@ def backend():
 
 @pytest.fixture(scope="module")
 def runs(study, backend):
-    """The killed run (DetectionInterrupted after one chunk per task), the chunks it left, and the resumed run."""
+    """The killed run (DetectionInterrupted after one chunk per task), the chunks it left, and the resumed run
+    (with each video split into frame ranges of one chunk, run in parallel)."""
     st = load_study_file(study["study"])
     with pytest.raises(DetectionInterrupted):
         run_study(st, study["out"], backend, quiet=True, max_new_chunks=1)
     chunks = {p: p.stat().st_mtime_ns for p in study["out"].glob("*/work/*/*/chunk_*.npz")}
     counting = Counting(backend)
-    resumed = run_study(st, study["out"], counting, quiet=True)
+    resumed = run_study(st, study["out"], counting, quiet=True, task_frames=8)  # 3 frame ranges per video
     return {"chunks_after_kill": chunks, "resumed": resumed, "calls": counting.calls}
 
 
@@ -131,6 +132,7 @@ def test_killed_run_resumed(study, runs):
     assert len(total) > len(kept)
     # the broken session's task already ran (and failed on its input) in the killed run: not again
     assert runs["calls"].count("_session_task") == 2
+    assert runs["calls"].count("_detect") == 2 * 6 * 3  # 2 sessions, 3 hand + 3 board videos, 3 ranges each
 
 
 def test_study_parquet_and_load_study(study, runs):
