@@ -22,6 +22,11 @@ Orient-mat: ``J = R_prxᵀ R_dis = R_y(β) R_z(γ) R_x(α)`` with β = flex_ext,
 marker y-axes pointing ulnarly: rad_uln and self_rot are negated, and the
 hand frame of the vector methods is mirrored (z = −unit(V_plane × V_x)) so
 that z stays dorsal.
+
+Why one module: it is the one implementation of SPEC §4.6 (issue 9 asked for
+the angle stage to exist once); the three methods share :class:`AngleIndices`,
+the sign convention above and the resting-pose handling, and the engine's
+compiled angle kernel calls them together, so §4.6 reads here top to bottom.
 """
 
 from __future__ import annotations

@@ -83,15 +83,15 @@ def refine_board_rig(det_b, rig_cf: Rig, board, max_steps: int = 60) -> tuple[Ri
 
 def hand_marker_sizes(det_h, rig: Rig, max_frames: int = 3000, min_observations: int = 200,
                       min_angle_deg: float = 10.0) -> tuple[Rig, dict[str, Any]]:
-    """Each registered camera's marker side from the hand session itself (:func:`tensorhand.intercalib.hand_size_factors`).
+    """Each registered camera's marker side as the hand session shows it.
 
     The board's factors (closed form or bundle adjustment) describe how a camera sees the *board's* markers:
     corners on a ChArUco board (black squares at the marker corners, other distances and blur) sit differently
     from those of a marker on paper on skin, and a camera that saw the board in a few frames only gets a noisy
     factor (rendered video: board factors up to 1.2 % off, hand factors within 0.15 %). The engine uses the
     factor on hand markers, so it is measured there: each marker's PnP depth in camera j against its
-    position triangulated from the other cameras with the rig. Cameras with fewer than ``min_observations``
-    usable (frame, marker) entries keep the rig's factor.
+    position triangulated from the other cameras with the rig (:func:`tensorhand.intercalib.hand_size_factors`).
+    Cameras with fewer than ``min_observations`` usable (frame, marker) entries keep the rig's factor.
 
     Args:
         det_h: hand :class:`~tensorhand.io.Detections` (the corners the engine uses).
