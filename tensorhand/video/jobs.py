@@ -18,6 +18,11 @@ bit-identical to swscale's grey for 8-bit video). Every task reports its frames 
 busy seconds of decoding and of detection (:func:`throughput_summary`: the
 ``throughput`` of ``process_report.json``).
 
+Why one module: the work folder's contract (fingerprint in ``meta.json``, chunk files,
+``done.json``, messages) is written by the range runner and read by the planner, the
+resume logic and the assembly; ``process``, ``tensorhand batch`` (:func:`run_detection_task`)
+and the tests rely on all of them agreeing, so they change together here.
+
 Convention: session frame k of camera j is camera frame ``k + offset_j``
 (SPEC §4.1); ``corners`` are raw (distorted) pixels in ArUco order TL, TR, BR,
 BL, NaN where a marker was not detected.

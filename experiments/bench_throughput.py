@@ -1,0 +1,374 @@
+"""Throughput of the detection front end: decode alone, detect alone, decode + detect (old vs new path).
+
+Test videos (made once, cached under ``/work/renders/throughput/``, not in the repo):
+ArUco markers (DICT_4X4_50, 20 markers on a 5×4 grid, 2–3 % of the frame width, moving, rotating,
+slightly tilted, never overlapping) pasted with a known homography on a smooth textured background
+that drifts, optics blur σ = 1 px, fresh noise σ = 2 grey levels per frame; encoded
+with PyAV as limited-range yuv420p, H.264 (libx264, preset veryfast, ~GoPro bit rate)
+and HEVC (libx265, preset ultrafast, 8-bit), at 2560×1440 and 5120×2880. Truth = the
+pasted markers' outer corners (OpenCV pixel convention) from the homographies.
+
+Measured side by side in one run, per video (see the .md for what each row means):
+
+- decode alone, old path: ``to_ndarray(format="gray")`` (swscale, range expansion),
+  PyAV ``thread_type="AUTO"`` (what tensorhand did before);
+- decode alone, new path: the luma plane read directly
+  (:func:`tensorhand.video.media.iter_gray_frames`), for each decoder threading;
+- detect alone: ``detect_markers`` on pre-decoded frames, one thread (``cv2.setNumThreads(1)``);
+- decode + detect: the old pipeline (decode then detect in one thread, sequential) and the
+  new one (decoder thread feeding a bounded queue, detection in the calling thread), as
+  :func:`tensorhand.video.jobs.detect_video` runs them (``jobs=1``: one worker per camera);
+- recall and corner error against the truth for the old and the new frames.
+
+Usage::
+
+    .venv/bin/python experiments/bench_throughput.py [--sizes 2560x1440,5120x2880] [--codecs h264,hevc]
+        [--frames 90] [--out experiments/results/bench_throughput]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+RENDERS = Path(os.environ.get("TENSORHAND_RENDERS", "/work/renders")) / "throughput"
+N_MARKERS = 20
+DICTIONARY = "DICT_4X4_50"
+#: bit rate per pixel per frame (85 Mbit/s at 2560×1440×30 fps, the held-out session's H.264)
+BITS_PER_PIXEL = 85e6 / (2560 * 1440 * 30)
+#: frames per detection chunk in the pipelines (small, so that 2 workers split a short video in 2 ranges)
+CHUNK = 16
+
+
+def _marker_images(side: int) -> list[np.ndarray]:
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, DICTIONARY))
+    return [cv2.aruco.generateImageMarker(d, i, side) for i in range(N_MARKERS)]
+
+
+def make_video(path: Path, size: tuple[int, int], n_frames: int, codec: str, seed: int = 0) -> dict:
+    """Write the test video and return its truth: corners (F, M, 4, 2) float64, visible (F, M)."""
+    import av
+
+    W, H = size
+    rng = np.random.default_rng(seed)
+    # background: smooth texture, larger than the frame, drifting
+    pad = 64
+    bg = rng.normal(0, 1, ((H + 2 * pad) // 8, (W + 2 * pad) // 8)).astype(np.float32)
+    bg = cv2.resize(cv2.GaussianBlur(bg, (0, 0), 3), (W + 2 * pad, H + 2 * pad), interpolation=cv2.INTER_CUBIC)
+    bg = np.clip(128 + 60 * bg / (bg.std() + 1e-6), 30, 225).astype(np.float32)
+    side0 = rng.uniform(0.02, 0.03, N_MARKERS) * W
+    gx, gy = np.meshgrid(np.linspace(0.2, 0.8, 5), np.linspace(0.2, 0.8, 4))  # a grid: markers never overlap
+    centre0 = np.stack([gx.ravel() * W, gy.ravel() * H], -1)
+    amp = rng.uniform(0.003, 0.01, (N_MARKERS, 2)) * W
+    phase = rng.uniform(0, 2 * np.pi, (N_MARKERS, 3))
+    omega = rng.uniform(0.05, 0.15, N_MARKERS)
+    tilt = rng.uniform(-0.25, 0.25, (N_MARKERS, 2))
+    src_side = int(np.ceil(side0.max() / 6)) * 6
+    quiet = src_side // 6
+    imgs = _marker_images(src_side)
+    src = [cv2.copyMakeBorder(m, quiet, quiet, quiet, quiet, cv2.BORDER_CONSTANT, value=255).astype(np.float32)
+           for m in imgs]
+    S = src_side + 2 * quiet
+    src_corners = np.array([[quiet - 0.5, quiet - 0.5], [quiet + src_side - 0.5, quiet - 0.5],
+                            [quiet + src_side - 0.5, quiet + src_side - 0.5], [quiet - 0.5, quiet + src_side - 0.5]])
+    truth = np.full((n_frames, N_MARKERS, 4, 2), np.nan)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp" + path.suffix)
+    out = av.open(str(tmp), "w")
+    if codec == "h264":
+        st = out.add_stream("libx264", rate=30, options={"preset": "veryfast"})
+    else:
+        st = out.add_stream("libx265", rate=30, options={"preset": "ultrafast", "x265-params": "log-level=error"})
+    st.width, st.height, st.pix_fmt = W, H, "yuv420p"
+    st.bit_rate = int(BITS_PER_PIXEL * W * H * 30)
+    st.gop_size = 30
+    for f in range(n_frames):
+        dx = int(round(pad * 0.8 * np.sin(0.03 * f)))
+        dy = int(round(pad * 0.5 * np.cos(0.02 * f)))
+        frame = bg[pad + dy:pad + dy + H, pad + dx:pad + dx + W].copy()
+        for m in range(N_MARKERS):
+            ang = 0.6 * np.sin(omega[m] * f + phase[m, 2])
+            c = centre0[m] + amp[m] * np.sin(omega[m] * f + phase[m, :2])
+            s = side0[m] / src_side
+            R = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]]) * s
+            A = np.eye(3)
+            A[:2, :2] = R
+            A[:2, 2] = c - R @ np.full(2, S / 2 - 0.5)
+            P = np.eye(3)
+            P[2, :2] = tilt[m] / S
+            Hm = A @ np.linalg.inv(np.array([[1, 0, -(S / 2 - 0.5)], [0, 1, -(S / 2 - 0.5)], [0, 0, 1]])) @ P @ \
+                np.array([[1, 0, -(S / 2 - 0.5)], [0, 1, -(S / 2 - 0.5)], [0, 0, 1]])
+            full = cv2.perspectiveTransform(np.array([[[-0.5, -0.5], [S - 0.5, -0.5], [S - 0.5, S - 0.5],
+                                                       [-0.5, S - 0.5]]]), Hm)[0]
+            x0, y0 = np.floor(full.min(0)).astype(int) - 3
+            x1, y1 = np.ceil(full.max(0)).astype(int) + 3
+            if x0 < 0 or y0 < 0 or x1 > W or y1 > H:
+                continue
+            T = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]]) @ Hm
+            roi = (x1 - x0, y1 - y0)
+            patch = cv2.warpPerspective(src[m], T, roi, flags=cv2.INTER_LINEAR,
+                                        borderValue=0)
+            mask = cv2.warpPerspective(np.ones((S, S), np.float32), T, roi, flags=cv2.INTER_LINEAR, borderValue=0)
+            sub = frame[y0:y1, x0:x1]
+            sub[:] = sub * (1 - mask) + patch * mask
+            truth[f, m] = cv2.perspectiveTransform(src_corners[None], Hm)[0]
+        frame = cv2.GaussianBlur(frame, (0, 0), 1.0)
+        frame += rng.normal(0, 2, frame.shape).astype(np.float32)
+        g = np.clip(frame, 0, 255).astype(np.uint8)
+        for p in st.encode(av.VideoFrame.from_ndarray(g, format="gray")):
+            out.mux(p)
+    for p in st.encode():
+        out.mux(p)
+    out.close()
+    tmp.replace(path)
+    return {"corners": truth}
+
+
+def ensure_video(size: tuple[int, int], n_frames: int, codec: str) -> tuple[Path, np.ndarray, float]:
+    """The cached test video (made if missing), its truth corners and the seconds spent making it."""
+    name = f"markers_{size[0]}x{size[1]}_{n_frames}f_{codec}"
+    path, tpath = RENDERS / f"{name}.mp4", RENDERS / f"{name}.truth.npz"
+    t0 = time.perf_counter()
+    if not (path.exists() and tpath.exists()):
+        tr = make_video(path, size, n_frames, codec)
+        np.savez(tpath, corners=tr["corners"])
+    with np.load(tpath) as z:
+        return path, z["corners"], time.perf_counter() - t0
+
+
+def _cpu() -> float:
+    """CPU seconds of this process and of its finished children (the pool workers)."""
+    import resource
+
+    s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
+
+
+def _timed(fn) -> tuple[object, float, float]:
+    w, c = time.perf_counter(), _cpu()
+    out = fn()
+    return out, time.perf_counter() - w, _cpu() - c
+
+
+def _accuracy(found: np.ndarray, truth: np.ndarray) -> dict:
+    """Recall of the pasted markers and corner error (px) of those found, against the truth."""
+    vis = np.isfinite(truth).all((-1, -2))
+    ok = np.isfinite(found).all((-1, -2)) & vis
+    err = np.linalg.norm(found[ok] - truth[ok], axis=-1).ravel()
+    wrong = np.isfinite(found).all((-1, -2)) & ~vis
+    return {"recall": round(float(ok.sum() / max(vis.sum(), 1)), 5), "false_positives": int(wrong.sum()),
+            "corner_err_mean_px": round(float(err.mean()), 4) if err.size else None,
+            "corner_err_p95_px": round(float(np.percentile(err, 95)), 4) if err.size else None,
+            "corner_err_max_px": round(float(err.max()), 4) if err.size else None}
+
+
+def _pipeline(path: Path, n: int, work: Path, old: bool, jobs: int = 1) -> tuple[np.ndarray, dict]:
+    """Detection of the whole video as tensorhand runs it: old (sequential, swscale) or new (overlapped, luma)."""
+    import shutil
+
+    from tensorhand.video.detect import DetectorSettings
+    from tensorhand.video.jobs import _collect, _detect_range, _prepare_dir, detect_cameras
+    from tensorhand.video.media import DecoderThreading
+
+    shutil.rmtree(work, ignore_errors=True)
+    ids = list(range(N_MARKERS))
+    s = DetectorSettings()
+    if old:
+        _prepare_dir(path, ids, s, CHUNK, work)
+        (t, wall, cpu) = _timed(lambda: _detect_range(path, ids, work, "cam", s, CHUNK, overlap=False,
+                                                      luma="swscale", decoder=DecoderThreading("AUTO", 0)))
+        found = _collect(path, ids, work, "cam", n)[0]
+        dec, det, wk = t["decode_busy_s"], t["detect_busy_s"], t["wall_s"]
+        label = "old: decode then detect in one thread, swscale grey, AUTO/auto"
+    else:
+        tim: dict = {}
+        res, wall, cpu = _timed(lambda: detect_cameras({"cam": path}, ids, work, s, CHUNK, jobs=jobs,
+                                                       show_progress=False, timings=tim))
+        found = res["cam"][0]
+        dec, det, wk = tim["cam"]["decode_busy_s"], tim["cam"]["detect_busy_s"], tim["cam"]["worker_s"]
+        label = (f"new: decoder thread + detection, luma plane, {tim['cam']['decoder']}, {jobs} worker(s)"
+                 f"{' (frame ranges, spawned processes: start-up included)' if jobs > 1 else ''}")
+    # overlap: 0 = decoding and detection in turn (wall = decode + detect busy), 1 = the shorter one hidden
+    return found, {"label": label, "fps": round(n / wall, 2), "cpu_ms_per_frame": round(cpu / n * 1e3, 1),
+                   "wall_s": round(wall, 2), "decode_busy_s": round(dec, 2), "detect_busy_s": round(det, 2),
+                   "overlap": round((dec + det - wk) / max(min(dec, det), 1e-9), 3)}
+
+
+def bench_one(size: tuple[int, int], n_frames: int, codec: str, work: Path) -> dict:
+    import av
+
+    from tensorhand.video.detect import DetectorSettings, detect_markers, make_detector
+    from tensorhand.video.media import DecoderThreading, DecodeStats, iter_gray_frames, luma_frame
+
+    path, truth, t_make = ensure_video(size, n_frames, codec)
+    n = n_frames
+    row: dict = {"size": f"{size[0]}x{size[1]}", "codec": codec, "frames": n, "video": str(path),
+                 "mbit_s": round(path.stat().st_size * 8 / (n / 30) / 1e6, 1), "make_s": round(t_make, 1)}
+    # frames for detect-alone and the luma check (untimed pass)
+    exact, raw, identical, fmt = [], [], True, None
+    with av.open(str(path)) as c:
+        for fr in c.decode(video=0):
+            fmt = fr.format.name
+            e, _ = luma_frame(fr, "exact")
+            identical &= bool(np.array_equal(e, fr.to_ndarray(format="gray")))
+            exact.append(np.ascontiguousarray(e))
+            raw.append(np.array(luma_frame(fr, "raw")[0]))
+    row["pix_fmt"], row["luma_exact_equals_swscale"] = fmt, identical
+    # decode alone
+    dec = []
+
+    def decode(th, luma):
+        st = DecodeStats()
+        for _ in iter_gray_frames(path, threading=th, luma=luma, stats=st):
+            pass
+        return st.frames
+
+    for label, th, luma in [("old: to_ndarray gray, AUTO/auto", DecoderThreading("AUTO", 0), "swscale")] + \
+            [(f"new: luma plane, {t.label()}", t, "exact") for t in
+             (DecoderThreading("AUTO", 0), DecoderThreading("FRAME", 0), DecoderThreading("SLICE", 0),
+              DecoderThreading("NONE", 1))] + [("new: raw luma (no range table), AUTO/auto",
+                                               DecoderThreading("AUTO", 0), "raw")]:
+        k, wall, cpu = _timed(lambda: decode(th, luma))
+        dec.append({"label": label, "threading": th.label(), "luma": luma, "fps": round(k / wall, 2),
+                    "cpu_ms_per_frame": round(cpu / k * 1e3, 1)})
+    row["decode"] = dec
+    # detect alone (one thread, pre-decoded frames)
+    cv2.setNumThreads(1)
+    det = make_detector(DetectorSettings())
+    ids = list(range(N_MARKERS))
+    detect_markers(exact[0], det, ids)
+    found_exact, wall, cpu = _timed(lambda: np.stack([detect_markers(g, det, ids) for g in exact]))
+    row["detect"] = {"label": "detect_markers, 1 thread, pre-decoded frames", "fps": round(n / wall, 2),
+                     "cpu_ms_per_frame": round(cpu / n * 1e3, 1)}
+    _, wall, cpu = _timed(lambda: [det.detectMarkers(g) for g in exact])
+    row["detect_opencv_only"] = {"label": "OpenCV detectMarkers alone (no edge-fit corners), 1 thread",
+                                 "fps": round(n / wall, 2), "cpu_ms_per_frame": round(cpu / n * 1e3, 1)}
+    found_raw = np.stack([detect_markers(g, det, ids) for g in raw])
+    # for comparison only (not the default): OpenCV's detection on frames shrunk 2×, corners at full resolution
+    det2 = make_detector(DetectorSettings(downscale=2.0))
+    found_ds2, wall, cpu = _timed(lambda: np.stack([detect_markers(g, det2, ids, 2.0) for g in exact]))
+    row["detect_downscale2"] = {"label": "detect_markers, DetectorSettings(downscale=2) (not the default), 1 thread",
+                                "fps": round(n / wall, 2), "cpu_ms_per_frame": round(cpu / n * 1e3, 1)}
+    # decode + detect
+    found_old, p_old = _pipeline(path, n, work / "old", old=True)
+    found_new, p_new = _pipeline(path, n, work / "new", old=False, jobs=1)
+    found_new2, p_new2 = _pipeline(path, n, work / "new2", old=False, jobs=2)
+    cv2.setNumThreads(1)
+    row["pipeline"] = [p_old, p_new, p_new2]
+    row["accuracy"] = {"old (swscale grey)": _accuracy(found_old, truth), "new (luma, exact)": _accuracy(found_new, truth),
+                       "new raw luma (limited range)": _accuracy(found_raw, truth),
+                       "downscale=2 (not the default)": _accuracy(found_ds2, truth)}
+    row["new_detections_identical_to_old"] = bool(np.array_equal(found_old, found_new, equal_nan=True)
+                                                 and np.array_equal(found_old, found_new2, equal_nan=True)
+                                                 and np.array_equal(found_exact, found_old, equal_nan=True))
+    best = max((d for d in dec if d["luma"] == "exact"), key=lambda d: d["fps"])
+    dc, tc = best["cpu_ms_per_frame"], row["detect"]["cpu_ms_per_frame"]
+    p_best = max(p_new, p_new2, key=lambda p: p["fps"])
+    row["ratios"] = {
+        "best_new_decode": best["label"],
+        "pipeline_new_1worker_over_best_decode": round(p_new["fps"] / best["fps"], 3),
+        "pipeline_best_new_over_best_decode": round(p_best["fps"] / best["fps"], 3),
+        "pipeline_old_over_best_decode": round(p_old["fps"] / best["fps"], 3),
+        "pipeline_new_over_old": round(p_best["fps"] / p_old["fps"], 3),
+        "cpu_bound_ratio": round(dc / (dc + tc), 3),
+        "cpu_bound_ratio_downscale2": round(dc / (dc + row["detect_downscale2"]["cpu_ms_per_frame"]), 3),
+    }
+    return row
+
+
+def _md(res: dict) -> str:
+    L = [f"# Detection throughput: decode alone, detect alone, decode + detect\n",
+         f"Command: `{res['command']}`  \ngit HEAD: `{res['git_head']}`  \nMachine: {res['machine']}  \n"
+         f"Load: {res['load']}\n",
+         "What the rows mean (2 cores here; every figure is wall-clock frames/s of one video, and CPU ms per "
+         "frame summed over all threads and processes):\n",
+         "- **decode alone**: the video decoded to grey frames and nothing else, the decoder free to use every "
+         "core with the threading named (`AUTO/auto` = frame + slice threads, FFmpeg's count = the CPU count). "
+         "This is the ceiling: on a machine where decoding takes all cores, decode + detect can only approach "
+         "it if detection costs little CPU next to decoding.",
+         "- **detect alone**: `detect_markers` (default settings: edge-fit corners) on pre-decoded frames, one "
+         "thread (as in a worker).",
+         "- **decode + detect**: the whole detection of the video as `tensorhand process` runs it: *old* = "
+         "the path before this change (decode, then detect, in one thread; swscale grey frames); *new* = luma "
+         "plane, a decoder thread feeding a bounded queue, detection in the worker's thread; with 1 worker "
+         "(in-process, decoder AUTO with all cores) and 2 workers (2 spawned processes over 2 frame ranges, "
+         "decoder AUTO/1 each; start-up of the processes included).",
+         "- **overlap** (decode + detect rows) = (decoder busy s + detection busy s − worker wall s) / the "
+         "smaller of the two busy times: 0 when decoding and detection run in turn, 1 when the shorter stage is "
+         "entirely hidden behind the longer (on a loaded machine both threads wait for the same cores).",
+         "- **cpu_bound_ratio** = decode CPU / (decode CPU + detect CPU) per frame: the best decode + detect "
+         "can reach relative to decode alone when all cores are busy (both stages need the same cores). "
+         "The issue's target (decode + detect ≥ 0.8 × decode alone) is reachable on a saturated machine only "
+         "where this exceeds 0.8; where cores are idle during decoding (one video on many cores), the "
+         "overlap hides detection behind decoding.\n"]
+    for r in res["rows"]:
+        L.append(f"## {r['size']} {r['codec']} ({r['frames']} frames, {r['mbit_s']} Mbit/s at 30 fps, "
+                 f"{r['pix_fmt']})\n")
+        L.append("| stage | path | frames/s | CPU ms/frame | overlap |\n| --- | --- | ---: | ---: | ---: |")
+        for d in r["decode"]:
+            L.append(f"| decode alone | {d['label']} | {d['fps']} | {d['cpu_ms_per_frame']} | |")
+        for d in (r["detect"], r["detect_opencv_only"], r["detect_downscale2"]):
+            L.append(f"| detect alone | {d['label']} | {d['fps']} | {d['cpu_ms_per_frame']} | |")
+        for p in r["pipeline"]:
+            L.append(f"| decode + detect | {p['label']} | {p['fps']} | {p['cpu_ms_per_frame']} | "
+                     f"{p.get('overlap', '')} |")
+        q = r["ratios"]
+        L.append(f"\nRatios: new decode + detect / best decode alone ({q['best_new_decode']}): "
+                 f"1 worker {q['pipeline_new_1worker_over_best_decode']}, best of 1/2 workers "
+                 f"{q['pipeline_best_new_over_best_decode']} (old pipeline: {q['pipeline_old_over_best_decode']}); "
+                 f"new / old pipeline {q['pipeline_new_over_old']}×; cpu_bound_ratio {q['cpu_bound_ratio']} "
+                 f"(with downscale=2 detection: {q['cpu_bound_ratio_downscale2']}).  ")
+        L.append(f"Luma frames bit-identical to swscale's grey: {r['luma_exact_equals_swscale']}; detections of "
+                 f"the new pipelines identical to the old: {r['new_detections_identical_to_old']}.\n")
+        L.append("| frames | recall | false pos. | corner err mean / p95 / max (px) |\n| --- | ---: | ---: | --- |")
+        for k, a in r["accuracy"].items():
+            L.append(f"| {k} | {a['recall']} | {a['false_positives']} | {a['corner_err_mean_px']} / "
+                     f"{a['corner_err_p95_px']} / {a['corner_err_max_px']} |")
+        L.append("")
+    return "\n".join(L)
+
+
+def main() -> None:
+    import platform
+    import sys
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", default="2560x1440,5120x2880")
+    ap.add_argument("--codecs", default="h264,hevc")
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--out", default="experiments/results/bench_throughput")
+    a = ap.parse_args()
+    root = Path(__file__).resolve().parents[1]
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                          text=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--", "tensorhand", "experiments/bench_throughput.py"],
+                           cwd=root, capture_output=True, text=True).stdout.strip()
+    res = {"command": "python experiments/bench_throughput.py " + " ".join(sys.argv[1:]),
+           "git_head": head + (" (working tree differs)" if dirty else ""),
+           "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
+           "load": "load average {:.1f} / {:.1f} / {:.1f} at the start".format(*os.getloadavg()), "rows": []}
+    t0 = time.perf_counter()
+    for sz in a.sizes.split(","):
+        w, h = (int(x) for x in sz.split("x"))
+        for codec in a.codecs.split(","):
+            r = bench_one((w, h), a.frames, codec, RENDERS / "work")
+            res["rows"].append(r)
+            print(json.dumps({k: r[k] for k in ("size", "codec", "ratios")}), flush=True)
+    res["load"] += ", {:.1f} at the end".format(os.getloadavg()[0])
+    res["total_s"] = round(time.perf_counter() - t0, 1)
+    out = root / a.out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(res, indent=1))
+    out.with_suffix(".md").write_text(_md(res))
+    print(f"wrote {out}.json/.md in {res['total_s']} s")
+
+
+if __name__ == "__main__":
+    main()
