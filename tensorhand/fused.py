@@ -454,8 +454,8 @@ def fuse_segment_poses(
     Hinv = torch.linalg.inv(H + 1e-9 * torch.eye(6, dtype=dt, device=dev))
     nxt = -(Hinv @ g[..., None])[..., 0]  # the Gauss–Newton step from the solution: what is left to converge
     cov = Hinv * sig2[:, None, None]
-    std_w = torch.sqrt(torch.linalg.eigvalsh(cov[:, :3, :3])[:, -1].clamp(min=0))  # rad
-    std_t = torch.sqrt(torch.linalg.eigvalsh(cov[:, 3:, 3:])[:, -1].clamp(min=0))  # mm
+    std_w = torch.sqrt(_largest_eigenvalue_sym3(cov[:, :3, :3]).clamp(min=0))  # rad
+    std_t = torch.sqrt(_largest_eigenvalue_sym3(cov[:, 3:, 3:]).clamp(min=0))  # mm
     rot_std = torch.rad2deg(std_w)
     pc = torch.zeros(P * C, dtype=dt, device=dev).index_add_(0, problem * C + camera, used)
     ncam = (pc.reshape(P, C) > 0).sum(-1)
@@ -468,6 +468,24 @@ def fuse_segment_poses(
         n_cameras=torch.where(valid, ncam, torch.zeros_like(ncam)), rms_px=torch.where(valid, rms, nan),
         rot_std_deg=torch.where(valid, rot_std, nan), ok=ok,
     )
+
+
+def _largest_eigenvalue_sym3(A: torch.Tensor) -> torch.Tensor:
+    """Largest eigenvalue (...,) of symmetric (..., 3, 3) matrices, in closed form (the trigonometric solution
+    of the characteristic cubic, O. K. Smith 1961): elementwise, where ``torch.linalg.eigvalsh`` runs LAPACK
+    once per matrix (a tenth of a fused chunk's fit). Agrees with ``eigvalsh`` to ~1e-14 relative, and to
+    ~1e-8 where the two largest eigenvalues (nearly) coincide — the arccos is ill-conditioned there
+    (tests/test_fused_eigen.py); NaN propagates. The fits' uncertainties need a few digits."""
+    a00, a11, a22 = A[..., 0, 0], A[..., 1, 1], A[..., 2, 2]
+    a01, a02, a12 = A[..., 0, 1], A[..., 0, 2], A[..., 1, 2]
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    p = torch.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1) / 6.0)
+    ps = torch.where(p > 0, p, torch.ones_like(p))
+    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02))
+    r = (det / (2.0 * ps ** 3)).clamp(-1.0, 1.0)
+    return torch.where(p == 0, q, q + 2.0 * p * torch.cos(torch.arccos(r) / 3.0))  # p = 0: a multiple of I
 
 
 def fused_joint_angles(
