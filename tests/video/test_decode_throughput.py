@@ -208,3 +208,17 @@ def test_detect_cameras_reports_timings_and_throughput(video, tmp_path):
                    timings=tim2)
     assert tim2["a"]["frames"] == 0 and tim2["a"]["decode_busy_s"] == 0
     assert throughput_summary(tim2, 0.1, 1)["cameras"]["a"]["decode_fps"] is None
+
+
+def test_detection_on_a_strided_luma_view_equals_a_contiguous_copy():
+    """Full-range video: the grey image is a view whose rows are longer than the image (line stride)."""
+    from tensorhand.video.detect import detect_markers, make_detector
+
+    frames, truth = _frames_and_truth(seed=5)
+    img = np.pad(frames[0], ((0, 0), (0, 6)), mode="edge")  # 486 px wide: the plane's rows get padded
+    fr = av.VideoFrame.from_ndarray(img, format="gray").reformat(format="yuvj420p")
+    v, how = luma_frame(fr)
+    assert how == "view" and not v.flags.c_contiguous and v.shape == img.shape
+    a = detect_markers(v, make_detector(), IDS)
+    np.testing.assert_array_equal(a, detect_markers(np.ascontiguousarray(v), make_detector(), IDS))
+    assert np.abs(a - truth[0]).max() < 0.5
