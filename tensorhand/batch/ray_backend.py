@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import concurrent.futures
 import logging
-import os
 import socket
 import threading
 from collections import deque
 from typing import Any, Callable, TypeVar
 
 from ..errors import InputError
+from .backends import _cpu_count
 
 R = TypeVar("R")
 
@@ -110,7 +110,7 @@ class RayBackend:
             kw: dict[str, Any] = dict(log_to_driver=True)
             if address is None:  # Ray's own start-up messages off; the tasks' warnings still shown
                 kw.update(logging_level=logging.ERROR)
-                n = int(workers) if workers is not None else max(1, os.cpu_count() or 1)
+                n = int(workers) if workers is not None else _cpu_count()
                 # "local": a new instance even where `ray start` left a cluster address behind
                 kw.update(address="local", num_cpus=n, include_dashboard=False,
                           object_store_memory=OBJECT_STORE_BYTES)
@@ -171,13 +171,13 @@ class RayBackend:
             exc = rf.exception()
         except concurrent.futures.CancelledError as e:
             exc = e
-        with self._cond:
-            self._running.pop(fut, None)
-            self._cond.notify_all()
         if exc is None:
             fut.set_result(rf.result())
         else:
             fut.set_exception(_unwrap(exc))
+        with self._cond:  # after the result is set: shutdown() returns with every future done
+            self._running.pop(fut, None)
+            self._cond.notify_all()
 
     def shutdown(self) -> None:
         """Cancels queued tasks, waits for running ones, then stops the Ray instance if this backend started it.
