@@ -188,11 +188,7 @@ def test_the_checks_catch_a_violation_and_a_cycle(tmp_path):
 MAX_MODULE_LINES = 400
 #: long modules without that paragraph today (shorten the list as they are split or explained; an entry whose
 #: module is short again is harmless, but remove it)
-KNOWN_LONG = {  # module → who changes it this session (split it, or say why, when no one else is in it)
-    "tensorhand/engine.py": "h4", "tensorhand/fused.py": "h4", "tensorhand/pose.py": "h4",
-    "tensorhand/angles.py": "h5", "tensorhand/video/jobs.py": "h3", "tensorhand/video/media.py": "h3",
-    "tensorhand/pipeline/process.py": "h1, h3, h4 (small hunks)", "tensorhand/testing/evaluate_video.py": "h7",
-}
+KNOWN_LONG: dict[str, str] = {}  # module → why it may stay long for now (none: every long module says why)
 
 
 def long_modules(root: Path = PACKAGE, limit: int = MAX_MODULE_LINES) -> dict[str, int]:

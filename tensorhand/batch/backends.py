@@ -19,6 +19,7 @@ import multiprocessing
 import os
 from typing import Any, Callable, Protocol, TypeVar, runtime_checkable
 
+from ._cpus import cpu_count
 from ..errors import InputError
 
 R = TypeVar("R")
@@ -42,11 +43,6 @@ class Backend(Protocol):
     def shutdown(self) -> None: ...
 
 
-def _cpu_count() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):  # pragma: no cover - non-Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def _init_local_worker(parent_pid: int) -> None:
@@ -69,7 +65,7 @@ class LocalBackend:
     def __init__(self, workers: int | None = None) -> None:
         if workers is not None and int(workers) < 1:
             raise InputError(f"option --workers: expected a positive integer, got {workers}")
-        self.workers = int(workers) if workers is not None else _cpu_count()
+        self.workers = int(workers) if workers is not None else cpu_count()
         self._pool = concurrent.futures.ProcessPoolExecutor(
             max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_local_worker, initargs=(os.getpid(),))

@@ -26,7 +26,7 @@ from collections import deque
 from typing import Any, Callable, TypeVar
 
 from ..errors import InputError
-from .backends import _cpu_count
+from ._cpus import cpu_count as _cpu_count
 
 R = TypeVar("R")
 

@@ -46,6 +46,11 @@ Problems are collected as data (:class:`~tensorhand.problems.Problems`: stage,
 camera, file, message) and returned in the report; nothing is printed twice,
 and library-internal warnings are only counted
 (``suppressed_library_warnings``).
+
+Why one module: it is the one place that reads top to bottom in the order the stages above run (each stage's
+work lives in :mod:`~tensorhand.pipeline.frontend`, :mod:`~tensorhand.pipeline.calibration`,
+:mod:`~tensorhand.pipeline.board_refine`, the engine and the writers); splitting the sequence itself would
+make a reader follow one run across files.
 """
 
 from __future__ import annotations

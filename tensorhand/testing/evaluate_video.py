@@ -11,6 +11,10 @@ reports angles relative to a resting pose it chose; the simulated hand is at
 rest at session frame 0, so the primary truth is *relative to the true resting
 pose*, ``truth(f) − truth(0)`` (independent of which zero frame the engine
 picked). Pixel coordinates are OpenCV's; mm everywhere else.
+
+Why one module: every check of one rendered run (angles, rig, corners, sync, selection) against the
+renderer's truth, deliberately independent of the engine's code; kept together so that a reader can audit
+the whole judgement of the headline table in one file.
 """
 
 from __future__ import annotations
