@@ -17,7 +17,9 @@ the 8 corners of both markers in every registered camera that sees them:
   decomposition and handedness handling (:func:`tensorhand.angles.combine_orient_mat`).
 
 Convention: the segment frame is the proximal marker's frame (SPEC §2), so the fused joint rotation
-``J = R_seg_prxᵀ R_seg_dis`` is the quantity orient-mat measures per camera. Poses map segment → RCS:
+``J = R_seg_prxᵀ R_seg_dis`` is the quantity orient-mat measures per camera. The engine then reports fused
+joint angles between the midpoints of each segment's two markers by default (a constant right-multiplication
+applied after the fit, :mod:`tensorhand.segment_frame`; ``EngineOptions.segment_frame``). Poses map segment → RCS:
 ``P_ref = R P_seg + t`` (mm). The rig maps camera j → RCS as ``P_ref = R_j p_j − T_j`` (SPEC §4.4, Eq. 2).
 Translations from IPPE (solved at the nominal size s₀) are scaled by the camera's size factor s_j/s₀, as the
 engine does (SPEC §4.3): camera j sees a marker of side s₀·s_j/s₀ at the scaled translation, so its corner

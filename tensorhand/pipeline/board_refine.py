@@ -20,9 +20,8 @@ def jax_compilation_cache(path: Path) -> None:
 
     A rerun of ``process`` on the same output folder (resuming, other engine
     options) then loads the board bundle adjustment instead of compiling it
-    (measured on the rendered test session: 60 → 16 s of compile time; the
-    rest is tracing, which is not cached). Executables depend on the problem's
-    shapes, so another session compiles anew.
+    (tracing is not cached; the measured saving is in docs/DESIGN.md).
+    Executables depend on the problem's shapes, so another session compiles anew.
     """
     import jax
 
