@@ -80,10 +80,10 @@ def _render(renders: Path, n: int, size: tuple[int, int], hand: int, board: int)
 
 
 def _one_core_tasks(on: bool) -> None:
-    """Experiment knob: every detection task decodes with one FFmpeg thread and without the decoder thread
-    (``decoder=DecoderThreading("NONE")``, ``overlap=False``), so that a task uses the one CPU it reserves.
-    By default a task decodes with FFmpeg's threads (the CPU count) in a thread beside the detector: one
-    worker alone already keeps more than one core busy."""
+    """Experiment knob: every detection task decodes without the decoder thread (``overlap=False``; the
+    decoder's threading is the batch's own, ``tensorhand.batch.run.detection_task_decoding``). On Ray this is
+    now the default (one CPU per task, single-threaded decoding); on the local pool it only removes the
+    decoder thread."""
     import tensorhand.batch.run as run
     from tensorhand.batch.plan import plan_session
     from tensorhand.video.frames import DecoderThreading
@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", default="bench_batch_scaling", help="results file stem")
     ap.add_argument("--render-only", action="store_true", help="render the sessions and stop")
     ap.add_argument("--one-core-tasks", action="store_true",
-                    help="detection tasks decode single-threaded, without the decoder thread (see _one_core_tasks)")
+                    help="detection tasks decode without the decoder thread (see _one_core_tasks; on Ray the default)")
     a = ap.parse_args(argv)
     W, H = (int(v) for v in a.size.lower().split("x"))
     workers = [int(w) for w in a.workers.split(",")]
@@ -213,7 +213,9 @@ def main(argv: list[str] | None = None) -> int:
         f"Study: {a.sessions} rendered sessions, 3 cameras at {W}x{H}, {a.hand_frames} hand + {a.board_frames} "
         f"board frames each; process options {DEFAULTS}; detection tasks of {a.task_frames} frames"
         + (" decoding single-threaded without the decoder thread (--one-core-tasks)" if a.one_core_tasks else
-           " with the batch's decoding (FFmpeg threads, decoder thread beside the detector)") + "; "
+           " with the batch's decoding (tensorhand.batch.run.detection_task_decoding: on Ray one CPU per task, "
+              "single-threaded without the decoder thread; locally the worker's share of the cores, a decoder "
+              "thread beside the detector)") + "; "
         "fresh output folder per run (nothing reused). "
         f"Fastest of {a.repeat} interleaved run(s) per configuration.", "",
         "| backend | workers | wall s | video frames | frames/s | detection share | backend start s | identical |",

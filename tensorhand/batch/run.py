@@ -113,6 +113,24 @@ def _session_task(session_yaml: str, out: str, argv: Sequence[str]) -> dict[str,
                 "traceback": traceback.format_exc(), "wall_s": time.perf_counter() - t0}
 
 
+def detection_task_decoding(backend: Backend) -> dict[str, Any]:
+    """How a detection task decodes on ``backend`` (keyword arguments of ``video.jobs._detect_range``).
+
+    Local pool: each decoder gets its worker's share of this machine's cores (process's rule,
+    ``DecoderThreading.for_workers``) and decodes in a thread beside the detector. Ray (any other
+    backend): a task reserves one CPU (``num_cpus=1``), so it decodes single-threaded without the
+    decoder thread — otherwise one task keeps more than one core busy, a node runs more threads than it
+    has cores, and throughput stops growing in proportion to the workers (the measurement is in
+    docs/SCALING.md §4).
+    """
+    from ..video.media import DecoderThreading
+
+    w = max(1, backend.workers)
+    if backend.name == "local":
+        return {"decoder": DecoderThreading.for_workers(w)}
+    return {"decoder": DecoderThreading("NONE"), "overlap": False}
+
+
 def _read_state(sdir: Path) -> dict[str, Any] | None:
     try:
         return json.loads((sdir / STATE_FILE).read_text())
@@ -171,7 +189,6 @@ def _run_study(study: Study, out: Path, backend: Backend | None, rerun: bool, qu
     from tqdm.auto import tqdm
 
     from ..video.jobs import DetectionInterrupted
-    from ..video.media import DecoderThreading
     from .store import write_study_outputs
 
     t_start = time.perf_counter()
@@ -219,12 +236,7 @@ def _run_study(study: Study, out: Path, backend: Backend | None, rerun: bool, qu
     interrupted: BaseException | None = None
     try:
         limit = 2 * max(1, backend.workers) if plans else 0
-        # each decoder its worker's share of the cores (process's rule); elsewhere than here (a cluster) the
-        # workers are counted as cores: one decoder thread each
-        decoder = None
-        if plans:
-            w = max(1, backend.workers)
-            decoder = DecoderThreading.for_workers(w, None if backend.name == "local" else w)
+        task_decoding = detection_task_decoding(backend) if plans else {}
         while (pending or ready or inflight) and plans:
             while interrupted is None and len(inflight) < limit and (ready or pending):
                 if ready:
@@ -234,7 +246,7 @@ def _run_study(study: Study, out: Path, backend: Backend | None, rerun: bool, qu
                     inflight[fut] = ("session", name)
                 else:
                     t = pending.popleft()
-                    inflight[backend.submit(_detect, {**t.kwargs, "decoder": decoder})] = ("detect", t)
+                    inflight[backend.submit(_detect, {**t.kwargs, **task_decoding})] = ("detect", t)
                 submitted += 1
             if not inflight:
                 break

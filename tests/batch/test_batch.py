@@ -280,3 +280,20 @@ def test_cli_study_file_must_be_alone(tmp_path, capsys):
     (tmp_path / "study.yaml").write_text("sessions: [a/s1/session.yaml]\n")
     assert main(["batch", str(tmp_path / "study.yaml"), str(a), "--out", str(tmp_path / "out"), "--quiet"]) == 2
     assert "study file" in capsys.readouterr().err
+
+
+def test_detection_tasks_hold_to_one_cpu_on_ray_and_share_cores_locally():
+    """Ray reserves one CPU per task, so its detection tasks decode single-threaded without the decoder
+    thread; the local pool gives each decoder its worker's share of the cores (process's rule)."""
+    from tensorhand.batch.run import detection_task_decoding
+    from tensorhand.video.media import DecoderThreading
+
+    class Fake:
+        def __init__(self, name, workers):
+            self.name, self.workers = name, workers
+
+    ray = detection_task_decoding(Fake("ray", 4))
+    assert ray == {"decoder": DecoderThreading("NONE"), "overlap": False}
+    local = detection_task_decoding(Fake("local", 1))
+    assert local["decoder"] == DecoderThreading.for_workers(1) and "overlap" not in local
+    assert detection_task_decoding(Fake("local", 10 ** 6))["decoder"].thread_count == 1
