@@ -55,6 +55,10 @@ class DetectorSettings:
             fraction of the smallest perimeter of the markers the region was made for (most
             of its time goes into following small contours; a marker's perimeter changes
             little from frame to frame); 0 = OpenCV's own limit only.
+        sweep_misses: the backward sweep (:class:`~tensorhand.video.tracking.MarkerTracker`)
+            stops looking for a marker in older frames after this many kept frames in a row
+            without it (a marker that appears between keyframes was mostly not visible before;
+            searching the whole window for it was a third of the detection time on hand video).
     """
 
     dictionary: str = "DICT_4X4_50"
@@ -66,6 +70,7 @@ class DetectorSettings:
     keyframe_interval: int = 32
     roi_margin: float = 0.5
     roi_perimeter_fraction: float = 0.7
+    sweep_misses: int = 8
 
     def __post_init__(self) -> None:
         if int(self.keyframe_interval) < 1:
@@ -74,13 +79,16 @@ class DetectorSettings:
             raise InputError(f"roi_margin {self.roi_margin}: expected >= 0 (marker sides)")
         if not 0 <= float(self.roi_perimeter_fraction) < 1:
             raise InputError(f"roi_perimeter_fraction {self.roi_perimeter_fraction}: expected in [0, 1)")
+        if int(self.sweep_misses) < 1:
+            raise InputError(f"sweep_misses {self.sweep_misses}: expected >= 1 (kept frames)")
 
     def to_dict(self) -> dict:
         return dict(dictionary=self.dictionary, corner_refinement=self.corner_refinement,
                     subpix_window=self.subpix_window, min_marker_perimeter_rate=self.min_marker_perimeter_rate,
                     downscale=self.downscale, relative_window=self.relative_window,
                     keyframe_interval=int(self.keyframe_interval), roi_margin=float(self.roi_margin),
-                    roi_perimeter_fraction=float(self.roi_perimeter_fraction))
+                    roi_perimeter_fraction=float(self.roi_perimeter_fraction),
+                    sweep_misses=int(self.sweep_misses))
 
 
 def make_detector(settings: DetectorSettings = DetectorSettings()) -> "cv2.aruco.ArucoDetector":

@@ -86,15 +86,8 @@ def roi_boxes(corners: np.ndarray, motion: np.ndarray, image_shape: tuple[int, i
     return (b, per) if return_perimeter else b
 
 
-def crop_parameters(params: "cv2.aruco.DetectorParameters", full_shape: tuple[int, int],
-                    crop_shape: tuple[int, int], min_perimeter_px: float = 0.0) -> "cv2.aruco.DetectorParameters":
-    """A copy of ``params`` whose size limits on a crop equal ``params``' on the full image.
-
-    OpenCV bounds a candidate's perimeter by ``rate × max(rows, cols)`` of the image it is
-    given (truncated to an integer); the rates are rescaled so that the truncated pixel
-    bounds of the crop are those of the full image, or the lower bound raised to
-    ``min_perimeter_px`` where that is larger.
-    """
+def copy_parameters(params: "cv2.aruco.DetectorParameters") -> "cv2.aruco.DetectorParameters":
+    """A copy of OpenCV's detector parameters (every settable attribute)."""
     q = cv2.aruco.DetectorParameters()
     for name in dir(params):
         if not name.startswith("_"):
@@ -104,6 +97,21 @@ def crop_parameters(params: "cv2.aruco.DetectorParameters", full_shape: tuple[in
                     setattr(q, name, v)
                 except (AttributeError, TypeError):  # read-only or unsettable attributes
                     pass
+    return q
+
+
+def crop_parameters(params: "cv2.aruco.DetectorParameters", full_shape: tuple[int, int],
+                    crop_shape: tuple[int, int], min_perimeter_px: float = 0.0,
+                    out: "cv2.aruco.DetectorParameters | None" = None) -> "cv2.aruco.DetectorParameters":
+    """A copy of ``params`` whose size limits on a crop equal ``params``' on the full image.
+
+    OpenCV bounds a candidate's perimeter by ``rate × max(rows, cols)`` of the image it is
+    given (truncated to an integer); the rates are rescaled so that the truncated pixel
+    bounds of the crop are those of the full image, or the lower bound raised to
+    ``min_perimeter_px`` where that is larger. ``out``: a :func:`copy_parameters` of ``params``
+    to write the two rates into and return (a box loop copies once, not once per box).
+    """
+    q = copy_parameters(params) if out is None else out
     full, crop = max(full_shape), max(crop_shape)
     q.minMarkerPerimeterRate = (np.floor(max(params.minMarkerPerimeterRate * full, min_perimeter_px)) + 0.5) / crop
     q.maxMarkerPerimeterRate = (np.floor(params.maxMarkerPerimeterRate * full) + 0.5) / crop
@@ -118,8 +126,9 @@ def _detect_boxes(img: np.ndarray, detector: "cv2.aruco.ArucoDetector", boxes: n
     H, W = img.shape[:2]
     cs, ids, safe = [], [], []
     low = np.zeros(len(boxes)) if min_perimeter is None else np.asarray(min_perimeter, np.float64)
+    q = copy_parameters(params)
     for (x0, y0, x1, y1), lp in zip(boxes.tolist(), low.tolist()):
-        detector.setDetectorParameters(crop_parameters(params, img.shape, (y1 - y0, x1 - x0), lp))
+        detector.setDetectorParameters(crop_parameters(params, img.shape, (y1 - y0, x1 - x0), lp, out=q))
         c, i = opencv_markers(img[y0:y1, x0:x1], detector)
         if len(i):
             c = c + np.float32([x0, y0])

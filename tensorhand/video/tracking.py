@@ -60,9 +60,11 @@ class MarkerTracker:
     Backward: the last ``keyframe_interval`` frames are kept; on a keyframe, and on any
     frame that finds a marker not seen in that window, the kept frames are swept newest
     first (:meth:`_search_back`), searching each for the markers that a later frame of the
-    window showed and it did not. :meth:`end_chunk` makes the chunk's last frame a
+    window showed and it did not, and giving up on a marker after ``sweep_misses`` kept
+    frames in a row without it. :meth:`end_chunk` makes the chunk's last frame a
     keyframe too. A marker is therefore missed only if it shows on no keyframe and in no
-    box for as long as it is visible, or moves out of its box.
+    box for as long as it is visible, moves out of its box, or shows between keyframes
+    only before a gap of more than ``sweep_misses`` frames.
 
     State (explicit arrays over the marker axis, reset by :meth:`reset`): the last OpenCV
     corners of each marker in the detection image (M, 4, 2), the frame they were seen in
@@ -205,7 +207,7 @@ class MarkerTracker:
         raw = self._scatter(c, ids)
         start = sweep & np.isfinite(raw).all((1, 2))
         if K > 1 and self.kept and (start.any() or sweep.all()):  # K = 1: the whole frame, nothing else
-            self._search_back(raw, sweep, K)
+            self._search_back(raw, sweep, min(K, int(self.settings.sweep_misses)))
         self._update(c, ids, frame)
         out = finish_markers(gray, img, c, ids, self.detector, self.marker_ids, self.refinement)
         self.kept.append((frame, gray, out, raw))
@@ -215,8 +217,9 @@ class MarkerTracker:
     def _search_back(self, raw_now: np.ndarray, only: np.ndarray, memory: int) -> None:
         """Backward sweep over the kept frames, newest first, from this frame's OpenCV corners ``raw_now``
         (M, 4, 2), for the markers in ``only`` (M,): on kept frame j, a marker not found there but shown by
-        one of the ``memory`` frames after it is searched for in a box around its corners there (moved by its
-        frame-to-frame shift); what is found is filled into frame j's corners."""
+        one of the ``memory`` frames after it (``min(keyframe_interval, sweep_misses)``) is searched for in a
+        box around its corners there (moved by its frame-to-frame shift); what is found is filled into frame
+        j's corners."""
         self.counts["sweeps"] += 1
         last = np.where(only[:, None, None], raw_now, np.nan)
         age = np.where(np.isfinite(last).all((1, 2)), 0, memory + 1)  # frames since a later frame showed it

@@ -27,12 +27,13 @@ def _track(frames, settings, ids, chunk=64):
     return np.array(out), tr
 
 
-def _paste_video(n_frames=40, W=640, H=360, seed=0):
+def _paste_video(n_frames=40, W=640, H=360, seed=0, gap_marker=False):
     """Markers pasted on a textured background with known corners (the truth is the pasting, not a detector).
 
     Marker 1..4 move slowly across the frame and are always visible; marker 5 appears at frame 5 (away from
     the others) and stays; marker 6 is visible only in frames 20-23 and right next to marker 1; marker 7
-    (alone in a corner) is visible in frames 0-15 and 17-30 only.
+    (alone in a corner) is visible in frames 0-15 and 17-30 only. With ``gap_marker``, marker 8 (still, alone
+    at the bottom) is visible in frames 2-5 and 10-30 only.
     """
     rng = np.random.default_rng(seed)
     d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
@@ -41,17 +42,19 @@ def _paste_video(n_frames=40, W=640, H=360, seed=0):
     side = 36
     q = side // 6
     src = {m: cv2.copyMakeBorder(cv2.aruco.generateImageMarker(d, m, side), q, q, q, q, cv2.BORDER_CONSTANT,
-                                 value=255).astype(np.float32) for m in range(1, 8)}
+                                 value=255).astype(np.float32) for m in range(1, 9)}
     S = side + 2 * q
     src_c = np.array([[q, q], [q + side, q], [q + side, q + side], [q, q + side]], np.float64) - 0.5
     start = {1: (120, 100), 2: (300, 110), 3: (480, 120), 4: (200, 250), 5: (560, 280), 6: (120 + 70, 100),
-             7: (60, 300)}
-    vel = {1: (1.5, 0.5), 2: (-1.0, 1.0), 3: (0.5, 1.5), 4: (2.0, -0.5), 5: (-1.0, -0.5), 6: (1.5, 0.5), 7: (0.5, -0.5)}
-    frames, truth = [], np.full((n_frames, 8, 4, 2), np.nan)
+             7: (60, 300), 8: (400, 320)}
+    vel = {1: (1.5, 0.5), 2: (-1.0, 1.0), 3: (0.5, 1.5), 4: (2.0, -0.5), 5: (-1.0, -0.5), 6: (1.5, 0.5), 7: (0.5, -0.5),
+           8: (0.0, 0.0)}
+    frames, truth = [], np.full((n_frames, 9 if gap_marker else 8, 4, 2), np.nan)
     for f in range(n_frames):
         img = bg.copy()
-        for m in range(1, 8):
-            if (m == 5 and f < 5) or (m == 6 and not 20 <= f <= 23) or (m == 7 and (f == 16 or f > 30)):
+        for m in range(1, 9 if gap_marker else 8):
+            if ((m == 5 and f < 5) or (m == 6 and not 20 <= f <= 23) or (m == 7 and (f == 16 or f > 30))
+                    or (m == 8 and not (2 <= f <= 5 or 10 <= f <= 30))):
                 continue
             ang = 0.2 * np.sin(0.1 * f + m)
             x, y = np.add(start[m], np.multiply(vel[m], f))
@@ -126,6 +129,28 @@ def test_a_chunk_starts_from_the_markers_of_the_frame_before(pasted):
     assert not np.isfinite(np.array(alone)[:, 7]).all((-1, -2)).any()
 
 
+def test_the_backward_sweep_gives_up_after_sweep_misses_frames_without_the_marker():
+    """Marker 8 shows in frames 2-5 and 10-30, away from every other marker, on no keyframe before 16: only
+    the sweep back from keyframe 16 finds it before 16. It finds 10-15, then misses 6-9 (4 frames): with
+    ``sweep_misses=4`` it stops there and frames 2-5 stay empty; with 5 (or more) it reaches frame 5 and
+    fills 2-5 with the whole-frame search's corners. Checked against the pasting's visibility."""
+    frames, truth = _paste_video(gap_marker=True)
+    seen = np.isfinite(truth[:, 8]).all((-1, -2))
+    det = make_detector(DetectorSettings())
+    whole = np.array([detect_markers(g, det, range(9)) for g in frames])
+    assert np.array_equal(np.isfinite(whole[:17, 8]).all((-1, -2)), seen[:17])  # found whenever shown up to 16
+    vis = {}
+    for n in (4, 5, 32):
+        trk, _ = _track(frames, DetectorSettings(keyframe_interval=16, sweep_misses=n), range(9), chunk=40)
+        vis[n] = np.isfinite(trk[:, 8]).all((-1, -2))
+        both = vis[n] & seen
+        np.testing.assert_array_equal(trk[both, 8], whole[both, 8])
+        assert not (vis[n] & ~seen).any()
+    assert vis[4][10:17].all() and not vis[4][:10].any()
+    np.testing.assert_array_equal(vis[5][:17], seen[:17])
+    np.testing.assert_array_equal(vis[32][:17], seen[:17])
+
+
 def _real_video_whole_frame(path, frames_with_markers, per_frame):
     """Frames of a real testdata video and its whole-frame detections, checked against the MANIFEST's counts."""
     frames = [f.to_ndarray(format="gray") for f in av.open(str(path)).decode(video=0)]
@@ -170,3 +195,5 @@ def test_bad_settings_are_input_errors():
         DetectorSettings(roi_margin=-1)
     with pytest.raises(InputError, match="roi_perimeter_fraction"):
         DetectorSettings(roi_perimeter_fraction=1.0)
+    with pytest.raises(InputError, match="sweep_misses"):
+        DetectorSettings(sweep_misses=0)
