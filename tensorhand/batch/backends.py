@@ -45,11 +45,34 @@ class Backend(Protocol):
 
 
 
-def _init_local_worker(parent_pid: int) -> None:
-    """A local worker ends with the batch that started it (a killed ``tensorhand batch`` leaves none)."""
+#: Thread-count variables of the numerical libraries a worker may load (torch reads OMP_NUM_THREADS).
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def worker_threads(workers: int, cores: int | None = None) -> int:
+    """Threads each of ``workers`` pool processes may give torch / BLAS: its share of the cores (at least 1).
+
+    Without a cap every worker's torch would start one thread per core, ``workers × cores``
+    threads competing for ``cores`` (the same rule as the decoder's
+    :meth:`~tensorhand.video.media.DecoderThreading.for_workers`).
+    """
+    return max(1, (cores or cpu_count()) // max(1, int(workers)))
+
+
+def _init_local_worker(parent_pid: int, threads: int) -> None:
+    """A local worker ends with the batch that started it (a killed ``tensorhand batch`` leaves none), and
+    gives torch and BLAS ``threads`` threads unless the user's environment sets one of :data:`THREAD_VARS`."""
     from ..video.jobs import die_with_parent
 
     die_with_parent(parent_pid)
+    if any(os.environ.get(v) for v in THREAD_VARS):  # the user's choice (torch takes MKL's over OMP's)
+        return
+    for var in THREAD_VARS:
+        os.environ[var] = str(threads)
+    import sys
+
+    if "torch" in sys.modules:  # already imported (its thread pool read the environment before this)
+        sys.modules["torch"].set_num_threads(threads)
 
 
 class LocalBackend:
@@ -57,7 +80,9 @@ class LocalBackend:
 
     ``spawn`` (not ``fork``) so that workers start clean (no copied torch
     threads or open files); a detection task imports only the torch-free
-    detection path.
+    detection path. Each worker gives torch and BLAS its share of the cores
+    (:func:`worker_threads`; Ray does the same for its ``num_cpus=1`` tasks by
+    setting ``OMP_NUM_THREADS=1``).
     """
 
     name = "local"
@@ -68,7 +93,7 @@ class LocalBackend:
         self.workers = int(workers) if workers is not None else cpu_count()
         self._pool = concurrent.futures.ProcessPoolExecutor(
             max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
-            initializer=_init_local_worker, initargs=(os.getpid(),))
+            initializer=_init_local_worker, initargs=(os.getpid(), worker_threads(self.workers)))
 
     def submit(self, fn: Callable[..., R], *args: Any) -> "concurrent.futures.Future[R]":
         return self._pool.submit(fn, *args)
