@@ -9,6 +9,7 @@ BL, NaN where a marker was not detected.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -208,18 +209,33 @@ def marker_slots(ids: np.ndarray, marker_ids: np.ndarray) -> tuple[np.ndarray, n
     """Which of K found ``ids`` go where on the marker axis ``marker_ids`` (M,).
 
     Returns ``(k, slot)``: indices into the found markers and their positions in
-    ``marker_ids``; IDs found more than once in the image (ambiguous) and IDs not of
-    interest are left out.
+    ``marker_ids`` (the first, if an ID is listed twice); IDs found more than once in the
+    image (ambiguous) and IDs not of interest are left out. Called several times per frame
+    by the tracker, so it looks slots up in a table over the IDs (:func:`_slot_table`).
     """
     ids = np.asarray(ids, np.int64).reshape(-1)
-    marker_ids = np.asarray(marker_ids, np.int64)
-    uniq, counts = np.unique(ids, return_counts=True)
-    order = np.argsort(marker_ids, kind="stable")
-    pos = np.clip(np.searchsorted(marker_ids[order], ids), 0, max(len(marker_ids) - 1, 0))
-    hit = (np.isin(ids, uniq[counts == 1]) & (marker_ids[order][pos] == ids)) if len(marker_ids) else \
-        np.zeros(len(ids), bool)
-    k = np.flatnonzero(hit)
-    return k, order[pos[k]]
+    table = _slot_table(np.asarray(marker_ids, np.int64).tobytes())
+    if not len(ids) or not len(table):
+        return np.zeros(0, np.intp), np.zeros(0, np.intp)
+    known = (ids >= 0) & (ids < len(table))
+    at = np.where(known, ids, 0)
+    slot = np.where(known, table[at], -1)
+    once = np.bincount(ids[known], minlength=len(table))[at] == 1
+    k = np.flatnonzero((slot >= 0) & once)
+    return k, slot[k]
+
+
+@functools.lru_cache(maxsize=16)
+def _slot_table(marker_ids_bytes: bytes) -> np.ndarray:
+    """(max ID + 1,) position of each ID on the marker axis (its first listing), −1 where not of interest
+    (read-only; keyed by the int64 bytes of the marker axis)."""
+    m = np.frombuffer(marker_ids_bytes, np.int64)
+    m = m[m >= 0]
+    t = np.full(int(m.max()) + 1 if len(m) else 0, -1, np.intp)
+    pos = np.flatnonzero(np.frombuffer(marker_ids_bytes, np.int64) >= 0)
+    t[m[::-1]] = pos[::-1]  # the first listing wins
+    t.flags.writeable = False
+    return t
 
 
 def _subpix_full_res(gray: np.ndarray, c: np.ndarray) -> np.ndarray:

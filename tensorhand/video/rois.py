@@ -23,7 +23,7 @@ import numpy as np
 
 from .detect import opencv_markers
 
-__all__ = ["roi_boxes", "crop_parameters", "detect_in_rois", "threshold_pad_px"]
+__all__ = ["roi_boxes", "copy_parameters", "crop_parameters", "detect_in_rois", "threshold_pad_px"]
 
 
 def threshold_pad_px(params: "cv2.aruco.DetectorParameters") -> int:
@@ -120,13 +120,14 @@ def crop_parameters(params: "cv2.aruco.DetectorParameters", full_shape: tuple[in
 
 def _detect_boxes(img: np.ndarray, detector: "cv2.aruco.ArucoDetector", boxes: np.ndarray,
                   params: "cv2.aruco.DetectorParameters", pad_px: int,
-                  min_perimeter: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  min_perimeter: np.ndarray | None = None,
+                  scratch: "cv2.aruco.DetectorParameters | None" = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One ``detectMarkers`` per box: corners (K, 4, 2) in ``img`` px, IDs (K,), and (K,) whether the marker
     keeps ``pad_px`` from every box edge that is not an image edge (else its thresholding may differ)."""
     H, W = img.shape[:2]
     cs, ids, safe = [], [], []
     low = np.zeros(len(boxes)) if min_perimeter is None else np.asarray(min_perimeter, np.float64)
-    q = copy_parameters(params)
+    q = copy_parameters(params) if scratch is None else scratch
     for (x0, y0, x1, y1), lp in zip(boxes.tolist(), low.tolist()):
         detector.setDetectorParameters(crop_parameters(params, img.shape, (y1 - y0, x1 - x0), lp, out=q))
         c, i = opencv_markers(img[y0:y1, x0:x1], detector)
@@ -145,7 +146,8 @@ def _detect_boxes(img: np.ndarray, detector: "cv2.aruco.ArucoDetector", boxes: n
 
 def detect_in_rois(img: np.ndarray, detector: "cv2.aruco.ArucoDetector", boxes: np.ndarray,
                    params: "cv2.aruco.DetectorParameters", pad_px: int | None = None,
-                   margin: float = 0.5, min_perimeter: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   margin: float = 0.5, min_perimeter: np.ndarray | None = None,
+                   scratch: "cv2.aruco.DetectorParameters | None" = None) -> tuple[np.ndarray, np.ndarray]:
     """OpenCV's markers in the (B, 4) ``boxes`` of ``img`` (one ``detectMarkers`` per box).
 
     A marker found closer than ``pad_px`` (default :func:`threshold_pad_px`) to a box edge
@@ -154,7 +156,8 @@ def detect_in_rois(img: np.ndarray, detector: "cv2.aruco.ArucoDetector", boxes: 
     kept only if found there away from the edges, so every marker returned has the
     whole-frame search's corners. ``min_perimeter`` (B,) px raises OpenCV's smallest
     candidate perimeter per box (fewer small contours to follow; see
-    :class:`MarkerTracker`).
+    :class:`MarkerTracker`). ``scratch``: a :func:`copy_parameters` of ``params`` the boxes' limits are
+    written into (a caller that searches boxes on every frame keeps one; default: a new copy).
 
     Returns:
         (K, 4, 2) float32 corners in ``img`` pixels and (K,) int64 IDs. ``detector``'s
@@ -162,11 +165,11 @@ def detect_in_rois(img: np.ndarray, detector: "cv2.aruco.ArucoDetector", boxes: 
     """
     pad = threshold_pad_px(params) if pad_px is None else int(pad_px)
     try:
-        c, i, ok = _detect_boxes(img, detector, boxes, params, pad, min_perimeter)
+        c, i, ok = _detect_boxes(img, detector, boxes, params, pad, min_perimeter, scratch)
         if not ok.all():
             redo, rp = roi_boxes(c[~ok], np.zeros(int((~ok).sum())), img.shape[:2], margin, pad, True)
             c2, i2, ok2 = _detect_boxes(img, detector, redo, params, pad,
-                                        None if min_perimeter is None else rp * 0.5)
+                                        None if min_perimeter is None else rp * 0.5, scratch)
             want = np.isin(i2, i[~ok]) & ok2 & ~np.isin(i2, i[ok])
             c, i = np.concatenate([c[ok], c2[want]]), np.concatenate([i[ok], i2[want]])
     finally:

@@ -43,7 +43,7 @@ import cv2
 import numpy as np
 
 from .detect import DetectorSettings, _shrink, finish_markers, make_detector, marker_slots, opencv_markers
-from .rois import crop_parameters, detect_in_rois, roi_boxes, threshold_pad_px
+from .rois import copy_parameters, crop_parameters, detect_in_rois, roi_boxes, threshold_pad_px
 
 __all__ = ["MarkerTracker", "track_frames", "roi_boxes", "crop_parameters", "detect_in_rois"]
 
@@ -88,6 +88,7 @@ class MarkerTracker:
         self.params = detector.getDetectorParameters()
         self.refinement = settings.corner_refinement  # as detect_video passes it to detect_markers
         self.pad_px = threshold_pad_px(self.params)
+        self._scratch = copy_parameters(self.params)  # the boxes' size limits are written into this copy
         self.counts = {"keyframes": 0, "roi_frames": 0, "sweeps": 0, "recovered": 0}
         self._prior: tuple[int, np.ndarray] | None = None
         self.reset()
@@ -189,7 +190,7 @@ class MarkerTracker:
         def run(sel: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
             boxes, per = roi_boxes(corners[sel], motion[sel] * scale, img.shape, reach[sel] * scale, self.pad_px, True)
             return detect_in_rois(img, self.detector, boxes, self.params, self.pad_px,
-                                  float(self.settings.roi_margin), per * f if f > 0 else None)
+                                  float(self.settings.roi_margin), per * f if f > 0 else None, self._scratch)
 
         c, i = run(np.ones(len(slots), bool), 1.0)
         _, got = marker_slots(i, self.marker_ids)

@@ -197,3 +197,21 @@ def test_bad_settings_are_input_errors():
         DetectorSettings(roi_perimeter_fraction=1.0)
     with pytest.raises(InputError, match="sweep_misses"):
         DetectorSettings(sweep_misses=0)
+
+
+def test_marker_slots_is_the_definition():
+    """marker_slots against its definition written out per ID: a found ID goes to its first listing on the
+    marker axis; IDs found twice (ambiguous) and IDs not listed are left out."""
+    from tensorhand.video.detect import marker_slots
+
+    rng = np.random.default_rng(1)
+    for _ in range(2000):
+        listed = rng.choice(60, rng.integers(0, 12), replace=bool(rng.random() < 0.5))
+        found = rng.integers(0, 70, rng.integers(0, 15))
+        k, slot = marker_slots(found, listed)
+        first = {}
+        for j, m in enumerate(listed.tolist()):
+            first.setdefault(m, j)
+        counts = {m: found.tolist().count(m) for m in found.tolist()}
+        want = [(i, first[m]) for i, m in enumerate(found.tolist()) if m in first and counts[m] == 1]
+        assert list(zip(k.tolist(), slot.tolist())) == want
