@@ -34,7 +34,8 @@ from .errors import InputError
 from .layout import DOFS
 
 __all__ = ["LOA_Z", "agreement", "load_angles", "load_truth", "relative_truth", "wide_angles", "series_names",
-           "compare_methods", "compare_truth", "pair_points", "plot_bland_altman", "markdown_table", "STAT_COLUMNS"]
+           "compare_methods", "compare_truth", "pair_points", "plot_bland_altman", "markdown_table", "STAT_COLUMNS",
+           "MARKER_TRUTH", "series_conventions", "marker_truth", "truth_series_for", "conventions_markdown"]
 
 #: Limits of agreement: bias ± LOA_Z · SD of the differences (Bland & Altman 1986).
 LOA_Z = 1.96
@@ -43,6 +44,12 @@ STAT_COLUMNS = ["joint", "dof", "a", "b", "n", "bias_deg", "sd_deg", "loa_low_de
 #: Bone (kinematic) truth: the commanded chain angles.
 BONE = ("kinematic", "true")
 _ANGLE_COLUMNS = ("frame", "joint", "dof", "method", "variant", "angle_deg")
+#: The orient-mat truth series on the true marker poses by (segment frame, zero): ``angles`` = absolute angles
+#: (their value at the resting frame subtracted by :func:`relative_truth`, or none for ``--zero absolute``),
+#: ``rotation`` = ``yzx(J_restᵀ J)`` with ``J_rest`` the truth at the resting frame.
+MARKER_TRUTH = {("proximal", "angles"): "orient_mat/mean", ("midpoint", "angles"): "orient_mat/midpoint",
+                ("proximal", "rotation"): "orient_mat/mean_rest_rotation",
+                ("midpoint", "rotation"): "orient_mat/midpoint_rest_rotation"}
 
 
 def agreement(a: np.ndarray, b: np.ndarray) -> dict[str, np.ndarray]:
@@ -115,11 +122,66 @@ def load_angles(path: str | os.PathLike) -> pd.DataFrame:
     return df
 
 
-def _truth_from_npz(p: Path) -> pd.DataFrame:
-    """A rendered/simulated session's ``truth.npz`` → long truth table (absolute angles)."""
+def _npz_layout_indices(z: dict[str, np.ndarray], joints: list[str]):
+    """The bundled layout's indices for a truth.npz (its handedness; joint and segment names must match), or None.
+
+    A truth.npz does not name its layout; the simulator and renderer use the bundled ``right_hand`` /
+    ``left_hand`` unless given a YAML, which this cannot see (then None: no midpoint / rotation truth).
+    """
+    from .layout import load_layout
+
+    if "handedness_sign" not in z or "marker_ids" not in z:
+        return None
     try:
-        z = np.load(p, allow_pickle=False)
-        keys = set(z.files)
+        lay = load_layout("right_hand" if float(z["handedness_sign"]) > 0 else "left_hand")
+        if [j.name for j in lay.joints] != joints:
+            return None
+        if "segment_names" in z and [str(x) for x in z["segment_names"]] != list(lay.segments):
+            return None
+        return lay.indices([int(m) for m in z["marker_ids"]], source="truth.npz")
+    except InputError:
+        return None
+
+
+def _marker_truth_arrays(p: Path, z: dict[str, np.ndarray], joints: list[str],
+                         rest_frame: int | None) -> dict[str, np.ndarray]:
+    """Truth arrays computed from ``R_marker``: the midpoint angles where the file predates the key
+    ``angles_orient_mat_midpoint``, and with ``rest_frame`` the two rotation-relative series (keys
+    ``rest_rotation_orient_mat_mean`` / ``_midpoint``), each (F, J, 3) degrees. Empty where the file has no
+    ``R_marker`` or its layout is not a bundled one."""
+    from .synth.truth import midpoint_segment_rotations, rest_rotation_angles
+
+    if "R_marker" not in z:
+        return {}
+    ix = _npz_layout_indices(z, joints)
+    if ix is None:
+        return {}
+    R = np.asarray(z["R_marker"], np.float64)
+    check_shape(R, "F M 3 3", f"{p}: R_marker")
+    hs = float(z["handedness_sign"])
+    Rp = R[:, ix.seg_prox]
+    Rm = midpoint_segment_rotations(R, ix.seg_prox, ix.seg_dist)
+    out = {}
+    if "angles_orient_mat_midpoint" not in z:
+        from .synth.truth import orient_mat_angles
+
+        out["angles_orient_mat_midpoint"] = orient_mat_angles(Rm[:, ix.joint_prox], Rm[:, ix.joint_dist], hs)
+    if rest_frame is not None:
+        if not 0 <= rest_frame < R.shape[0]:
+            raise InputError(f"{p}: no resting frame {rest_frame} (R_marker has {R.shape[0]} frames)")
+        for var, Rs in (("mean", Rp), ("midpoint", Rm)):
+            out[f"rest_rotation_orient_mat_{var}"] = rest_rotation_angles(Rs, ix.joint_prox, ix.joint_dist,
+                                                                          rest_frame, hs)
+    return out
+
+
+def _truth_from_npz(p: Path, rest_frame: int | None = None) -> pd.DataFrame:
+    """A rendered/simulated session's ``truth.npz`` → long truth table (absolute angles, and with ``rest_frame``
+    the rotation-relative series, :func:`_marker_truth_arrays`)."""
+    try:
+        with np.load(p, allow_pickle=False) as zf:
+            z = {k: zf[k] for k in zf.files}
+        keys = set(z)
         if "joint_names" not in keys:
             raise InputError(f"{p}: key 'joint_names' missing (expected a truth.npz of tensorhand simulate or "
                              "render-session)")
@@ -129,12 +191,15 @@ def _truth_from_npz(p: Path) -> pd.DataFrame:
         raise
     except Exception as e:
         raise InputError(f"{p}: cannot read the truth ({type(e).__name__}: {e})") from None
+    arrays.update(_marker_truth_arrays(p, z, joints, rest_frame))
     blocks = []
     for k, arr in sorted(arrays.items()):
         if k == "joint_angles_kinematic":
             method, variant = BONE
         elif k == "angles_orient_mat":
             method, variant = "orient_mat", "mean"
+        elif k.startswith("rest_rotation_orient_mat_"):
+            method, variant = "orient_mat", k[len("rest_rotation_orient_mat_"):] + "_rest_rotation"
         else:
             rest = k[len("angles_"):]
             method, _, variant = rest.rpartition("_")
@@ -152,14 +217,20 @@ def _truth_from_npz(p: Path) -> pd.DataFrame:
     return pd.concat(blocks, ignore_index=True)
 
 
-def load_truth(path: str | os.PathLike) -> pd.DataFrame:
+def load_truth(path: str | os.PathLike, rest_frame: int | None = None) -> pd.DataFrame:
     """Read a truth: ``truth_angles.parquet`` (``tensorhand simulate``) or ``truth.npz`` (simulate or render-session).
 
     A folder is searched for ``truth_angles.parquet`` then ``truth.npz``.
 
+    Args:
+        rest_frame: with a ``truth.npz`` holding ``R_marker``, also the orient-mat truths relative to this
+            frame as a rotation (variants ``mean_rest_rotation`` / ``midpoint_rest_rotation``,
+            :data:`MARKER_TRUTH`; zero at that frame). None: only the absolute angles.
+
     Returns:
         Long table frame, joint, dof, method, variant, angle_deg of *absolute* truth
-        angles (method ``kinematic`` / variant ``true`` = the bone truth).
+        angles (method ``kinematic`` / variant ``true`` = the bone truth; ``orient_mat/midpoint``
+        in midpoint segment frames, computed from ``R_marker`` where an older file lacks it).
 
     Raises:
         InputError: naming the file when it is missing, unreadable or malformed.
@@ -175,7 +246,7 @@ def load_truth(path: str | os.PathLike) -> pd.DataFrame:
     if not p.is_file():
         raise InputError(f"{p}: no such file (expected truth_angles.parquet or truth.npz)")
     if p.suffix == ".npz":
-        return _truth_from_npz(p)
+        return _truth_from_npz(p, rest_frame)
     return load_angles(p)
 
 
@@ -260,19 +331,102 @@ def compare_methods(angles: pd.DataFrame) -> pd.DataFrame:
     return _table(rows)
 
 
-def truth_series_for(series: str, truth_series: Sequence[str]) -> str:
-    """The truth series a method is judged against on the marker poses: its own definition where
-    the truth has it (``pos/paper``, ``orient_x/projected`` …), else the orient-mat truth
-    (orient-mat variants, fused: YZX angles of the true relative marker rotations)."""
-    return series if series in truth_series else "orient_mat/mean"
+def series_conventions(selection: dict | None, series: Sequence[str]) -> dict[str, dict[str, str | None]]:
+    """Per series, the segment frame and zero it is reported in, from the result's ``selection.json``.
+
+    * ``fused``: ``segment_frame`` = ``selection["fused_segment_frame"]`` (``proximal`` | ``midpoint``; None
+      where the file predates the key: unknown); ``zero`` = ``rotation`` for ``zero.mode == "rest"`` (the
+      engine's :func:`tensorhand.rest.rest_relative_rotations`), ``absolute`` for ``absolute``, else
+      ``angles``;
+    * ``orient_mat``: proximal markers' frames (the engine has no other for it); ``zero`` = ``rotation`` where
+      ``selection["zero"]`` has the key ``orient_mat`` (zeroed on the fused resting rotation), else as fused;
+    * ``pos``, ``orient_x`` and others: proximal, zero by angles (they have their own truth definitions).
+
+    ``selection`` None (no ``selection.json``): frame and zero unknown (None) for fused and orient-mat.
+
+    Returns:
+        ``{series: {"segment_frame": …, "zero": …, "source": what said so}}``.
+    """
+    z = selection.get("zero") if isinstance(selection, dict) else None
+    mode = z.get("mode") if isinstance(z, dict) else None
+    zk = None if mode is None else ("rotation" if mode == "rest" else "absolute" if mode == "absolute"
+                                    else "angles")
+    out: dict[str, dict[str, str | None]] = {}
+    for s in series:
+        m = s.split("/")[0]
+        if m == "fused":
+            sf = selection.get("fused_segment_frame") if isinstance(selection, dict) else None
+            sf = sf if sf in ("proximal", "midpoint") else None
+            out[s] = {"segment_frame": sf, "zero": zk,
+                      "source": "no selection.json" if selection is None
+                      else "selection.json fused_segment_frame, zero.mode" if sf
+                      else "selection.json has no fused_segment_frame"}
+        elif m == "orient_mat":
+            zo = None if zk is None else ("rotation" if zk == "rotation" and "orient_mat" in z else
+                                          "angles" if zk == "rotation" else zk)
+            out[s] = {"segment_frame": "proximal", "zero": zo,
+                      "source": "no selection.json" if selection is None else "selection.json zero"}
+        else:
+            out[s] = {"segment_frame": "proximal", "zero": "absolute" if zk == "absolute" else "angles",
+                      "source": "the method's definition"}
+    return out
 
 
-def compare_truth(angles: pd.DataFrame, truth: pd.DataFrame) -> pd.DataFrame:
+def marker_truth(series: str, truth_series: Sequence[str],
+                 convention: dict[str, str | None] | None = None) -> tuple[str, list[str]]:
+    """The truth series a method is judged against on the marker poses, and the caveats of that choice.
+
+    Its own definition where the truth has it (``pos/paper``, ``orient_x/projected`` …); else the orient-mat
+    truth of its segment frame and zero (:data:`MARKER_TRUTH`, ``convention`` from
+    :func:`series_conventions`). An unknown frame is taken as proximal and an unknown zero as angle
+    differences, and a truth the file lacks falls back (rotation → angles, midpoint → proximal): each such
+    step is a caveat in the returned list (empty when the truth is the series' own definition).
+    ``convention`` None: the proximal angle-difference truth without caveats (the behaviour before
+    conventions were known).
+    """
+    if series in truth_series:
+        return series, []
+    if convention is None:
+        return MARKER_TRUTH[("proximal", "angles")], []
+    notes = []
+    sf, zero = convention.get("segment_frame"), convention.get("zero")
+    if sf is None:
+        notes.append(f"segment frame unknown ({convention.get('source')}): judged in proximal frames")
+        sf = "proximal"
+    if zero is None:
+        notes.append(f"zero unknown ({convention.get('source')}): judged by angle differences")
+        zero = "angles"
+    zk = "rotation" if zero == "rotation" else "angles"
+    name = MARKER_TRUTH[(sf, zk)]
+    if name not in truth_series and zk == "rotation":
+        notes.append("the truth has no rotation-relative series (needs truth.npz with R_marker): judged by "
+                     "angle differences")
+        zk = "angles"
+        name = MARKER_TRUTH[(sf, zk)]
+    if name not in truth_series and sf == "midpoint":
+        notes.append("the truth has no midpoint series: judged in proximal frames")
+        name = MARKER_TRUTH[("proximal", zk)]
+    return name, notes
+
+
+def truth_series_for(series: str, truth_series: Sequence[str],
+                     convention: dict[str, str | None] | None = None) -> str:
+    """The truth series of :func:`marker_truth` (without its caveats)."""
+    return marker_truth(series, truth_series, convention)[0]
+
+
+def compare_truth(angles: pd.DataFrame, truth: pd.DataFrame,
+                  conventions: dict[str, dict[str, str | None]] | None = None) -> pd.DataFrame:
     """Errors of every series against the truth: ``b`` = ``truth:marker`` (the method's own
-    definition on the true marker poses, :func:`truth_series_for`) and ``truth:bone`` (kinematic).
+    definition on the true marker poses in its segment frame and zero, :func:`marker_truth`) and
+    ``truth:bone`` (kinematic).
 
     ``truth`` must already be relative where ``angles`` are (:func:`relative_truth`); rows are
-    matched by frame, joint and DOF.
+    matched by frame, joint and DOF. ``conventions``: :func:`series_conventions` (None: every series in
+    proximal frames, by angle differences).
+
+    Returns:
+        :data:`STAT_COLUMNS` and ``truth_series`` (the truth's ``method/variant`` each row used).
     """
     w = wide_angles(angles)
     frames = w.index.to_numpy()
@@ -281,21 +435,38 @@ def compare_truth(angles: pd.DataFrame, truth: pd.DataFrame) -> pd.DataFrame:
     rows: list[dict] = []
     for s in series_names(w):
         A = _block(w, s)
-        ts = truth_series_for(s, tnames)
+        ts = truth_series_for(s, tnames, None if conventions is None else conventions.get(s))
         if ts in tnames:
-            rows += _rows(A, _block(tw, ts), s, "truth:marker")
+            rows += [{**r, "truth_series": ts} for r in _rows(A, _block(tw, ts), s, "truth:marker")]
         if "/".join(BONE) in tnames:
-            rows += _rows(A, _block(tw, "/".join(BONE)), s, "truth:bone")
-    return _table(rows)
+            rows += [{**r, "truth_series": "/".join(BONE)} for r in _rows(A, _block(tw, "/".join(BONE)), s,
+                                                                          "truth:bone")]
+    t = _table(rows)
+    t["truth_series"] = [r["truth_series"] for r in rows] if rows else []
+    return t
+
+
+def conventions_markdown(series: Sequence[str], truth_series: Sequence[str],
+                         conventions: dict[str, dict[str, str | None]]) -> str:
+    """A markdown list: per series its segment frame, zero, the ``truth:marker`` series used and caveats."""
+    L = []
+    for s in series:
+        c = conventions.get(s, {})
+        ts, notes = marker_truth(s, truth_series, c)
+        L.append(f"- `{s}`: segment frame {c.get('segment_frame') or 'unknown'}, zero {c.get('zero') or 'unknown'} "
+                 f"({c.get('source')}) → `truth:marker` = `{ts}`" + ("; " + "; ".join(notes) if notes else ""))
+    return "\n".join(L) + "\n"
 
 
 def pair_points(angles: pd.DataFrame, a: str, b: str, truth: pd.DataFrame | None = None,
-                wide: pd.DataFrame | None = None, truth_wide: pd.DataFrame | None = None
+                wide: pd.DataFrame | None = None, truth_wide: pd.DataFrame | None = None,
+                conventions: dict[str, dict[str, str | None]] | None = None
                 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Bland–Altman points per DOF, pooled over joints: ``{dof: (mean of a and b, a − b)}``.
 
     ``b`` is a series name, or ``truth:marker`` / ``truth:bone`` with ``truth`` given.
     ``wide`` / ``truth_wide``: the tables' :func:`wide_angles` when the caller has them (many pairs).
+    ``conventions``: as :func:`compare_truth`.
     """
     w = wide_angles(angles) if wide is None else wide
     A = _block(w, a)
@@ -304,7 +475,8 @@ def pair_points(angles: pd.DataFrame, a: str, b: str, truth: pd.DataFrame | None
             raise InputError(f"pair_points: {b} needs a truth table")
         tw = wide_angles(truth, w.index.to_numpy()) if truth_wide is None else truth_wide
         tn = series_names(tw)
-        B = _block(tw, truth_series_for(a, tn) if b == "truth:marker" else "/".join(BONE))
+        B = _block(tw, truth_series_for(a, tn, None if conventions is None else conventions.get(a))
+                   if b == "truth:marker" else "/".join(BONE))
     else:
         B = _block(w, b)
     cols = A.columns.intersection(B.columns)

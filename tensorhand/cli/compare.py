@@ -24,14 +24,19 @@ def _angles_path(result: Path) -> Path:
     raise InputError(f"{result}: no angles.parquet or angles.csv in this folder (is it a processed session?)")
 
 
+def _selection(result_dir: Path) -> dict | None:
+    """The result's ``selection.json`` (None where it is missing or unreadable)."""
+    try:
+        d = json.loads((result_dir / "selection.json").read_text())
+        return d if isinstance(d, dict) else None
+    except (OSError, ValueError):
+        return None
+
+
 def _zero_mode(result_dir: Path) -> str | None:
     """The engine's zero mode from ``selection.json`` (None where the file does not say)."""
-    p = result_dir / "selection.json"
-    try:
-        z = json.loads(p.read_text()).get("zero", {})
-        return z.get("mode") if isinstance(z, dict) else None
-    except (OSError, ValueError, AttributeError):
-        return None
+    z = (_selection(result_dir) or {}).get("zero", {})
+    return z.get("mode") if isinstance(z, dict) else None
 
 
 def _safe(name: str) -> str:
@@ -47,14 +52,19 @@ def run(args: argparse.Namespace) -> int:
     angles = CMP.load_angles(apath)
     truth = None
     rest = None
+    sel = _selection(rdir)
+    conv = None
     if args.truth is not None:
         mode = _zero_mode(rdir)
         rest = None if (args.truth_absolute or mode == "absolute") else args.truth_rest_frame
-        truth = CMP.relative_truth(CMP.load_truth(args.truth), rest)
+        truth = CMP.relative_truth(CMP.load_truth(args.truth, rest), rest)
+        conv = CMP.series_conventions(sel, CMP.series_names(CMP.wide_angles(angles)))
+        if args.truth_absolute:
+            conv = {s: {**c, "zero": "absolute", "source": "--truth-absolute"} for s, c in conv.items()}
     out = Path(args.out) if args.out is not None else rdir
     check_output(out, "--out", folder=True)
     table = CMP.compare_methods(angles)
-    ttable = CMP.compare_truth(angles, truth) if truth is not None else None
+    ttable = CMP.compare_truth(angles, truth, conv) if truth is not None else None
     if ttable is not None and ttable.empty:
         raise InputError(f"--truth {args.truth}: no (frame, joint, dof) in common with {apath}")
     with output_dir(out, f"tensorhand compare {apath}", COMPARE_FILES) as oset:
@@ -67,8 +77,12 @@ def run(args: argparse.Namespace) -> int:
             md += ["## Against the truth", "",
                    f"Truth: `{args.truth}`, "
                    + ("absolute angles" if rest is None else f"relative to its frame {rest}")
-                   + "; `truth:marker` = the method's own definition on the true marker poses, `truth:bone` = the "
-                     "kinematic (bone) angles.", "", CMP.markdown_table(ttable)]
+                   + "; `truth:marker` = the method's own definition on the true marker poses (in the series' "
+                     "segment frame, zeroed as the engine zeroes it), `truth:bone` = the kinematic (bone) angles; "
+                     "compare_truth.csv's `truth_series` names the truth each row used.", "",
+                   CMP.conventions_markdown(CMP.series_names(CMP.wide_angles(angles)),
+                                            CMP.series_names(CMP.wide_angles(truth)), conv), "",
+                   CMP.markdown_table(ttable)]
         (oset.path("compare.md")).write_text("\n".join(md))
         if not args.no_plots:
             pd_ = oset.path("compare_plots")
@@ -80,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
             if truth is not None:
                 pairs += [(a, b) for a in names for b in ("truth:marker", "truth:bone")]
             for a, b in pairs:
-                pts = CMP.pair_points(angles, a, b, truth, wide, twide)
+                pts = CMP.pair_points(angles, a, b, truth, wide, twide, conv)
                 if any(len(v[0]) for v in pts.values()):
                     CMP.plot_bland_altman(pts, pd_ / f"ba_{_safe(a)}_vs_{_safe(b)}.png", f"Bland–Altman: {a} − {b}")
         for n in oset.notes:
