@@ -209,11 +209,13 @@ def _pipeline(path: Path, n: int, work: Path, old: bool, jobs: int = 1, ids=None
                    "overlap": round((dec + det - wk) / max(min(dec, det), 1e-9), 3)}
 
 
-def track_frames(frames: list, ids, chunk: int = CHUNK) -> np.ndarray:
-    """The default tracked detection of pre-decoded frames, in chunks as the detection jobs run it."""
+def track_frames(frames: list, ids, chunk: int = CHUNK, settings=None) -> np.ndarray:
+    """The tracked detection (default settings unless given) of pre-decoded frames, in chunks as the
+    detection jobs run it."""
+    from tensorhand.video.detect import DetectorSettings
     from tensorhand.video.tracking import track_frames as track
 
-    return track(frames, ids, chunk_frames=chunk)
+    return track(frames, ids, settings or DetectorSettings(), chunk_frames=chunk)
 
 
 def tracked_vs_whole(trk: np.ndarray, whole: np.ndarray) -> dict:
@@ -327,8 +329,8 @@ def bench_hand(paths: list[str], work: Path) -> dict:
     from tensorhand.video.media import DecoderThreading, DecodeStats, iter_gray_frames, luma_frame
 
     ids = list(range(50))
-    tot = {k: [0.0, 0.0] for k in ("decode", "whole", "tracked", "pipeline")}  # wall s, CPU s
-    n_all, cmp_all, per = 0, [], []
+    tot = {k: [0.0, 0.0] for k in ("decode", "whole", "tracked", "tracked_window", "pipeline")}  # wall s, CPU s
+    n_all, cmp_all, cmp_window, per = 0, [], [], []
     for path in paths:
         path = Path(path)
         with av.open(str(path)) as c:
@@ -352,6 +354,11 @@ def bench_hand(paths: list[str], work: Path) -> dict:
         trk, w, cp = _timed(lambda: track_frames(frames, ids, HAND_CHUNK))
         tot["tracked"][0] += w
         tot["tracked"][1] += cp
+        # the backward sweep searching the whole kept window (sweep_misses = keyframe_interval: before e6c9fd1)
+        trk_w, w, cp = _timed(lambda: track_frames(frames, ids, HAND_CHUNK, DetectorSettings(sweep_misses=32)))
+        tot["tracked_window"][0] += w
+        tot["tracked_window"][1] += cp
+        cmp_window.append(tracked_vs_whole(trk_w, whole))
         found, p = _pipeline(path, n, work / "hand", old=False, jobs=1, ids=ids, chunk=HAND_CHUNK)
         cv2.setNumThreads(1)
         tot["pipeline"][0] += p["wall_s"]
@@ -373,6 +380,9 @@ def bench_hand(paths: list[str], work: Path) -> dict:
             "common_not_identical": sum(v["common_not_identical"] for v in per),
             "common_max_abs_diff_px": max((v["common_max_abs_diff_px"] or 0) for v in per),
             "pipeline_equals_tracked": all(v["pipeline_equals_tracked"] for v in per),
+            "window_sweep": {"tracked_detections": sum(c["tracked_detections"] for c in cmp_window),
+                             "common": sum(c["tracked_detections"] - c["extra"] for c in cmp_window),
+                             "common_not_identical": sum(c["common_not_identical"] for c in cmp_window)},
             "ratios": {"pipeline_over_decode": round(rate["pipeline"]["fps"] / rate["decode"]["fps"], 3),
                        "cpu_bound_ratio": round(dc / (dc + rate["tracked"]["cpu_ms_per_frame"]), 3),
                        "cpu_bound_ratio_whole_frame": round(dc / (dc + rate["whole"]["cpu_ms_per_frame"]), 3)}}
@@ -391,7 +401,8 @@ def _md(res: dict) -> str:
          "- **detect alone**: on pre-decoded frames, one thread (as in a worker), edge-fit corners: *whole "
          "frame* = `detect_markers`, OpenCV searching the whole frame on every frame (the default before "
          "tracking); *tracked* = the default `MarkerTracker` (whole frame on keyframes, every 32 frames and at "
-         "the end of each chunk; regions around recent markers in between; backward sweeps). A marker found "
+         "the end of each chunk; regions around recent markers in between; backward sweeps, each giving up on "
+         "a marker after 8 kept frames without it). A marker found "
          "by both has the same corners bit for bit; *recall vs whole* = the share of the whole-frame "
          "search's detections the tracked one also finds.",
          "- **decode + detect**: the whole detection of the video as `tensorhand process` runs it: *old* = "
@@ -446,6 +457,8 @@ def _md(res: dict) -> str:
         for k, lab in (("decode", "decode alone (luma plane, AUTO/auto)"),
                        ("whole", "detect alone, whole frame every frame, 1 thread"),
                        ("tracked", "detect alone, tracked (default), 1 thread, chunks of 64 (process's default)"),
+                       ("tracked_window", "detect alone, tracked, backward sweep over the whole 32-frame window "
+                                          "(`sweep_misses=32`, the default before e6c9fd1)"),
                        ("pipeline", "decode + detect, new pipeline (tracked), 1 worker")):
             L.append(f"| {lab} | {h['rates'][k]['fps']} | {h['rates'][k]['cpu_ms_per_frame']} |")
         q = h["ratios"]
@@ -455,7 +468,10 @@ def _md(res: dict) -> str:
                  f"{h['whole_frame_detections']}, {h['extra']} extra); common corners not bit-identical: "
                  f"{h['common_not_identical']} of {h['tracked_detections'] - h['extra']} (max |Δ| "
                  f"{h['common_max_abs_diff_px']} px); pipeline = tracked detection of the pre-decoded frames: "
-                 f"{h['pipeline_equals_tracked']}.\n")
+                 f"{h['pipeline_equals_tracked']}. With the whole-window sweep: recall "
+                 f"{round(h['window_sweep']['common'] / max(h['whole_frame_detections'], 1), 5)} "
+                 f"({h['window_sweep']['common']} common, {h['window_sweep']['common_not_identical']} not "
+                 f"bit-identical).\n")
     return "\n".join(L)
 
 
