@@ -115,7 +115,9 @@ def register(sub) -> None:
                         "against a truth",
         description="Per joint and DOF, for every pair of methods/variants in RESULT_DIR/angles.parquet: bias and "
                     "limits of agreement (Bland–Altman, ±1.96 SD), RMS difference, Pearson r, number of pairs; with "
-                    "--truth the same against the truth. Writes compare.csv, compare.md, compare_truth.csv (with "
+                    "--truth the same against the truth (truth:marker: each series' own definition on the true marker poses, "
+                    "in the segment frame and zero that RESULT_DIR/selection.json records; compare.md lists them "
+                    "and says where it cannot know). Writes compare.csv, compare.md, compare_truth.csv (with "
                     "--truth) and compare_plots/ (Bland–Altman PNGs) into --out (default RESULT_DIR).")
     p.add_argument("result", type=Path, help="output folder of tensorhand process / angles (or an angles.parquet)")
     p.add_argument("--truth", type=Path, default=None,
