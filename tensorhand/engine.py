@@ -41,8 +41,8 @@ from .io.detections import Detections
 from .io.overrides import Override
 from .io.rig import Rig
 from .layout import DOFS, HandLayout, LayoutIndices
-from .rest import (REST_MIN_CAMERAS, REST_WINDOW, RestReference, rest_reference, rest_relative_rotations,
-                   zero_series)
+from .rest import (REST_MIN_CAMERAS, REST_WINDOW, RestReference, late_rest_windows, rest_reference,
+                   rest_relative_rotations, zero_series)
 from .pose import PackedPoses, corners_visible, solve_visible_poses
 from .rig_tensors import rig_tensors
 from .session_tensors import SessionTensors, _gather_selected, _packed_rows, _selected_block, selected  # noqa: F401
@@ -526,10 +526,31 @@ def run_engine(
         report["fused_segment_frame"] = opt.segment_frame
     if rest:
         report["rest"] = _rest_report(rest, layout)
+        msgs += _late_rest_problems(rest, layout)
     report["screened"] = st.screened
     report["warnings"] = [m for _, m in msgs]
     df = angles_table(ang, ncam, layout, opt, det.fps)
     return EngineResult(df, report, ang, ncam, zeros, st, layout, msgs, rest)
+
+
+def _late_rest_problems(rest: dict[str, RestReference], layout: HandLayout) -> list[tuple[None, str]]:
+    """One problem per joint whose resting reference came after the session's resting window
+    (:func:`tensorhand.rest.late_rest_windows`), naming the methods, the frames and what to do."""
+    late: dict[str, list[str]] = {}
+    where: dict[str, tuple[int, int, int]] = {}
+    for m, r in rest.items():
+        is_late, start = late_rest_windows(r.first, REST_WINDOW)
+        for ji in torch.nonzero(is_late.any(-1)).reshape(-1).tolist():
+            name = layout.joints[ji].name
+            late.setdefault(name, []).append(m)
+            d = int(torch.nonzero(is_late[ji])[0])
+            where.setdefault(name, (int(r.first[ji, d]), int(r.last[ji, d]), start))
+    return [(None, f"joint {j}: resting reference ({', '.join(ms)}) from frames {where[j][0]}–{where[j][1]}, after "
+                   f"the session's resting window (frames {where[j][2]}–{where[j][2] + REST_WINDOW - 1}): it was not "
+                   "measured well while the hand rested, so its zero is the pose at that later time and its whole "
+                   "series is offset by however far the joint had moved; check it, or zero the session on a frame "
+                   "window where it is seen at rest (--zero F0:F1)")
+            for j, ms in late.items()]
 
 
 def _rest_report(rest: dict[str, RestReference], layout: HandLayout) -> dict[str, Any]:

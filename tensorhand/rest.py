@@ -30,7 +30,8 @@ import torch
 
 from .errors import ShapeError
 
-__all__ = ["RestReference", "rest_reference", "rest_relative_rotations", "zero_series", "ZERO_MODES", "REST_WINDOW", "REST_MIN_CAMERAS"]
+__all__ = ["RestReference", "rest_reference", "rest_relative_rotations", "zero_series", "late_rest_windows",
+           "ZERO_MODES", "REST_WINDOW", "REST_MIN_CAMERAS"]
 
 #: Default number of frames in the resting window (0.5 s at 30 fps).
 REST_WINDOW = 15
@@ -139,6 +140,33 @@ def rest_reference(
         used=used.reshape((F,) + tuple(S)),
     )
     return angles - ref.reshape(S)[None], info
+
+
+def late_rest_windows(first: torch.Tensor, window: int = REST_WINDOW) -> tuple[torch.Tensor, int]:
+    """Which series took their resting reference *after* the session's resting window.
+
+    The session's resting window starts at the median of the series' first reference frames
+    (the lower middle one; most series are measured while the hand rests at the start) and
+    lasts ``window`` frames. A series whose own window starts at or after its end was not
+    measured well while the hand rested: its reference is the pose at a later time, so if the
+    joint had moved by then its whole series carries that offset (on rendered video, one joint
+    of seed 0 whose rest fell into the movement was the worst series bias, −2.7°).
+
+    Args:
+        first: int64 (*S) first frame of each series' window (:attr:`RestReference.first`; −1 where
+            never measured).
+        window: frames of a resting window.
+
+    Returns:
+        (bool (*S) late series, the session window's first frame; −1 and nothing late where no
+        series was measured).
+    """
+    f = first.reshape(-1)
+    valid = f >= 0
+    if not bool(valid.any()):
+        return torch.zeros_like(first, dtype=torch.bool), -1
+    start = int(f[valid].median())  # torch's median of an even count is the lower middle value
+    return (first >= start + int(window)) & (first >= 0), start
 
 
 #: Zero modes of :func:`zero_series` (besides a ``(f0, f1)`` frame window).
