@@ -132,5 +132,6 @@ def plan_session(ss: StudySession, out: Path, task_frames: int = DEFAULT_TASK_FR
                 b = None if i == len(starts) - 1 else starts[i + 1]
                 plan.tasks.append(DetectionTask(ss.name, kind, n, n_frames, dict(
                     path=Path(vids[n]), marker_ids=ids, cam_dir=cam_dir, camera=n, settings=settings,
-                    chunk_frames=opt.chunk_frames, start=a, stop=b, max_new_chunks=max_new_chunks)))
+                    chunk_frames=opt.chunk_frames, start=a, stop=b, max_new_chunks=max_new_chunks,
+                    hwaccel=opt.hwaccel)))
     return plan

@@ -86,9 +86,17 @@ class StudyResult:
 
 
 def _detect(kwargs: dict) -> tuple[int, float]:
-    """A detection task (in a worker): (frames covered, seconds)."""
-    from ..video.jobs import run_detection_task
+    """A detection task (in a worker): (frames covered, seconds). Its ``hwaccel`` (the session's
+    ``--hwaccel``) goes into the backend's decoder threading."""
+    import dataclasses
 
+    from ..video.jobs import run_detection_task
+    from ..video.media import DecoderThreading
+
+    kwargs = dict(kwargs)
+    hw = kwargs.pop("hwaccel", None)
+    if hw is not None:
+        kwargs["decoder"] = dataclasses.replace(kwargs.get("decoder") or DecoderThreading(), hwaccel=hw)
     t0 = time.perf_counter()
     n = run_detection_task(kwargs)
     return n, time.perf_counter() - t0

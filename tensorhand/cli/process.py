@@ -28,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--detect-downscale", type=float_range(1.0, 64.0), default=1.0,
                    help="detect on frames shrunk by this factor, refine corners at full resolution "
                         "(2 is several times faster on 5K video; default 1 = off)")
+    p.add_argument("--hwaccel", default=None, metavar="DEVICE",
+                   help="decode the videos on a hardware decoder PyAV offers (cuda = NVDEC on an NVIDIA GPU); the "
+                        "frames, hence the detections, are the same as on the CPU (default: decode on the CPU)")
     p.add_argument("--keyframe-interval", type=int_range(1), default=None,
                    help="search the whole frame every N frames and, in between, only regions around the markers "
                         "seen lately (found markers keep the whole-frame corners; default 32; 1 = the whole frame "
@@ -103,5 +106,5 @@ def options_from_args(args: argparse.Namespace):
                          overrides_file=args.overrides, recalibrate_from_hand=args.recalibrate_from_hand,
                          filter=args.filter, fill_gaps=args.fill_gaps,
                          export=parse_formats(args.export, "--export") if args.export else (),
-                         export_method=args.export_method, report=args.report)
+                         export_method=args.export_method, report=args.report, hwaccel=args.hwaccel)
     return opt

@@ -191,7 +191,8 @@ def detect_videos(kind: str, videos: dict[str, Path], offsets: dict[str, int], i
     timings: dict = {}
     t0 = time.perf_counter()
     res = detect_cameras({n: videos[n] for n in names}, ids, out / "work" / kind, settings, opt.chunk_frames,
-                         opt.jobs, opt.progress, opt.max_new_chunks, desc=f"detect {kind}", timings=timings)
+                         opt.jobs, opt.progress, opt.max_new_chunks, desc=f"detect {kind}", timings=timings,
+                         hwaccel=opt.hwaccel)
     if throughput is not None:
         throughput[kind] = throughput_summary(timings, time.perf_counter() - t0, opt.jobs or os.cpu_count() or 1)
     for n, (_, msgs) in res.items():

@@ -48,6 +48,9 @@ class ProcessOptions:
         export: formats (``c3d``, ``mot``, ``trc``) written into ``DIR/export/`` (:mod:`tensorhand.export`).
         export_method: the method whose angles the exports carry.
         report: write ``DIR/report.html`` (:mod:`tensorhand.report`).
+        hwaccel: decode the videos on a hardware decoder (``"cuda"``: NVDEC on an NVIDIA GPU;
+            :func:`tensorhand.video.media.hwaccel_devices`); None: on the CPU. Same frames, so the
+            same detections (decoding is bit-exact); a device that cannot be opened is an error.
         overrides_file: the manual-override CSV ``engine.overrides`` was read from: read
             again once the detections are known, so that its cameras, markers and
             frames are checked against them (errors name the file and line).
@@ -75,6 +78,7 @@ class ProcessOptions:
     export: tuple[str, ...] = ()
     export_method: str = "fused"
     report: bool = True
+    hwaccel: str | None = None
 
     def validate(self) -> None:
         """InputError naming the option for values no run can use."""
@@ -86,3 +90,10 @@ class ProcessOptions:
                                ("fill_gaps", self.fill_gaps >= 0, "a non-negative number of frames")):
             if not ok:
                 raise InputError(f"process option {name}: expected {want}, got {getattr(self, name)!r}")
+        if self.hwaccel is not None:
+            from ..video.frames import DecoderThreading
+
+            try:
+                DecoderThreading(hwaccel=self.hwaccel)
+            except InputError as e:
+                raise InputError(f"process option hwaccel: {e}") from None

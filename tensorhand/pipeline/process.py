@@ -168,6 +168,10 @@ def _process(sess: Session, layout, out: Path, oset: OutputSet, opt: ProcessOpti
         raise InputError(f"{sess.source}: the reference camera {ref!r} has no usable hand video "
                          f"({sess.cameras[ref].hand_video}); "
                          + ("; ".join(p.message for p in problems.items if p.camera == ref) or "see the problems"))
+    if opt.hwaccel:  # before any work: a decoder device that cannot be opened is the run's error, not a camera's
+        from ..video.media import check_hwaccel
+
+        check_hwaccel(hand_videos[ref], ref, opt.hwaccel)
     intr = session_intrinsics(sess, out, [n for n in sess.camera_names if n in hand_videos or n in board_videos],
                               problems, opt.progress)
     if ref not in intr:

@@ -8,9 +8,11 @@ frames are bit-identical to those at the cost of one table look-up instead of a
 swscale pass. 10-bit YUV (HEVC Main 10) is scaled to 8 bits without swscale's
 dithering (differs from it by at most 1 grey level); other formats go through swscale.
 
-Decoder threading (PyAV's ``thread_type`` / ``thread_count``) is a
-:class:`DecoderThreading`; it changes only the speed: decoding is bit-exact in every
-mode. :func:`prefetch` runs a frame iterator in a background thread (decoding overlaps
+Decoder threading (PyAV's ``thread_type`` / ``thread_count``) and an optional hardware
+decoder (PyAV's ``hwaccel``: NVDEC with ``"cuda"``) are a :class:`DecoderThreading`; they
+change only the speed: decoding is bit-exact in every mode (H.264 and HEVC decoding are
+exactly specified; a hardware decoder's frames are downloaded to system memory as NV12 /
+P010, whose luma plane is read as for software frames). :func:`prefetch` runs a frame iterator in a background thread (decoding overlaps
 detection). :mod:`tensorhand.video.media` opens the files and iterates over them.
 
 No torch here: detection worker processes import this module.
@@ -30,7 +32,17 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["DecoderThreading", "DecodeStats", "luma_frame", "prefetch"]
+__all__ = ["DecoderThreading", "DecodeStats", "luma_frame", "prefetch", "hwaccel_devices"]
+
+
+def hwaccel_devices() -> list[str]:
+    """The hardware decoder device types this PyAV build offers (e.g. ``cuda``, ``vaapi``, ``qsv``); whether a
+    device of that type exists is known only when one is opened."""
+    try:
+        from av.codec.hwaccel import hwdevices_available
+    except ImportError:  # PyAV before 14
+        return []
+    return list(hwdevices_available())
 
 
 @dataclass(frozen=True)
@@ -41,16 +53,24 @@ class DecoderThreading:
         thread_type: ``"AUTO"`` (frame and slice threads where the codec has them),
             ``"FRAME"``, ``"SLICE"`` (helps only streams encoded with several slices) or ``"NONE"``.
         thread_count: decoder threads; 0 lets FFmpeg pick (the CPU count).
+        hwaccel: a hardware decoder device type (:func:`hwaccel_devices`; ``"cuda"`` = NVDEC on
+            an NVIDIA GPU), or None (default): decode on the CPU. No silent software fallback: a
+            device that cannot be opened, or a stream it cannot decode, is an
+            :class:`~tensorhand.errors.InputError` naming the file.
     """
 
     thread_type: str = "AUTO"
     thread_count: int = 0
+    hwaccel: str | None = None
 
     def __post_init__(self) -> None:
         if self.thread_type not in ("AUTO", "FRAME", "SLICE", "NONE"):
             raise InputError(f"decoder thread_type {self.thread_type!r}: expected AUTO, FRAME, SLICE or NONE")
         if int(self.thread_count) < 0:
             raise InputError(f"decoder thread_count {self.thread_count}: expected >= 0 (0 = FFmpeg's choice)")
+        if self.hwaccel is not None and self.hwaccel not in hwaccel_devices():
+            raise InputError(f"hardware decoder {self.hwaccel!r}: this PyAV build offers "
+                             f"{', '.join(hwaccel_devices()) or 'none'}")
 
     def apply(self, stream) -> None:
         """Set the threading of a PyAV video ``stream`` (before its first packet is decoded)."""
@@ -58,18 +78,27 @@ class DecoderThreading:
         stream.codec_context.thread_count = 1 if self.thread_type == "NONE" else int(self.thread_count)
 
     def label(self) -> str:
-        return f"{self.thread_type}/{self.thread_count or 'auto'}"
+        return f"{self.thread_type}/{self.thread_count or 'auto'}" + (f"+{self.hwaccel}" if self.hwaccel else "")
+
+    def open_options(self) -> dict:
+        """Keyword arguments of ``av.open`` for this decoder (the hardware device, if any)."""
+        if self.hwaccel is None:
+            return {}
+        from av.codec.hwaccel import HWAccel
+
+        return {"hwaccel": HWAccel(device_type=self.hwaccel, allow_software_fallback=False)}
 
     @staticmethod
-    def for_workers(workers: int, cores: int | None = None) -> "DecoderThreading":
+    def for_workers(workers: int, cores: int | None = None, hwaccel: str | None = None) -> "DecoderThreading":
         """The default rule: ``AUTO`` with the worker's share of the cores (at least 1 thread).
 
         One worker (``jobs=1``) lets FFmpeg use every core; ``W`` workers on ``N`` cores give
         each decoder ``N // W`` threads, so decoders and detectors together do not ask for
         many more threads than there are cores (experiments/bench_throughput.md).
+        ``hwaccel``: the hardware decoder every worker uses (None: the CPU).
         """
         n = cores or os.cpu_count() or 1
-        return DecoderThreading("AUTO", max(1, n // max(1, int(workers))))
+        return DecoderThreading("AUTO", max(1, n // max(1, int(workers))), hwaccel)
 
 
 @dataclass

@@ -396,6 +396,7 @@ def detect_cameras(
     desc: str = "detect",
     decoder: DecoderThreading | str | None = None,
     timings: dict | None = None,
+    hwaccel: str | None = None,
 ) -> dict[str, tuple[np.ndarray, list[str]]]:
     """Detect markers in several cameras' videos in parallel (one process per camera).
 
@@ -415,6 +416,9 @@ def detect_cameras(
             worker_s, tasks, decoder, pix_fmt, luma}`` (frames detected in this call; busy
             seconds of the decoder thread and of detection; ``worker_s``: wall seconds of the
             camera's tasks, summed).
+        hwaccel: hardware decoder of the default decoder rule (``"cuda"``: NVDEC;
+            :class:`~tensorhand.video.media.DecoderThreading`); None: the CPU. Ignored when
+            ``decoder`` is given.
 
     Returns:
         camera name → (float32 (F_cam, M, 4, 2) corners, messages).
@@ -446,7 +450,7 @@ def detect_cameras(
                               max_new_chunks=max_new_chunks))
     jobs = min(jobs, len(tasks))
     if decoder is None:
-        decoder = DecoderThreading.for_workers(jobs)
+        decoder = DecoderThreading.for_workers(jobs, hwaccel=hwaccel)
     for t in tasks:
         t["decoder"] = decoder
     results: list[dict] = []

@@ -25,10 +25,10 @@ from typing import Iterator, Literal
 import numpy as np
 
 from ..errors import InputError
-from .frames import DecoderThreading, DecodeStats, luma_frame, prefetch  # re-exported
+from .frames import DecoderThreading, DecodeStats, hwaccel_devices, luma_frame, prefetch  # re-exported
 
 __all__ = ["VideoInfo", "probe_video", "iter_gray_frames", "read_audio_mono", "DecoderThreading", "DecodeStats",
-           "luma_frame", "probe_decoder_threading", "prefetch"]
+           "luma_frame", "probe_decoder_threading", "prefetch", "hwaccel_devices", "check_hwaccel"]
 
 
 def _who(path: str | os.PathLike, camera: str | None) -> str:
@@ -59,15 +59,20 @@ class VideoInfo:
     duration_s: float
 
 
-def _open(path: str | os.PathLike, camera: str | None):
+def _open(path: str | os.PathLike, camera: str | None, decoder: DecoderThreading | None = None):
     import av
 
     p = Path(path)
     if not p.exists():
         raise InputError(f"{_who(path, camera)}: video file not found")
+    kw = decoder.open_options() if decoder is not None else {}
     try:
-        return av.open(str(p))
-    except Exception as e:  # av.error.InvalidDataError and friends
+        return av.open(str(p), **kw)
+    except Exception as e:  # av.error.InvalidDataError and friends; a hardware device that cannot be opened
+        if kw:
+            raise InputError(f"{_who(path, camera)}: cannot open the hardware decoder {decoder.hwaccel!r} "
+                             f"({type(e).__name__}: {e}); is there such a device here? Decode on the CPU "
+                             "without --hwaccel") from e
         raise InputError(f"{_who(path, camera)}: cannot open video ({e})") from e
 
 
@@ -100,7 +105,8 @@ def iter_gray_frames(
         fps: frame rate used to turn timestamps into indices (default: the stream's).
         on_error: list that collects messages about packets that failed to decode
             (corrupt data); decoding continues after them.
-        threading: decoder threading (default ``DecoderThreading()``: AUTO, FFmpeg's thread count).
+        threading: decoder threading and hardware decoder (default ``DecoderThreading()``: AUTO,
+            FFmpeg's thread count, the CPU).
         luma: how grey images are read (:func:`luma_frame`; default ``"exact"``: the same
             images as ``to_ndarray(format="gray")`` for 8-bit video).
         stats: filled while decoding (:class:`DecodeStats`).
@@ -114,7 +120,7 @@ def iter_gray_frames(
     st = stats if stats is not None else DecodeStats()
     st.threading = threading_
     t = time.perf_counter()
-    with _open(path, camera) as c:
+    with _open(path, camera, threading_) as c:
         if not c.streams.video:
             raise InputError(f"{_who(path, camera)}: file has no video stream")
         vs = c.streams.video[0]
@@ -134,6 +140,9 @@ def iter_gray_frames(
             try:
                 frames = packet.decode()
             except av.error.FFmpegError as e:
+                if threading_.hwaccel and st.decoded == 0:  # no frame yet: the device cannot decode this stream
+                    raise InputError(f"{_who(path, camera)}: the hardware decoder {threading_.hwaccel!r} cannot "
+                                     f"decode this stream ({e}); decode on the CPU without --hwaccel") from e
                 msg = f"{_who(path, camera)}: corrupt data near packet pts={packet.pts} skipped ({e})"
                 if on_error is not None:
                     on_error.append(msg)
@@ -155,6 +164,14 @@ def iter_gray_frames(
                 yield idx, img
                 t = time.perf_counter()
         st.busy_s += time.perf_counter() - t
+
+
+def check_hwaccel(path: str | os.PathLike, camera: str | None, hwaccel: str) -> None:
+    """Decode the first frame of ``path`` on the hardware decoder ``hwaccel``: an
+    :class:`~tensorhand.errors.InputError` naming the file and the device when it cannot (no such
+    device, a stream it cannot decode), before a run starts its work."""
+    for _ in iter_gray_frames(path, camera, threading=DecoderThreading(hwaccel=hwaccel)):
+        break
 
 
 def probe_decoder_threading(
