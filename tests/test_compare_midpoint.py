@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 from tensorhand.cli import main
 from tensorhand.compare import load_truth, marker_truth, series_conventions
 from tensorhand.layout import load_layout
-from tensorhand.synth.truth import midpoint_segment_rotations, orient_mat_angles, truth_angle_arrays
+from tensorhand.truth_angles import midpoint_segment_rotations, orient_mat_angles, truth_angle_arrays
 
 
 def _rot(rng, n, deg):

@@ -11,7 +11,7 @@ import tensorhand.fused as FU
 from tensorhand.engine import EngineOptions, fused_poses, run_engine, segment_offsets
 from tensorhand.testing.evaluate import angle_errors, oracle_angles, oracle_choice, truth_angles
 from tensorhand.testing.evaluate_video import true_segment_frames
-from tensorhand.synth.truth import orient_mat_angles
+from tensorhand.truth_angles import orient_mat_angles
 from tensorhand.io import Detections
 from tensorhand.synth import SimConfig, simulate_session
 

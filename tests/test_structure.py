@@ -28,7 +28,7 @@ UNITS = {
     "geometry": "maths", "pose": "maths", "selection": "maths", "angles": "maths", "intercalib": "maths",
     "screen": "maths", "rest": "maths", "fused": "maths", "rigcheck": "maths", "filtering": "maths",
     "compare": "maths", "rig_tensors": "maths", "_compile": "maths", "registration": "maths", "rig_resection": "maths",
-    "board_pattern": "maths", "segment_frame": "maths",
+    "board_pattern": "maths", "segment_frame": "maths", "truth_angles": "maths", "compare_inputs": "maths",
     "video": "video",
     "ba": "ba",
     # pipeline: detections/videos → rig and angles, and what is built on whole runs

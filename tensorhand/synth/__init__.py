@@ -14,7 +14,7 @@ the engine against these numbers.
   sessions: videos, audio, intrinsics, ``session.yaml``, truth), imported on demand.
 
 The marker geometry here (corners, projections, the orient-mat decomposition
-in :mod:`tensorhand.synth.truth`) is deliberately an independent copy of
+in :mod:`tensorhand.truth_angles`) is deliberately an independent copy of
 :mod:`tensorhand.geometry`: the engine is checked against it.
 """
 
@@ -23,7 +23,7 @@ from .config import SimConfig
 from .hand import HAND_MODEL, JOINT_RANGES_DEG, HandModel
 from .session import (SimBoardSession, SimSession, coverage_stats, marker_corners_local, simulate_board_session,
                       simulate_session, write_session)
-from .truth import orient_mat_angles, truth_angles_table, vector_angles
+from ..truth_angles import orient_mat_angles, truth_angles_table, vector_angles
 
 __all__ = [
     "SimConfig", "SimSession", "SimBoardSession", "simulate_session", "simulate_board_session", "write_session",

@@ -25,7 +25,7 @@ from ..layout import HandLayout, load_layout
 from .cameras import SimCameras, make_cameras, observe
 from .config import SimConfig
 from .hand import HandModel, mirror_left, mm, mv, smooth_trajectories
-from .truth import truth_angle_arrays, truth_angles_table
+from ..truth_angles import truth_angle_arrays, truth_angles_table
 
 __all__ = ["SimSession", "SimBoardSession", "simulate_session", "simulate_board_session", "write_session",
            "coverage_stats", "marker_corners_local"]
@@ -84,7 +84,7 @@ class SimSession:
         return coverage_stats(self.truth["visible"])
 
     def truth_angles(self):
-        """The truth angles as a long pandas table (see :func:`tensorhand.synth.truth.truth_angles_table`)."""
+        """The truth angles as a long pandas table (see :func:`tensorhand.truth_angles.truth_angles_table`)."""
         return truth_angles_table(self.truth, self.layout)
 
 

@@ -63,11 +63,11 @@ def rest_relative_truth(truth: dict[str, np.ndarray], layout, used: np.ndarray |
 
     The truth side of the fused method's zero (``yzx(J_restᵀ J)``, :func:`tensorhand.rest.rest_relative_rotations`)
     computed from the simulator's true marker rotations with its own numpy decomposition
-    (:func:`tensorhand.synth.truth.orient_mat_angles`): ``J = R_prxᵀ R_dis`` of the two segments' proximal
+    (:func:`tensorhand.truth_angles.orient_mat_angles`): ``J = R_prxᵀ R_dis`` of the two segments' proximal
     markers, ``J_rest`` their chordal mean over the frames the engine used for its resting reference
     (``used`` (F, J, 3) bool; None = frame 0), projected to SO(3) by SVD.
     """
-    from ..synth.truth import orient_mat_angles
+    from ..truth_angles import orient_mat_angles
 
     R = np.asarray(truth["R_marker"], dtype=np.float64)  # (F, M, 3, 3) marker → common frame
     idx = layout.indices([int(m) for m in truth["marker_ids"]])

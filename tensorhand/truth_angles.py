@@ -1,5 +1,9 @@
 """Ground-truth joint angles from TRUE marker poses (SPEC §4.6 definitions).
 
+Used by the simulator and renderer (:mod:`tensorhand.synth`, which write them into the
+truth files) and by :mod:`tensorhand.compare` (which completes older truth files from their
+marker rotations), so it sits with the maths, below both.
+
 Written independently of :mod:`tensorhand.angles` (the engine): the engine
 is checked against these numbers, so nothing here imports it.
 
@@ -21,8 +25,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .._checks import check_shape
-from ..layout import DOFS, HandLayout
+from ._checks import check_shape
+from .layout import DOFS, HandLayout
 
 __all__ = ["orient_mat_angles", "vector_angles", "hand_frame", "truth_angle_arrays", "truth_angles_table",
            "session_marker_offsets", "midpoint_segment_rotations", "rest_rotation_angles", "TRUTH_VARIANTS"]
@@ -145,7 +149,7 @@ def session_marker_offsets(R_marker: np.ndarray, seg_prox: np.ndarray, seg_dist:
     """
     import torch
 
-    from ..geometry.rotations import project_to_so3
+    from .geometry.rotations import project_to_so3
 
     check_shape(R_marker, "F M 3 3", "R_marker")
     R = np.asarray(R_marker, np.float64)
@@ -182,7 +186,7 @@ def midpoint_segment_rotations(R_marker: np.ndarray, seg_prox: np.ndarray, seg_d
     """
     import torch
 
-    from ..segment_frame import midpoint_correction
+    from .segment_frame import midpoint_correction
 
     R = np.asarray(R_marker, np.float64)
     sp = np.asarray(seg_prox, np.int64)
