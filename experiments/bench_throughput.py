@@ -48,6 +48,7 @@ BITS_PER_PIXEL = 85e6 / (2560 * 1440 * 30)
 CHUNK = 32
 #: chunk of the hand-video rows: ``process``'s default (the tracker restarts on every chunk)
 HAND_CHUNK = 64
+HWACCEL: str | None = None  # --hwaccel
 #: the rendered hand sessions of experiments/accuracy_video.py (used when present)
 HAND_GLOB = str(Path(os.environ.get("TENSORHAND_RENDERS", "/work/renders")) / "accuracy_video" / "*" / "videos"
                 / "cam*_hand.mp4")
@@ -176,7 +177,7 @@ def _accuracy(found: np.ndarray, truth: np.ndarray) -> dict:
 
 
 def _pipeline(path: Path, n: int, work: Path, old: bool, jobs: int = 1, ids=None,
-              chunk: int = CHUNK) -> tuple[np.ndarray, dict]:
+              chunk: int = CHUNK, hwaccel: str | None = None) -> tuple[np.ndarray, dict]:
     """Detection of the whole video as tensorhand runs it: old (sequential, swscale, whole frame on every frame)
     or new (overlapped, luma, the default tracked detection)."""
     import shutil
@@ -198,7 +199,7 @@ def _pipeline(path: Path, n: int, work: Path, old: bool, jobs: int = 1, ids=None
     else:
         tim: dict = {}
         res, wall, cpu = _timed(lambda: detect_cameras({"cam": path}, ids, work, s, chunk, jobs=jobs,
-                                                       show_progress=False, timings=tim))
+                                                       show_progress=False, timings=tim, hwaccel=hwaccel))
         found = res["cam"][0]
         dec, det, wk = tim["cam"]["decode_busy_s"], tim["cam"]["detect_busy_s"], tim["cam"]["worker_s"]
         label = (f"new: decoder thread + tracked detection, luma plane, {tim['cam']['decoder']}, {jobs} worker(s)"
@@ -268,6 +269,13 @@ def bench_one(size: tuple[int, int], n_frames: int, codec: str, work: Path) -> d
         k, wall, cpu = _timed(lambda: decode(th, luma))
         dec.append({"label": label, "threading": th.label(), "luma": luma, "fps": round(k / wall, 2),
                     "cpu_ms_per_frame": round(cpu / k * 1e3, 1)})
+    if HWACCEL:  # the hardware decoder: its speed, and whether its frames are the CPU decoder's
+        th = DecoderThreading("AUTO", 0, HWACCEL)
+        k, wall, cpu = _timed(lambda: decode(th, "exact"))
+        dec.append({"label": f"hardware: luma plane, {th.label()}", "threading": th.label(), "luma": "exact",
+                    "fps": round(k / wall, 2), "cpu_ms_per_frame": round(cpu / k * 1e3, 1), "hardware": True})
+        hw = [np.array(f) for _, f in iter_gray_frames(path, threading=th)]
+        row["hw_frames_equal_cpu"] = len(hw) == len(exact) and all(np.array_equal(a, b) for a, b in zip(hw, exact))
     row["decode"] = dec
     # detect alone (one thread, pre-decoded frames)
     cv2.setNumThreads(1)
@@ -296,6 +304,12 @@ def bench_one(size: tuple[int, int], n_frames: int, codec: str, work: Path) -> d
     found_new2, p_new2 = _pipeline(path, n, work / "new2", old=False, jobs=2)
     cv2.setNumThreads(1)
     row["pipeline"] = [p_old, p_new, p_new2]
+    if HWACCEL:
+        found_hw, p_hw = _pipeline(path, n, work / "hw", old=False, jobs=1, hwaccel=HWACCEL)
+        cv2.setNumThreads(1)
+        p_hw["label"] += " (hardware decoder)"
+        row["pipeline"].append(p_hw)
+        row["hw_pipeline_equals_tracked"] = bool(np.array_equal(found_hw, found_trk, equal_nan=True))
     row["accuracy"] = {"old (swscale grey, whole frame)": _accuracy(found_old, truth),
                        "new (luma, exact, tracked)": _accuracy(found_new, truth),
                        "whole frame, pre-decoded luma": _accuracy(found_exact, truth),
@@ -304,7 +318,7 @@ def bench_one(size: tuple[int, int], n_frames: int, codec: str, work: Path) -> d
     row["old_pipeline_equals_whole_frame"] = bool(np.array_equal(found_exact, found_old, equal_nan=True))
     row["new_pipelines_equal_tracked"] = bool(np.array_equal(found_new, found_trk, equal_nan=True)
                                               and np.array_equal(found_new2, found_trk, equal_nan=True))
-    best = max((d for d in dec if d["luma"] == "exact"), key=lambda d: d["fps"])
+    best = max((d for d in dec if d["luma"] == "exact" and not d.get("hardware")), key=lambda d: d["fps"])
     dc, tc = best["cpu_ms_per_frame"], row["detect"]["cpu_ms_per_frame"]
     p_best = max(p_new, p_new2, key=lambda p: p["fps"])
     row["ratios"] = {
@@ -444,6 +458,9 @@ def _md(res: dict) -> str:
                  f"({tv['tracked_detections']} / {tv['whole_frame_detections']}, {tv['extra']} extra); common "
                  f"corners not bit-identical: {tv['common_not_identical']} (max |Δ| {tv['common_max_abs_diff_px']} "
                  f"px).\n")
+        if "hw_frames_equal_cpu" in r:
+            L.append(f"Hardware decoder: frames bit-identical to the CPU decoder's: {r['hw_frames_equal_cpu']}; its "
+                     f"pipeline = tracked detection of the CPU's frames: {r.get('hw_pipeline_equals_tracked')}.\n")
         L.append("| frames | recall | false pos. | corner err mean / p95 / max (px) |\n| --- | ---: | ---: | --- |")
         for k, a in r["accuracy"].items():
             L.append(f"| {k} | {a['recall']} | {a['false_positives']} | {a['corner_err_mean_px']} / "
@@ -485,7 +502,12 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--out", default="experiments/results/bench_throughput")
     ap.add_argument("--hand", default=HAND_GLOB, help="glob of rendered hand videos ('' = none)")
+    ap.add_argument("--hwaccel", default=None, metavar="DEVICE",
+                    help="also decode on this hardware decoder (cuda = NVDEC): decode-alone and decode + detect rows, "
+                         "and whether its frames equal the CPU's")
     a = ap.parse_args()
+    global HWACCEL
+    HWACCEL = a.hwaccel
     root = Path(__file__).resolve().parents[1]
     head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
                           text=True).stdout.strip()
@@ -519,4 +541,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from tensorhand.errors import InputError
+
+    try:
+        main()
+    except InputError as e:  # e.g. --hwaccel without such a device
+        raise SystemExit(f"bench_throughput: {e}") from None
