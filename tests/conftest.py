@@ -38,7 +38,93 @@ def jax_compilation_cache(tmp_path_factory):
         jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax_cache")))
 
 
+#: Session fixtures that are expensive to build (renders, ``process`` runs; sim_cli is cheap). Under
+#: pytest-xdist (``-n 2`` in pyproject.toml) all modules that use one run on the same worker (XdistGroups).
+SHARED_FIXTURES = ("rendered", "processed", "rendered_sessions", "sim_result")
+
+
+def module_groups(items) -> dict[str, str]:
+    """``{module: group}``: each module its own group, where modules that use a fixture of
+    ``SHARED_FIXTURES`` (directly or through another fixture) are merged into one group."""
+    parent: dict[str, str] = {}
+
+    def find(x: str) -> str:
+        while parent.setdefault(x, x) != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for item in items:
+        mod = item.nodeid.split("::")[0]
+        find(mod)
+        for name in SHARED_FIXTURES:
+            if name in item.fixturenames:
+                a, b = find(mod), find("fixture:" + name)
+                parent[max(a, b)] = min(a, b)
+    return {m: find(m) for m in parent if not m.startswith("fixture:")}
+
+
+class XdistGroups:
+    """pytest-xdist scheduling by :func:`module_groups`: every module's tests run on one worker (its
+    module fixtures are built once), and so do all modules sharing an expensive session fixture (each
+    worker would build it again). Only the workers know the fixtures: each writes the grouping to a
+    file the controller names (``workerinput``) before it reports its collection; the controller's
+    scheduler (xdist's LoadScopeScheduling, scope = group) reads it. Replaces the default
+    ``--dist load`` only (pytest-xdist 3.8's own ``loadgroup`` marks do not reach the scheduler under
+    pytest 9, which ignores the renamed ``item._nodeid``)."""
+
+    def __init__(self) -> None:
+        self.folder = None
+
+    def pytest_configure_node(self, node) -> None:
+        import tempfile
+
+        if self.folder is None:
+            self.folder = tempfile.mkdtemp(prefix="tensorhand-xdist-groups-")
+        node.workerinput["tensorhand_groups_folder"] = self.folder
+
+    def pytest_xdist_make_scheduler(self, config, log):
+        if config.getvalue("dist") != "load" or self.folder is None:
+            return None
+        from xdist.scheduler import LoadScopeScheduling
+
+        folder = Path(self.folder)
+
+        class GroupScheduling(LoadScopeScheduling):
+            groups: dict[str, str] | None = None
+
+            def _split_scope(self, nodeid: str) -> str:
+                import json
+
+                if self.groups is None:
+                    self.groups = {}
+                    for f in sorted(folder.glob("*.json")):
+                        self.groups.update(json.loads(f.read_text()))
+                mod = nodeid.split("::")[0]
+                return self.groups.get(mod, mod)
+
+        return GroupScheduling(config, log)
+
+    def pytest_unconfigure(self, config) -> None:
+        import shutil
+
+        if self.folder is not None:
+            shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def pytest_configure(config):
+    if config.pluginmanager.hasplugin("xdist") and not hasattr(config, "workerinput"):
+        config.pluginmanager.register(XdistGroups(), "tensorhand-xdist-groups")
+
+
 def pytest_collection_modifyitems(config, items):
+    folder = getattr(config, "workerinput", {}).get("tensorhand_groups_folder")
+    if folder:  # an xdist worker: hand the grouping to the controller (XdistGroups)
+        import json
+
+        tmp = Path(folder) / f"{config.workerinput['workerid']}.tmp"
+        tmp.write_text(json.dumps(module_groups(items)))
+        tmp.replace(tmp.with_suffix(".json"))
     if torch.cuda.is_available():
         return
     skip = pytest.mark.skip(reason="needs a CUDA device")
