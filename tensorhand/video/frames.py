@@ -12,8 +12,9 @@ Decoder threading (PyAV's ``thread_type`` / ``thread_count``) and an optional ha
 decoder (PyAV's ``hwaccel``: NVDEC with ``"cuda"``) are a :class:`DecoderThreading`; they
 change only the speed: decoding is bit-exact in every mode (H.264 and HEVC decoding are
 exactly specified; a hardware decoder's frames are downloaded to system memory as NV12 /
-P010, whose luma plane is read as for software frames). :func:`prefetch` runs a frame iterator in a background thread (decoding overlaps
-detection). :mod:`tensorhand.video.media` opens the files and iterates over them.
+P010, whose luma plane is read as for software frames). :func:`prefetch` runs a frame
+iterator in a background thread (decoding overlaps detection).
+:mod:`tensorhand.video.media` opens the files and iterates over them.
 
 No torch here: detection worker processes import this module.
 """
