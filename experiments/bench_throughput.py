@@ -177,7 +177,7 @@ def _accuracy(found: np.ndarray, truth: np.ndarray) -> dict:
 
 
 def _pipeline(path: Path, n: int, work: Path, old: bool, jobs: int = 1, ids=None,
-              chunk: int = CHUNK, hwaccel: str | None = None) -> tuple[np.ndarray, dict]:
+              chunk: int = CHUNK, hwaccel: str | None = None, decoder=None) -> tuple[np.ndarray, dict]:
     """Detection of the whole video as tensorhand runs it: old (sequential, swscale, whole frame on every frame)
     or new (overlapped, luma, the default tracked detection)."""
     import shutil
@@ -199,7 +199,8 @@ def _pipeline(path: Path, n: int, work: Path, old: bool, jobs: int = 1, ids=None
     else:
         tim: dict = {}
         res, wall, cpu = _timed(lambda: detect_cameras({"cam": path}, ids, work, s, chunk, jobs=jobs,
-                                                       show_progress=False, timings=tim, hwaccel=hwaccel))
+                                                       show_progress=False, timings=tim, hwaccel=hwaccel,
+                                                       decoder=decoder))
         found = res["cam"][0]
         dec, det, wk = tim["cam"]["decode_busy_s"], tim["cam"]["detect_busy_s"], tim["cam"]["worker_s"]
         label = (f"new: decoder thread + tracked detection, luma plane, {tim['cam']['decoder']}, {jobs} worker(s)"
@@ -302,8 +303,12 @@ def bench_one(size: tuple[int, int], n_frames: int, codec: str, work: Path) -> d
     found_old, p_old = _pipeline(path, n, work / "old", old=True)
     found_new, p_new = _pipeline(path, n, work / "new", old=False, jobs=1)
     found_new2, p_new2 = _pipeline(path, n, work / "new2", old=False, jobs=2)
+    # the one-worker rule before session 6: one decoder thread per core (now FFmpeg's own count, one more)
+    found_n, p_n = _pipeline(path, n, work / "newN", old=False, jobs=1,
+                             decoder=DecoderThreading("AUTO", os.cpu_count() or 1))
+    p_n["label"] += " (the one-worker rule before session 6)"
     cv2.setNumThreads(1)
-    row["pipeline"] = [p_old, p_new, p_new2]
+    row["pipeline"] = [p_old, p_new, p_new2, p_n]
     if HWACCEL:
         found_hw, p_hw = _pipeline(path, n, work / "hw", old=False, jobs=1, hwaccel=HWACCEL)
         cv2.setNumThreads(1)
@@ -317,7 +322,8 @@ def bench_one(size: tuple[int, int], n_frames: int, codec: str, work: Path) -> d
                        "downscale=2 (not the default)": _accuracy(found_ds2, truth)}
     row["old_pipeline_equals_whole_frame"] = bool(np.array_equal(found_exact, found_old, equal_nan=True))
     row["new_pipelines_equal_tracked"] = bool(np.array_equal(found_new, found_trk, equal_nan=True)
-                                              and np.array_equal(found_new2, found_trk, equal_nan=True))
+                                              and np.array_equal(found_new2, found_trk, equal_nan=True)
+                                              and np.array_equal(found_n, found_trk, equal_nan=True))
     best = max((d for d in dec if d["luma"] == "exact" and not d.get("hardware")), key=lambda d: d["fps"])
     dc, tc = best["cpu_ms_per_frame"], row["detect"]["cpu_ms_per_frame"]
     p_best = max(p_new, p_new2, key=lambda p: p["fps"])
@@ -409,7 +415,7 @@ def _md(res: dict) -> str:
          "What the rows mean (2 cores here; every figure is wall-clock frames/s of one video, and CPU ms per "
          "frame summed over all threads and processes):\n",
          "- **decode alone**: the video decoded to grey frames and nothing else, the decoder free to use every "
-         "core with the threading named (`AUTO/auto` = frame + slice threads, FFmpeg's count = the CPU count). "
+         "core with the threading named (`AUTO/auto` = frame + slice threads, FFmpeg's own count: one frame thread more than the CPUs). "
          "This is the ceiling: on a machine where decoding takes all cores, decode + detect can only approach "
          "it if detection costs little CPU next to decoding.",
          "- **detect alone**: on pre-decoded frames, one thread (as in a worker), edge-fit corners: *whole "
@@ -422,7 +428,8 @@ def _md(res: dict) -> str:
          "- **decode + detect**: the whole detection of the video as `tensorhand process` runs it: *old* = "
          "the path before this change (decode, then detect, in one thread; swscale grey frames); *new* = luma "
          "plane, a decoder thread feeding a bounded queue, detection in the worker's thread; with 1 worker "
-         "(in-process, decoder AUTO with all cores) and 2 workers (2 spawned processes over 2 frame ranges, "
+         "(in-process, decoder AUTO with FFmpeg's own thread count, one more than the cores; also with one per "
+         "core, the rule before session 6) and 2 workers (2 spawned processes over 2 frame ranges, "
          "decoder AUTO/1 each; start-up of the processes included).",
          "- **overlap** (decode + detect rows) = (decoder busy s + detection busy s − worker wall s) / the "
          "smaller of the two busy times: 0 when decoding and detection run in turn, 1 when the shorter stage is "

@@ -93,13 +93,18 @@ class DecoderThreading:
     def for_workers(workers: int, cores: int | None = None, hwaccel: str | None = None) -> "DecoderThreading":
         """The default rule: ``AUTO`` with the worker's share of the cores (at least 1 thread).
 
-        One worker (``jobs=1``) lets FFmpeg use every core; ``W`` workers on ``N`` cores give
-        each decoder ``N // W`` threads, so decoders and detectors together do not ask for
-        many more threads than there are cores (experiments/bench_throughput.md).
-        ``hwaccel``: the hardware decoder every worker uses (None: the CPU).
+        One worker (``jobs=1``) keeps FFmpeg's own count (``thread_count=0``: one frame thread
+        more than there are cores, as decoding alone uses): with the detector beside it on the
+        same cores, the extra decoder thread fills the gaps the detector leaves (faster than
+        ``N`` threads in every paired run measured, docs/DESIGN.md "Session 6"). ``W`` workers on ``N`` cores give each decoder ``N // W`` threads, so
+        decoders and detectors together do not ask for many more threads than there are cores
+        (experiments/bench_throughput.md). ``hwaccel``: the hardware decoder every worker uses
+        (None: the CPU).
         """
+        if int(workers) <= 1:
+            return DecoderThreading("AUTO", 0, hwaccel)
         n = cores or os.cpu_count() or 1
-        return DecoderThreading("AUTO", max(1, n // max(1, int(workers))), hwaccel)
+        return DecoderThreading("AUTO", max(1, n // int(workers)), hwaccel)
 
 
 @dataclass

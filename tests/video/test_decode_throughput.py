@@ -129,7 +129,7 @@ def test_decoder_threading_checked_and_the_worker_rule():
         DecoderThreading("FAST")
     with pytest.raises(InputError, match="thread_count"):
         DecoderThreading("AUTO", -1)
-    assert DecoderThreading.for_workers(1, cores=8) == DecoderThreading("AUTO", 8)
+    assert DecoderThreading.for_workers(1, cores=8) == DecoderThreading("AUTO", 0)  # FFmpeg's own count
     assert DecoderThreading.for_workers(4, cores=8) == DecoderThreading("AUTO", 2)
     assert DecoderThreading.for_workers(16, cores=8) == DecoderThreading("AUTO", 1)
 
