@@ -410,8 +410,8 @@ def detect_cameras(
         max_new_chunks: test hook (see :func:`detect_video`).
         decoder: decoder threading of every task; ``"probe"``: each task times the candidates
             on its video (:func:`~tensorhand.video.media.probe_decoder_threading`); None
-            (default): :meth:`~tensorhand.video.media.DecoderThreading.for_workers` (AUTO with
-            each worker's share of the cores).
+            (default): :meth:`~tensorhand.video.media.DecoderThreading.for_workers` (AUTO: FFmpeg's
+            own thread count for one worker, each worker's share of the cores for several).
         timings: if given, filled with camera → ``{frames, decode_busy_s, detect_busy_s,
             worker_s, tasks, decoder, pix_fmt, luma}`` (frames detected in this call; busy
             seconds of the decoder thread and of detection; ``worker_s``: wall seconds of the
