@@ -24,7 +24,8 @@ import pandas as pd
 
 from ._checks import check_shape
 from .errors import InputError
-from .layout import DOFS
+from .layout import DOFS, load_layout
+from .truth_angles import midpoint_segment_rotations, orient_mat_angles, rest_rotation_angles
 
 __all__ = ["BONE", "MARKER_TRUTH", "load_angles", "load_truth", "relative_truth", "series_conventions",
            "marker_truth", "truth_series_for"]
@@ -81,8 +82,6 @@ def _npz_layout_indices(z: dict[str, np.ndarray], joints: list[str]):
     A truth.npz does not name its layout; the simulator and renderer use the bundled ``right_hand`` /
     ``left_hand`` unless given a YAML, which this cannot see (then None: no midpoint / rotation truth).
     """
-    from .layout import load_layout
-
     if "handedness_sign" not in z or "marker_ids" not in z:
         return None
     try:
@@ -102,8 +101,6 @@ def _marker_truth_arrays(p: Path, z: dict[str, np.ndarray], joints: list[str],
     ``angles_orient_mat_midpoint``, and with ``rest_frame`` the two rotation-relative series (keys
     ``rest_rotation_orient_mat_mean`` / ``_midpoint``), each (F, J, 3) degrees. Empty where the file has no
     ``R_marker`` or its layout is not a bundled one."""
-    from .truth_angles import midpoint_segment_rotations, rest_rotation_angles
-
     if "R_marker" not in z:
         return {}
     ix = _npz_layout_indices(z, joints)
@@ -116,8 +113,6 @@ def _marker_truth_arrays(p: Path, z: dict[str, np.ndarray], joints: list[str],
     Rm = midpoint_segment_rotations(R, ix.seg_prox, ix.seg_dist)
     out = {}
     if "angles_orient_mat_midpoint" not in z:
-        from .truth_angles import orient_mat_angles
-
         out["angles_orient_mat_midpoint"] = orient_mat_angles(Rm[:, ix.joint_prox], Rm[:, ix.joint_dist], hs)
     if rest_frame is not None:
         if not 0 <= rest_frame < R.shape[0]:
