@@ -55,6 +55,7 @@ detection worker processes must not import torch (see :mod:`.detect`).
 from __future__ import annotations
 
 import functools
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -84,10 +85,12 @@ class _Sampler:
 
     def __init__(self, gray: np.ndarray):
         self.gray = gray
+        self.shape = gray.shape
         self.crop: tuple[int, int, int, int, np.ndarray] | None = None  # x0, y0, x1, y1 (inclusive), float32
 
-    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Samples (float64, the shape of ``x``) at pixel positions ``x``, ``y`` (float64, (P, Q))."""
+    def __call__(self, x: np.ndarray, y: np.ndarray, which: np.ndarray | None = None) -> np.ndarray:
+        """Samples (float64, the shape of ``x``) at pixel positions ``x``, ``y`` (float64, (P, Q)); ``which``
+        (the image of each quad, :class:`_Images`) is ignored: there is one image."""
         g = self.gray
         H, W = g.shape
         # positions as float32, as a cv2.remap map
@@ -141,6 +144,30 @@ class _Sampler:
         return ((q - p).astype(np.float64) * fy + p).astype(np.float32).astype(np.float64)
 
 
+class _Images:
+    """Bilinear samples of several grey images of one size (frames of one video), each quad from its own.
+
+    One :class:`_Sampler` per image; a pass's rows (4 edges per quad) are split by image and
+    each part sampled as :class:`_Sampler` samples it alone, so a quad's samples, and hence its
+    corners, do not depend on which other quads or frames share the call.
+    """
+
+    def __init__(self, grays: "list[np.ndarray]"):
+        self.samplers = [_Sampler(g) for g in grays]
+        self.shape = grays[0].shape
+
+    def __call__(self, x: np.ndarray, y: np.ndarray, which: np.ndarray | None = None) -> np.ndarray:
+        """Samples at ``x``, ``y`` (float64, (4 K, Q): 4 edge rows per quad) of quad k's image ``which[k]`` (K,)."""
+        if which is None or len(self.samplers) == 1:
+            return self.samplers[0](x, y)
+        rows = np.repeat(np.asarray(which, np.intp), 4)
+        out = np.empty(x.shape, np.float64)
+        for u in np.unique(rows):  # a handful of frames per call
+            sel = rows == u
+            out[sel] = self.samplers[u](x[sel], y[sel])
+        return out
+
+
 @functools.lru_cache(maxsize=8)
 def _profile_grid(n_along: int, n_across: int, trim: float) -> tuple[np.ndarray, np.ndarray]:
     """(A,) fractions along an edge where profiles are read, (N,) fractions along a profile (read-only)."""
@@ -154,8 +181,8 @@ _NEXT, _OPP2, _OPP3, _PREV = [1, 2, 3, 0], [2, 3, 0, 1], [3, 0, 1, 2], [3, 0, 1,
 
 
 def _sample_profiles(
-    sample: _Sampler, c: np.ndarray, cells_across: int, quiet_cells: float, n_along: int, n_across: int,
-    trim: float, reach: float,
+    sample: "_Sampler | _Images", c: np.ndarray, cells_across: int, quiet_cells: float, n_along: int, n_across: int,
+    trim: float, reach: float, which: np.ndarray | None = None,
 ) -> dict:
     """Intensity profiles across the 4 edges of K quads (one bilinear sampling pass).
 
@@ -163,10 +190,10 @@ def _sample_profiles(
     edge (px, outwards), ``step`` (K, 4) sample spacing, ``inside`` (K, 4, A) profile on the
     image, ``n``/``u`` (K, 4, 2) outward normal / direction, ``mid`` (K, 4, 2) edge midpoint,
     ``L`` (K, 4) edge length, ``fr`` (A,) fractions along the edge, ``cell``/``q`` (K, 4) cell
-    and quiet-zone widths across the edge (px).
+    and quiet-zone widths across the edge (px). ``which`` (K,): each quad's image in an :class:`_Images`.
     """
     K = c.shape[0]
-    H, W = sample.gray.shape
+    H, W = sample.shape
     p1 = c[:, _NEXT]
     v = p1 - c
     vx, vy = v[..., 0], v[..., 1]
@@ -193,15 +220,15 @@ def _sample_profiles(
               & (by + ey.min(-1, keepdims=True) >= 0) & (by + ey.max(-1, keepdims=True) <= H - 1))  # (K, 4, A)
     px = (bx[..., None] + dx[:, :, None, :]).reshape(K * 4, n_along * n_across)
     py = (by[..., None] + dy[:, :, None, :]).reshape(K * 4, n_along * n_across)
-    y = sample(px, py)
+    y = sample(px, py, which)
     n, u = np.stack([nx, ny], -1), np.stack([ux, uy], -1)
     return dict(y=y.reshape(K, 4, n_along, n_across), d=d, step=(d_in + d_out) / (n_across - 1),
                 inside=inside, n=n, u=u, mid=mid, L=L, fr=fr, cell=cell, q=q)
 
 
 def _fit_edges(
-    sample: _Sampler, c: np.ndarray, cells_across: int, quiet_cells: float, n_along: int, n_across: int,
-    trim: float, min_contrast: float, reach: float,
+    sample: "_Sampler | _Images", c: np.ndarray, cells_across: int, quiet_cells: float, n_along: int,
+    n_across: int, trim: float, min_contrast: float, reach: float, which: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One gradient-peak pass: edge lines of K quads.
 
@@ -209,7 +236,7 @@ def _fit_edges(
         lines (K, 4, 3) as (n_x, n_y, h) with n·x = h (n unit, outwards) for edge e = corner e → e+1,
         and ok (K, 4) where the edge had enough good profiles.
     """
-    pr = _sample_profiles(sample, c, cells_across, quiet_cells, n_along, n_across, trim, reach)
+    pr = _sample_profiles(sample, c, cells_across, quiet_cells, n_along, n_across, trim, reach, which)
     y, d, step, inside, n, u, mid, L, fr = (pr[k] for k in ("y", "d", "step", "inside", "n", "u", "mid", "L", "fr"))
     # edge = peak of the outward (dark → light) gradient, parabola through the peak and its neighbours
     g = 0.5 * (y[..., 2:] - y[..., :-2])  # (K, 4, A, N−2) at samples 1 … N−2
@@ -327,8 +354,8 @@ def _model_rss(y: np.ndarray, ysum: np.ndarray, yy: np.ndarray, d: np.ndarray, q
 
 
 def _model_shift(
-    sample: _Sampler, c: np.ndarray, cells_across: int, quiet_cells: float, n_along: int, n_across: int,
-    trim: float, min_contrast: float, reach: float,
+    sample: "_Sampler | _Images", c: np.ndarray, cells_across: int, quiet_cells: float, n_along: int,
+    n_across: int, trim: float, min_contrast: float, reach: float, which: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Outward shift of each edge of K quads from a blurred three-step model of its profiles.
 
@@ -349,7 +376,7 @@ def _model_shift(
     Returns:
         delta (K, 4) px, ok (K, 4), and the edges' outward normals and midpoints (K, 4, 2).
     """
-    pr = _sample_profiles(sample, c, cells_across, quiet_cells, n_along, n_across, trim, reach)
+    pr = _sample_profiles(sample, c, cells_across, quiet_cells, n_along, n_across, trim, reach, which)
     y, d, q, cell = pr["y"], pr["d"], pr["q"], pr["cell"]
     K, _, R, N = y.shape
     E = K * 4
@@ -437,9 +464,10 @@ def _intersect(lines: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def refine_corners_edges(
-    gray: np.ndarray,
+    gray: "np.ndarray | Sequence[np.ndarray]",
     corners_px: np.ndarray,
     *,
+    image_index: np.ndarray | None = None,
     cells_across: int = 6,
     quiet_cells: float = 0.5,
     n_along: int = 12,
@@ -475,9 +503,17 @@ def refine_corners_edges(
     Convention: OpenCV pixel coordinates (origin at the centre of the top-left
     pixel); corners TL, TR, BR, BL; straight edges in raw (distorted) pixels.
 
+    Several images in one call (``gray`` a sequence of same-size images, ``image_index`` the
+    image of each quad): the per-call cost is mostly numpy's per-operation overhead, so the
+    detection refines the markers of several frames at once (:class:`~tensorhand.video.tracking.MarkerTracker`).
+    A quad's corners do not depend on the other quads or images of the call
+    (tests/video/test_corners.py).
+
     Args:
-        gray: (H, W) grey image (uint8 or float), full resolution.
+        gray: (H, W) grey image (uint8 or float), full resolution; or a sequence of such
+            images, all of one size.
         corners_px: (K, 4, 2) initial corners (e.g. OpenCV's), NaN rows pass through.
+        image_index: (K,) int, which image of ``gray`` each quad is on (required with a sequence).
         cells_across: marker cells across the black border (4×4 dictionary: 6).
         quiet_cells: white margin around the printed border, in cells (at least this wide).
         n_along, n_across: profiles per edge, samples per profile.
@@ -499,14 +535,25 @@ def refine_corners_edges(
     c0 = np.asarray(corners_px, np.float64)
     if c0.ndim != 3 or c0.shape[1:] != (4, 2):
         raise ShapeError(f"corners_px: expected shape (K, 4, 2), got {tuple(c0.shape)}")
-    if np.ndim(gray) != 2:
-        raise ShapeError(f"gray: expected shape (H, W), got {tuple(np.shape(gray))}")
     K = c0.shape[0]
+    many = not isinstance(gray, np.ndarray)
+    grays = [np.asarray(g) for g in gray] if many else [gray]
+    if not grays or any(np.ndim(g) != 2 or g.shape != grays[0].shape for g in grays):
+        raise ShapeError(f"gray: expected an (H, W) image or a sequence of same-size ones, got shapes "
+                         f"{[tuple(np.shape(g)) for g in grays]}")
+    if many:
+        if image_index is None:
+            raise ShapeError("image_index: required when gray is a sequence of images")
+        which_all = np.asarray(image_index, np.intp)
+        if which_all.shape != (K,) or (K and (which_all.min() < 0 or which_all.max() >= len(grays))):
+            raise ShapeError(f"image_index: expected ({K},) indices into {len(grays)} images, got "
+                             f"shape {which_all.shape}")
     ok = np.isfinite(c0).all((1, 2))
     if K == 0 or not ok.any():
         return (c0.copy(), ok) if return_ok else c0.copy()
-    sample = _Sampler(np.asarray(gray))
+    sample = _Images(grays) if many else _Sampler(grays[0])
     idx = np.flatnonzero(ok)
+    which = which_all[idx] if many else None
     c = c0[idx]
     good = np.ones(len(idx), bool)
     # a marker that failed a pass keeps its input corners, so later passes leave it out
@@ -515,7 +562,7 @@ def refine_corners_edges(
         if live.size == 0:
             break
         lines, edge_ok = _fit_edges(sample, c[live], cells_across, quiet_cells, n_along, n_across, trim, min_contrast,
-                                    reach_px)
+                                    reach_px, None if which is None else which[live])
         new, fine = _intersect(lines)
         step_ok = edge_ok.all(1) & fine
         c[live[step_ok]] = new[step_ok]
@@ -524,7 +571,7 @@ def refine_corners_edges(
     if model_pass and live.size:
         # an edge whose model fit is degenerate keeps its gradient-peak line (delta 0)
         delta, _, n, mid = _model_shift(sample, c[live], cells_across, quiet_cells, n_along, n_across, trim,
-                                        min_contrast, reach_px)
+                                        min_contrast, reach_px, None if which is None else which[live])
         lines = np.concatenate([n, ((n * mid).sum(-1) + delta)[..., None]], -1)
         new, fine = _intersect(lines)
         c[live[fine]] = new[fine]

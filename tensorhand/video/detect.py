@@ -19,8 +19,8 @@ import numpy as np
 from ..board import aruco_dictionary
 from ..errors import InputError
 
-__all__ = ["DetectorSettings", "make_detector", "detect_markers", "finish_markers", "default_refinement",
-           "marker_slots", "opencv_markers"]
+__all__ = ["DetectorSettings", "make_detector", "detect_markers", "finish_markers", "finish_markers_many",
+           "default_refinement", "marker_slots", "opencv_markers"]
 
 
 @dataclass(frozen=True)
@@ -180,29 +180,58 @@ def finish_markers(
     copy), refined on the full-resolution ``gray`` and scattered into the fixed marker axis (M, 4, 2).
 
     Shared by :func:`detect_markers` and the ROI tracker (:mod:`tensorhand.video.tracking`), so a marker
-    gets the same corners whichever of the two found it.
+    gets the same corners whichever of the two found it; :func:`finish_markers_many` does the same for
+    several sets at once.
+    """
+    return finish_markers_many([(gray, img, c, ids)], detector, marker_ids, corner_refinement)[0]
+
+
+def finish_markers_many(
+    sets: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], detector: "cv2.aruco.ArucoDetector",
+    marker_ids: Sequence[int], corner_refinement: str,
+) -> list[np.ndarray]:
+    """:func:`finish_markers` of several ``(gray, img, c, ids)`` sets (frames of one video) in one refinement.
+
+    Each set's (M, 4, 2) result equals :func:`finish_markers` of that set alone: the edge fit of a marker
+    does not depend on the other markers or frames of its call
+    (:func:`~tensorhand.video.corners.refine_corners_edges`), whose cost is mostly per call, so the
+    tracker refines several frames' markers at once. The frames must share one size.
     """
     ids_arr = np.asarray(marker_ids, np.int64)
-    out = np.full((len(ids_arr), 4, 2), np.nan, np.float32)
-    if len(ids) == 0:
-        return out
-    c = np.asarray(c, np.float32)
-    if img.shape != gray.shape:
-        sx, sy = gray.shape[1] / img.shape[1], gray.shape[0] / img.shape[0]
-        c = (c + 0.5) * np.array([sx, sy], np.float32) - 0.5
+    outs = [np.full((len(ids_arr), 4, 2), np.nan, np.float32) for _ in sets]
+    cs = []
+    for gray, img, c, ids in sets:
+        c = np.asarray(c, np.float32).reshape(-1, 4, 2)
+        if len(c) and img.shape != gray.shape:
+            sx, sy = gray.shape[1] / img.shape[1], gray.shape[0] / img.shape[0]
+            c = (c + 0.5) * np.array([sx, sy], np.float32) - 0.5
+        cs.append(c)
+    n = np.array([len(c) for c in cs], np.intp)
+    if not n.sum():
+        return outs
+    live = np.flatnonzero(n)
+    grays = [sets[j][0] for j in live]
+    which = np.repeat(np.arange(len(live)), n[live])
+    c = np.concatenate([cs[j] for j in live])
     if corner_refinement == "edges":
         from .corners import refine_corners_edges
 
         cells = int(detector.getDictionary().markerSize) + 2
-        r, ok = refine_corners_edges(gray, c, cells_across=cells, return_ok=True)
+        r, ok = refine_corners_edges(grays, c, image_index=which, cells_across=cells, return_ok=True)
         c = r.astype(np.float32)
-        if not ok.all():  # degenerate edge fits: OpenCV's sub-pixel corners instead
-            c[~ok] = _subpix_full_res(gray, c[~ok])
-    elif img.shape != gray.shape:
-        c = _subpix_full_res(gray, c)
-    k, s = marker_slots(ids, ids_arr)
-    out[s] = c[k]
-    return out
+        for u in np.unique(which[~ok]):  # degenerate edge fits: OpenCV's sub-pixel corners instead
+            sel = np.flatnonzero(~ok & (which == u))
+            c[sel] = _subpix_full_res(grays[u], c[sel])
+    else:
+        for u, j in enumerate(live):
+            if sets[j][1].shape != sets[j][0].shape:
+                sel = which == u
+                c[sel] = _subpix_full_res(grays[u], c[sel])
+    parts = np.split(c, np.cumsum(n[live])[:-1])
+    for j, cj in zip(live, parts):
+        k, slot = marker_slots(sets[j][3], ids_arr)
+        outs[j][slot] = cj[k]
+    return outs
 
 
 def marker_slots(ids: np.ndarray, marker_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -178,7 +178,9 @@ def _detect_range(
                 if stop is not None and cur >= stop:
                     break  # the chunks from ``stop`` on belong to the next range
                 if cur not in done:
-                    tracker.end_chunk()
+                    t = time.perf_counter()
+                    tracker.end_chunk()  # the closing keyframe and the last edge fits: detection time too
+                    det_s += time.perf_counter() - t
                     flush(cur, buf)
                     new_chunks += 1
                     if max_new_chunks is not None and new_chunks >= max_new_chunks:
@@ -204,7 +206,9 @@ def _detect_range(
                 progress(1)
         else:  # the video ended inside this range
             if buf and cur not in done:
+                t = time.perf_counter()
                 tracker.end_chunk()
+                det_s += time.perf_counter() - t
                 flush(cur, buf)
             if stop is None:
                 write_text_atomic(cam_dir / "done.json", json.dumps({"n_frames": int(n_seen)}))

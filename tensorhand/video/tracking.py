@@ -42,7 +42,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from .detect import DetectorSettings, _shrink, finish_markers, make_detector, marker_slots, opencv_markers
+from .detect import DetectorSettings, _shrink, finish_markers_many, make_detector, marker_slots, opencv_markers
 from .rois import copy_parameters, crop_parameters, detect_in_rois, roi_boxes, threshold_pad_px
 
 __all__ = ["MarkerTracker", "track_frames", "roi_boxes", "crop_parameters", "detect_in_rois"]
@@ -50,6 +50,9 @@ __all__ = ["MarkerTracker", "track_frames", "roi_boxes", "crop_parameters", "det
 
 #: Most bytes of grey frames a tracker keeps for the backward search (caps the keyframe interval on huge frames).
 BUFFER_BYTES = 512 << 20
+#: Frames whose markers the tracker refines in one edge-fit call (its cost is mostly per call:
+#: ~0.30 ms a marker for one 2560×1440 frame's 20 markers, ~0.18 for 8 frames').
+REFINE_FRAMES = 8
 
 
 class MarkerTracker:
@@ -68,16 +71,18 @@ class MarkerTracker:
 
     State (explicit arrays over the marker axis, reset by :meth:`reset`): the last OpenCV
     corners of each marker in the detection image (M, 4, 2), the frame they were seen in
-    (M,), their last frame-to-frame shift (M, 2) px, and the kept frames (grey image, the
-    corners returned for it, OpenCV's corners of it).
+    (M,), their last frame-to-frame shift (M, 2) px, the kept frames (grey image, the
+    corners returned for it, OpenCV's corners of it), and the OpenCV markers not yet refined
+    (the edge fit runs on :data:`REFINE_FRAMES` frames' markers at once, :meth:`_refine`;
+    tracking itself follows OpenCV's corners, so it does not wait for the fit).
 
     Convention: frames are indexed as in the video; a frame is a keyframe when it is the
     first after a :meth:`reset`, ``keyframe_interval`` (capped so that the kept frames fit
     :data:`BUFFER_BYTES`) frames after the last keyframe, or the last frame before
     :meth:`end_chunk`. The corners arrays returned by :meth:`detect` are those of
     :func:`~tensorhand.video.detect.detect_markers` (float32 (M, 4, 2), raw pixels of the
-    full frame, NaN where not found) and are **completed in place** by the backward
-    sweeps of later frames of the chunk: read them after :meth:`end_chunk`.
+    full frame, NaN where not found) and are **filled in place** by the batched edge fit and
+    the backward sweeps of later frames of the chunk: read them after :meth:`end_chunk`.
     """
 
     def __init__(self, detector: "cv2.aruco.ArucoDetector", marker_ids: Sequence[int],
@@ -91,10 +96,14 @@ class MarkerTracker:
         self._scratch = copy_parameters(self.params)  # the boxes' size limits are written into this copy
         self.counts = {"keyframes": 0, "roi_frames": 0, "sweeps": 0, "recovered": 0}
         self._prior: tuple[int, np.ndarray] | None = None
+        # OpenCV markers to refine (_refine): (corners to fill, grey, detection image, corners, IDs, own frame's)
+        self.pending: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]] = []
         self.reset()
 
     def reset(self) -> None:
-        """Forget every marker and the kept frames (the next frame is a keyframe)."""
+        """Forget every marker and the kept frames (the next frame is a keyframe), after refining the
+        markers found so far."""
+        self._refine()
         M = len(self.marker_ids)
         self.last = np.full((M, 4, 2), np.nan)
         self.seen = np.full(M, np.iinfo(np.int64).min // 2, np.int64)
@@ -153,12 +162,12 @@ class MarkerTracker:
         :meth:`reset`, keeping that frame's markers as the next chunk's prior (:meth:`seed`). Call before
         reading the corners returned for the chunk."""
         prior = None
+        self._refine()
         if self.kept and self.kept[-1][0] != self.last_key:
             frame, gray, out, _ = self.kept.pop()
             img = _shrink(gray, float(self.settings.downscale))
             c, i = self._keyframe(img, frame)
-            out[...] = self._record(gray, img, frame, c, i, np.ones(len(self.marker_ids), bool),
-                                    self.interval(gray))
+            self._record(gray, img, frame, c, i, np.ones(len(self.marker_ids), bool), self.interval(gray), out)
         if self.kept:  # the last frame is a keyframe now: its whole-frame search (later sweeps may add to it)
             prior = (self.last_key, self._key_raw)
         self.reset()
@@ -203,17 +212,39 @@ class MarkerTracker:
         return c, i
 
     def _record(self, gray: np.ndarray, img: np.ndarray, frame: int, c: np.ndarray, ids: np.ndarray,
-                sweep: np.ndarray, K: int) -> np.ndarray:
-        """Sweep back for the ``sweep`` (M,) markers found here, update the state, keep the frame."""
+                sweep: np.ndarray, K: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Sweep back for the ``sweep`` (M,) markers found here, update the state, keep the frame; its
+        corners go into ``out`` (a new array by default; a frame searched again replaces its corners)."""
         raw = self._scatter(c, ids)
         start = sweep & np.isfinite(raw).all((1, 2))
         if K > 1 and self.kept and (start.any() or sweep.all()):  # K = 1: the whole frame, nothing else
             self._search_back(raw, sweep, min(K, int(self.settings.sweep_misses)))
         self._update(c, ids, frame)
-        out = finish_markers(gray, img, c, ids, self.detector, self.marker_ids, self.refinement)
+        if out is None:
+            out = np.full((len(self.marker_ids), 4, 2), np.nan, np.float32)
+        out[...] = np.nan
+        self.pending.append((out, gray, img, c, ids, True))
         self.kept.append((frame, gray, out, raw))
         del self.kept[:-K]
+        if sum(p[5] for p in self.pending) >= REFINE_FRAMES:
+            self._refine()
         return out
+
+    def _refine(self) -> None:
+        """Edge-fit the pending OpenCV markers in one call and fill them into their frames' corners, in the
+        order they were found: a frame's own markers, then what later sweeps recovered there where it has
+        none (each set is scattered as :func:`~tensorhand.video.detect.finish_markers` of it alone would)."""
+        if not self.pending:
+            return
+        res = finish_markers_many([p[1:5] for p in self.pending], self.detector, self.marker_ids, self.refinement)
+        for (out, *_, own), r in zip(self.pending, res):
+            if own:
+                out[...] = r
+            else:
+                fill = np.isfinite(r).all((1, 2)) & ~np.isfinite(out).all((1, 2))
+                out[fill] = r[fill]
+                self.counts["recovered"] += int(fill.sum())
+        self.pending = []
 
     def _search_back(self, raw_now: np.ndarray, only: np.ndarray, memory: int) -> None:
         """Backward sweep over the kept frames, newest first, from this frame's OpenCV corners ``raw_now``
@@ -237,11 +268,8 @@ class MarkerTracker:
                                       cs, age[cand] == 1)
                 kf, sf = marker_slots(idf, self.marker_ids)
                 hit = cand[sf]
-                res = finish_markers(gray, img, cf[kf[hit]], idf[kf[hit]], self.detector, self.marker_ids,
-                                     self.refinement)
-                fill = np.isfinite(res).all((1, 2)) & ~np.isfinite(out).all((1, 2))
-                out[fill] = res[fill]
-                self.counts["recovered"] += int(fill.sum())
+                if hit.any():  # refined with the next batch (_refine), filled where frame j has none
+                    self.pending.append((out, gray, img, cf[kf[hit]], idf[kf[hit]], False))
                 raw[sf[hit]] = np.asarray(cf, np.float64)[kf[hit]]
             found = only & np.isfinite(raw).all((1, 2))
             step = np.nan_to_num((raw - last).mean(1))

@@ -260,3 +260,39 @@ def test_many_markers_refine_as_each_alone(rendered_markers):
     assert ok_one.sum() >= 10
     np.testing.assert_array_equal(ok_many, np.tile(ok_one, 25))
     np.testing.assert_allclose(many, np.tile(one, (25, 1, 1)), atol=1e-9)
+
+
+def test_several_images_refine_as_each_alone(rendered_markers):
+    """Quads of two images in one call, interleaved, get bit for bit the corners each image's own call gives."""
+    det = make_detector(DetectorSettings())
+    sets = []
+    for img, _ in rendered_markers:
+        corners, _, _ = det.detectMarkers(img)
+        sets.append(np.stack([np.asarray(x, np.float64).reshape(4, 2) for x in corners]))
+    alone = [refine_corners_edges(img, c, return_ok=True) for (img, _), c in zip(rendered_markers, sets)]
+    which = np.concatenate([np.full(len(c), j) for j, c in enumerate(sets)])
+    order = np.random.default_rng(0).permutation(len(which))
+    both, ok = refine_corners_edges([img for img, _ in rendered_markers], np.concatenate(sets)[order],
+                                    image_index=which[order], return_ok=True)
+    back = np.empty_like(both)
+    back[order] = both
+    ok_back = np.empty_like(ok)
+    ok_back[order] = ok
+    n0 = len(sets[0])
+    np.testing.assert_array_equal(back[:n0], alone[0][0])
+    np.testing.assert_array_equal(back[n0:], alone[1][0])
+    np.testing.assert_array_equal(ok_back, np.concatenate([alone[0][1], alone[1][1]]))
+    assert ok.sum() >= 20
+
+
+def test_several_images_need_an_image_index_of_one_size():
+    imgs = [np.zeros((40, 50), np.uint8), np.zeros((40, 50), np.uint8)]
+    quads = np.tile(np.array([[10, 10], [30, 10], [30, 30], [10, 30]], np.float64), (3, 1, 1))
+    with pytest.raises(ShapeError, match="image_index"):
+        refine_corners_edges(imgs, quads)
+    with pytest.raises(ShapeError, match="image_index"):
+        refine_corners_edges(imgs, quads, image_index=np.array([0, 1]))
+    with pytest.raises(ShapeError, match="image_index"):
+        refine_corners_edges(imgs, quads, image_index=np.array([0, 1, 2]))
+    with pytest.raises(ShapeError, match="same-size"):
+        refine_corners_edges([imgs[0], np.zeros((41, 50), np.uint8)], quads, image_index=np.array([0, 1, 1]))

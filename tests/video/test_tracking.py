@@ -108,6 +108,20 @@ def test_tracked_markers_match_truth_and_the_whole_frame_corners(pasted):
     assert tr.counts["roi_frames"] > tr.counts["keyframes"] * 5  # most frames were searched in boxes only
 
 
+def test_refining_several_frames_at_once_changes_nothing(pasted, monkeypatch):
+    """The tracker refines REFINE_FRAMES frames' markers per edge-fit call; one frame per call (the way it ran
+    before) gives the same corners bit for bit, the backward sweeps' fills included."""
+    from tensorhand.video import tracking
+
+    frames, _ = pasted
+    st = DetectorSettings(keyframe_interval=16)
+    batched, tb = _track(frames, st, range(8), chunk=40)
+    monkeypatch.setattr(tracking, "REFINE_FRAMES", 1)
+    single, ts = _track(frames, st, range(8), chunk=40)
+    np.testing.assert_array_equal(batched, single)
+    assert tb.counts == ts.counts and tb.counts["recovered"] >= 10
+
+
 def test_a_chunk_starts_from_the_markers_of_the_frame_before(pasted):
     """Chunks of 16 frames: marker 7 shows on frame 15 (the end of chunk 0), not on 16 or 31 (chunk 1's
     keyframes), and on 17-30, away from every other marker: only the prior (the whole-frame search of frame
