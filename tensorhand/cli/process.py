@@ -35,6 +35,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="search the whole frame every N frames and, in between, only regions around the markers "
                         "seen lately (found markers keep the whole-frame corners; default 32; 1 = the whole frame "
                         "on every frame, the default with --paper)")
+    p.add_argument("--edge-tracking", action="store_true",
+                   help="between keyframes, follow each marker seen in the previous frame with the edge fit alone "
+                        "(kept while its cells show its code) instead of searching for it with OpenCV: faster, "
+                        "corners as close to the truth, but no longer bit-identical to a whole-frame search "
+                        "(experiments/results/edge_tracking.md)")
     p.add_argument("--subpix-window", type=float_range(0.0, 1.0, low_open=True), default=0.3,
                    help="sub-pixel window as a fraction of a marker cell (OpenCV's default 0.3)")
     p.add_argument("--corner-refinement", choices=("edges", "subpix", "contour", "apriltag", "none"),
@@ -101,7 +106,8 @@ def options_from_args(args: argparse.Namespace):
                          detector=DetectorSettings(downscale=args.detect_downscale,
                                                    relative_window=args.subpix_window,
                                                    corner_refinement=corners,
-                                                   keyframe_interval=keyframes),
+                                                   keyframe_interval=keyframes,
+                                                   edge_tracking=args.edge_tracking),
                          refine=args.refine, subframe=args.subframe, allow_partial=args.allow_partial,
                          overrides_file=args.overrides, recalibrate_from_hand=args.recalibrate_from_hand,
                          filter=args.filter, fill_gaps=args.fill_gaps,

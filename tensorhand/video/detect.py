@@ -60,6 +60,14 @@ class DetectorSettings:
             stops looking for a marker in older frames after this many kept frames in a row
             without it (a marker that appears between keyframes was mostly not visible before;
             searching the whole window for it was a third of the detection time on hand video).
+        edge_tracking: between keyframes, a marker found in the previous frame is refitted by the
+            edge fit from its corners there (moved by its last motion) instead of being searched
+            for by OpenCV, and kept if its cells still show its code clearly
+            (:meth:`~tensorhand.video.tracking.MarkerTracker._follow_edges`); the others are
+            searched for as without it. Its corners are then the edge fit's from another start
+            than OpenCV's contour, so they are not bit-identical to a whole-frame search's
+            (experiments/results/edge_tracking.md: as close to the truth); needs
+            ``corner_refinement="edges"``.
     """
 
     dictionary: str = "DICT_4X4_50"
@@ -72,6 +80,7 @@ class DetectorSettings:
     roi_margin: float = 0.5
     roi_perimeter_fraction: float = 0.7
     sweep_misses: int = 8
+    edge_tracking: bool = False
 
     def __post_init__(self) -> None:
         if int(self.keyframe_interval) < 1:
@@ -82,6 +91,9 @@ class DetectorSettings:
             raise InputError(f"roi_perimeter_fraction {self.roi_perimeter_fraction}: expected in [0, 1)")
         if int(self.sweep_misses) < 1:
             raise InputError(f"sweep_misses {self.sweep_misses}: expected >= 1 (kept frames)")
+        if self.edge_tracking and self.corner_refinement != "edges":
+            raise InputError(f"edge_tracking follows markers with the edge fit: it needs corner_refinement='edges', "
+                             f"not {self.corner_refinement!r}")
 
     def to_dict(self) -> dict:
         return dict(dictionary=self.dictionary, corner_refinement=self.corner_refinement,
@@ -89,7 +101,7 @@ class DetectorSettings:
                     downscale=self.downscale, relative_window=self.relative_window,
                     keyframe_interval=int(self.keyframe_interval), roi_margin=float(self.roi_margin),
                     roi_perimeter_fraction=float(self.roi_perimeter_fraction),
-                    sweep_misses=int(self.sweep_misses))
+                    sweep_misses=int(self.sweep_misses), edge_tracking=bool(self.edge_tracking))
 
 
 def make_detector(settings: DetectorSettings = DetectorSettings()) -> "cv2.aruco.ArucoDetector":

@@ -26,6 +26,14 @@ change is *recall*: a marker that shows on no keyframe and in no box while it is
 visible is missed (experiments/bench_throughput.py measures recall against the
 whole-frame search on rendered hand video).
 
+With ``DetectorSettings.edge_tracking`` (not the default) a marker found in the previous
+frame is not searched for by OpenCV at all: the edge fit refits it from its corners there
+moved by its last motion, and it is kept if its cells still show its code
+(:meth:`MarkerTracker._follow_edges`, :mod:`~tensorhand.video.marker_cells`); only the
+others get boxes. Its corners are then the fit's from another start, 0.04–0.1 px (median)
+from the whole-frame search's, as close to the truth (experiments/results/edge_tracking.md),
+and the tracking costs about half as much where markers stay in view.
+
 Why the tracker restarts on every chunk: the detections of a chunk then depend
 only on that chunk's frames and on the whole-frame search of the frame before it
 (its *prior*, :meth:`MarkerTracker.seed`: the markers seen there get boxes in the
@@ -42,7 +50,9 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from .corners import refine_corners_edges
 from .detect import DetectorSettings, _shrink, finish_markers_many, make_detector, marker_slots, opencv_markers
+from .marker_cells import cells_match
 from .rois import copy_parameters, crop_parameters, detect_in_rois, roi_boxes, threshold_pad_px
 
 __all__ = ["MarkerTracker", "track_frames", "roi_boxes", "crop_parameters", "detect_in_rois"]
@@ -94,7 +104,9 @@ class MarkerTracker:
         self.refinement = settings.corner_refinement  # as detect_video passes it to detect_markers
         self.pad_px = threshold_pad_px(self.params)
         self._scratch = copy_parameters(self.params)  # the boxes' size limits are written into this copy
-        self.counts = {"keyframes": 0, "roi_frames": 0, "sweeps": 0, "recovered": 0}
+        self.counts = {"keyframes": 0, "roi_frames": 0, "sweeps": 0, "recovered": 0, "edge_followed": 0,
+                       "edge_lost": 0}
+        self.cells = int(detector.getDictionary().markerSize) + 2
         self._prior: tuple[int, np.ndarray] | None = None
         # OpenCV markers to refine (_refine): (corners to fill, grey, detection image, corners, IDs, own frame's)
         self.pending: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]] = []
@@ -108,6 +120,10 @@ class MarkerTracker:
         self.last = np.full((M, 4, 2), np.nan)
         self.seen = np.full(M, np.iinfo(np.int64).min // 2, np.int64)
         self.shift = np.zeros((M, 2))
+        # edge_tracking: each marker's last returned corners (full-resolution px), their frame, their last motion
+        self.fit_last = np.full((M, 4, 2), np.nan)
+        self.fit_seen = np.full(M, np.iinfo(np.int64).min // 2, np.int64)
+        self.fit_shift = np.zeros((M, 4, 2))
         self.last_key: int | None = None
         # (frame, grey, returned corners, OpenCV corners in detection px (M, 4, 2)) of the last frames
         self.kept: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
@@ -145,17 +161,52 @@ class MarkerTracker:
             c, i = self._keyframe(img, frame)
             sweep = np.ones(len(self.marker_ids), bool)
         else:
+            followed = self._follow_edges(gray, frame) if self.settings.edge_tracking else None
             recent = np.flatnonzero(frame - self.seen < K)
-            dt = np.minimum(frame - self.seen[recent], 3)
-            pred = self.last[recent] + self.shift[recent][:, None, :] * dt[:, None, None]
-            motion = np.linalg.norm(self.shift[recent], axis=-1) * dt
-            c, i = self._boxes(img, pred, motion, float(self.settings.roi_margin) * dt, recent,
-                               self.seen[recent] == frame - 1)
+            if followed is not None:
+                recent = recent[~np.isin(recent, followed[0])]
+            c, i = np.zeros((0, 4, 2), np.float32), np.zeros(0, np.int64)
+            if recent.size:
+                dt = np.minimum(frame - self.seen[recent], 3)
+                pred = self.last[recent] + self.shift[recent][:, None, :] * dt[:, None, None]
+                motion = np.linalg.norm(self.shift[recent], axis=-1) * dt
+                c, i = self._boxes(img, pred, motion, float(self.settings.roi_margin) * dt, recent,
+                                   self.seen[recent] == frame - 1)
+            if followed is not None and len(i):  # a box may show a followed marker too: the fit's corners stand
+                keep = ~np.isin(i, self.marker_ids[followed[0]])
+                c, i = c[keep], i[keep]
             self.counts["roi_frames"] += 1
             k, s = marker_slots(i, self.marker_ids)
             sweep = np.zeros(len(self.marker_ids), bool)
             sweep[s[frame - self.seen[s] >= K]] = True  # found, not seen in the window: new here
+            return self._record(gray, img, frame, c, i, sweep, K, followed=followed)
         return self._record(gray, img, frame, c, i, sweep, K)
+
+    def _follow_edges(self, gray: np.ndarray, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """``edge_tracking``: the markers found in the previous frame, refitted from their corners there (the
+        fitted ones, or OpenCV's where OpenCV found them) moved by their last motion
+        (:func:`~tensorhand.video.corners.refine_corners_edges`, no OpenCV search).
+        A fit is kept only if it moved the corners at most ``max_shift_px`` (the fit's own limit), its perimeter
+        is within 15 % of the previous frame's, and its cells show the marker's code clearly
+        (:func:`~tensorhand.video.marker_cells.cells_match`); the others are searched for by OpenCV.
+
+        Returns (slots (L,), float32 corners (L, 4, 2) in full-resolution px)."""
+        cont = np.flatnonzero(self.fit_seen == frame - 1)
+        if not cont.size:
+            return cont, np.zeros((0, 4, 2), np.float32)
+        prev = self.fit_last[cont]
+        # one gradient pass before the model pass (from OpenCV's cruder corners the fit makes two): closer to
+        # the truth on the rendered grids, as close on hand video (experiments/results/edge_tracking.md)
+        r, ok = refine_corners_edges(gray, prev + self.fit_shift[cont], cells_across=self.cells, iterations=1,
+                                     return_ok=True)
+        per0 = np.linalg.norm(prev - np.roll(prev, 1, axis=1), axis=-1).sum(1)
+        per1 = np.linalg.norm(r - np.roll(r, 1, axis=1), axis=-1).sum(1)
+        ok &= np.abs(per1 / per0 - 1) <= 0.15
+        if ok.any():
+            ok[ok] = cells_match(gray, r[ok], self.marker_ids[cont[ok]], self.settings.dictionary)
+        self.counts["edge_followed"] += int(ok.sum())
+        self.counts["edge_lost"] += int((~ok).sum())
+        return cont[ok], r[ok].astype(np.float32)
 
     def end_chunk(self) -> None:
         """Finish the chunk: its last frame becomes a keyframe (whole-frame search and backward sweep), then
@@ -212,20 +263,38 @@ class MarkerTracker:
         return c, i
 
     def _record(self, gray: np.ndarray, img: np.ndarray, frame: int, c: np.ndarray, ids: np.ndarray,
-                sweep: np.ndarray, K: int, out: np.ndarray | None = None) -> np.ndarray:
+                sweep: np.ndarray, K: int, out: np.ndarray | None = None,
+                followed: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Sweep back for the ``sweep`` (M,) markers found here, update the state, keep the frame; its
-        corners go into ``out`` (a new array by default; a frame searched again replaces its corners)."""
+        corners go into ``out`` (a new array by default; a frame searched again replaces its corners).
+        ``followed``: (slots, full-resolution corners) of the markers :meth:`_follow_edges` kept."""
         raw = self._scatter(c, ids)
+        if followed is not None and followed[0].size:  # in the detection image's px, as OpenCV's corners
+            sx, sy = img.shape[1] / gray.shape[1], img.shape[0] / gray.shape[0]
+            raw[followed[0]] = (followed[1].astype(np.float64) + 0.5) * [sx, sy] - 0.5
         start = sweep & np.isfinite(raw).all((1, 2))
         if K > 1 and self.kept and (start.any() or sweep.all()):  # K = 1: the whole frame, nothing else
             self._search_back(raw, sweep, min(K, int(self.settings.sweep_misses)))
-        self._update(c, ids, frame)
+        self._update(raw, frame)
         if out is None:
             out = np.full((len(self.marker_ids), 4, 2), np.nan, np.float32)
         out[...] = np.nan
         self.pending.append((out, gray, img, c, ids, True))
         self.kept.append((frame, gray, out, raw))
         del self.kept[:-K]
+        if self.settings.edge_tracking:
+            # the next frame follows this one's markers from their corners here: the fitted ones where followed,
+            # OpenCV's (in full-resolution px; refined later, with the batch) where found by OpenCV
+            now = np.full_like(self.fit_last, np.nan)
+            fx, fy = gray.shape[1] / img.shape[1], gray.shape[0] / img.shape[0]
+            now[:] = (raw + 0.5) * [fx, fy] - 0.5
+            if followed is not None:
+                out[followed[0]] = followed[1]
+                now[followed[0]] = followed[1]
+            vis = np.isfinite(now).all((1, 2))
+            step = (self.fit_seen == frame - 1) & vis
+            self.fit_shift = np.where(step[:, None, None], now - self.fit_last, 0.0)
+            self.fit_last[vis], self.fit_seen[vis] = now[vis], frame
         if sum(p[5] for p in self.pending) >= REFINE_FRAMES:
             self._refine()
         return out
@@ -238,8 +307,9 @@ class MarkerTracker:
             return
         res = finish_markers_many([p[1:5] for p in self.pending], self.detector, self.marker_ids, self.refinement)
         for (out, *_, own), r in zip(self.pending, res):
-            if own:
-                out[...] = r
+            if own:  # where OpenCV found them (the markers the edge fit followed are in place already)
+                fin = np.isfinite(r).all((1, 2))
+                out[fin] = r[fin]
             else:
                 fill = np.isfinite(r).all((1, 2)) & ~np.isfinite(out).all((1, 2))
                 out[fill] = r[fill]
@@ -279,10 +349,11 @@ class MarkerTracker:
             if not (only & (age <= memory)).any():
                 break
 
-    def _update(self, c: np.ndarray, ids: np.ndarray, frame: int) -> None:
-        """Record OpenCV's corners (detection-image px) of the markers of interest found in ``frame``."""
-        k, s = marker_slots(ids, self.marker_ids)
-        ck = np.asarray(c, np.float64)[k]
+    def _update(self, raw: np.ndarray, frame: int) -> None:
+        """Record the corners (detection-image px, (M, 4, 2), NaN where not found) of the markers found in
+        ``frame``."""
+        s = np.flatnonzero(np.isfinite(raw).all((1, 2)))
+        ck = raw[s]
         cont = (self.seen[s] == frame - 1)[:, None]
         self.shift[s] = np.where(cont, (ck - self.last[s]).mean(1), 0.0)
         self.last[s] = ck

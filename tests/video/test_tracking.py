@@ -122,6 +122,46 @@ def test_refining_several_frames_at_once_changes_nothing(pasted, monkeypatch):
     assert tb.counts == ts.counts and tb.counts["recovered"] >= 10
 
 
+def test_edge_tracking_follows_markers_to_the_truth(pasted):
+    """With edge_tracking the markers between keyframes come from the edge fit alone: as close to the pasted
+    truth as the whole-frame search's, found where it finds them, nothing invented."""
+    frames, truth = pasted
+    st = DetectorSettings(keyframe_interval=16, edge_tracking=True)
+    trk, tr = _track(frames, st, range(8), chunk=40)
+    det = make_detector(DetectorSettings())
+    whole = np.array([detect_markers(g, det, range(8)) for g in frames])
+    vis_t, vis_w = np.isfinite(trk).all((-1, -2)), np.isfinite(whole).all((-1, -2))
+    vis_truth = np.isfinite(truth).all((-1, -2))
+    assert not (vis_t & ~vis_truth).any()
+    assert (vis_t & vis_w).sum() >= 0.98 * vis_w.sum()
+    assert tr.counts["edge_followed"] > 0.8 * tr.counts["roi_frames"] * 4  # most markers followed, not searched
+    err_t = np.linalg.norm(trk[vis_t] - truth[vis_t], axis=-1)
+    err_w = np.linalg.norm(whole[vis_w] - truth[vis_w], axis=-1)
+    assert np.median(err_t) < 0.25 and err_t.max() < 1.0
+    assert np.mean(err_t) < np.mean(err_w) + 0.02
+    # followed corners are the fit's from another start: close to, not equal to, the whole-frame search's
+    both = vis_t & vis_w
+    d = np.abs(trk[both] - whole[both]).max((-1, -2))
+    assert np.median(d) < 0.2 and (d > 0).mean() > 0.5
+
+
+def test_edge_tracking_drops_a_marker_whose_code_is_covered(pasted):
+    """The middle of marker 2 covered by a skin-grey patch on frames 10-14, its black border left whole (the
+    edge fit still fits it): its cells no longer show its code, so it is not followed there (nor found by
+    OpenCV); it is found again once uncovered."""
+    frames, truth = pasted
+    frames = [f.copy() for f in frames]
+    for f in range(10, 15):
+        lo, hi = truth[f, 2].min(0), truth[f, 2].max(0)
+        (x0, y0), (x1, y1) = np.round(lo + 0.35 * (hi - lo)).astype(int), np.round(lo + 0.65 * (hi - lo)).astype(int)
+        frames[f][y0:y1, x0:x1] = 160
+    st = DetectorSettings(keyframe_interval=16, edge_tracking=True)
+    trk, tr = _track(frames, st, range(8), chunk=40)
+    vis = np.isfinite(trk).all((-1, -2))
+    assert vis[5:10, 2].all() and not vis[10:15, 2].any() and vis[15:20, 2].all()
+    assert tr.counts["edge_lost"] >= 1
+
+
 def test_a_chunk_starts_from_the_markers_of_the_frame_before(pasted):
     """Chunks of 16 frames: marker 7 shows on frame 15 (the end of chunk 0), not on 16 or 31 (chunk 1's
     keyframes), and on 17-30, away from every other marker: only the prior (the whole-frame search of frame
@@ -211,6 +251,8 @@ def test_bad_settings_are_input_errors():
         DetectorSettings(roi_perimeter_fraction=1.0)
     with pytest.raises(InputError, match="sweep_misses"):
         DetectorSettings(sweep_misses=0)
+    with pytest.raises(InputError, match="edge_tracking"):
+        DetectorSettings(edge_tracking=True, corner_refinement="subpix")
 
 
 def test_marker_slots_is_the_definition():
