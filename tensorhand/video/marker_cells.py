@@ -1,4 +1,4 @@
-"""Does a quad show a given marker? Its cells read through the homography of its corners.
+"""Following a marker by its edges: the edge fit from its last corners, kept if its cells still show its code.
 
 Used by :class:`tensorhand.video.tracking.MarkerTracker` with ``edge_tracking``: a marker
 followed from frame to frame by the edge fit alone (no OpenCV search) is kept only if the
@@ -26,9 +26,9 @@ import cv2
 import numpy as np
 
 from ..errors import ShapeError
-from .corners import _Sampler
+from .corners import _Sampler, refine_corners_edges
 
-__all__ = ["cell_means", "marker_bits", "cells_match"]
+__all__ = ["cell_means", "marker_bits", "cells_match", "refit_markers"]
 
 #: Where each cell is read, as fractions of the cell (3 × 3 points in its middle third: clear of the
 #: neighbouring cells' blur on markers of ~3 px cells).
@@ -109,3 +109,36 @@ def cells_match(gray: np.ndarray, corners_px: np.ndarray, ids: np.ndarray, dicti
         dark_ok = np.where(white, -np.inf, v).max(1) < thr - margin * contrast
         white_ok = np.where(white, v, np.inf).min(1) > thr + margin * contrast
     return np.isfinite(c).all((1, 2)) & (contrast >= min_contrast) & dark_ok & white_ok
+
+
+def refit_markers(gray: np.ndarray, start_px: np.ndarray, prev_px: np.ndarray, ids: np.ndarray,
+                  dictionary_name: str, max_perimeter_change: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+    """The edge fit of L markers from corners near their true ones, and whether each fit still is the marker.
+
+    Args:
+        gray: (H, W) uint8 frame, full resolution.
+        start_px: (L, 4, 2) corners to start from (a neighbouring frame's, moved by the marker's motion), px.
+        prev_px: (L, 4, 2) the neighbouring frame's corners (their perimeter is the reference), px.
+        ids: (L,) the markers' IDs.
+        dictionary_name: their OpenCV dictionary.
+        max_perimeter_change: largest accepted relative change of the perimeter from ``prev_px``'s.
+
+    Returns:
+        (L,) bool kept, and float32 (L, 4, 2) fitted corners
+        (:func:`~tensorhand.video.corners.refine_corners_edges`, its two gradient passes and model pass). A
+        fit is kept when the fit itself succeeded (it moved no corner by more than its ``max_shift_px``), the
+        perimeter changed by at most ``max_perimeter_change`` and :func:`cells_match` holds.
+    """
+    ids = np.asarray(ids, np.intp).reshape(-1)
+    if not len(ids):
+        return np.zeros(0, bool), np.zeros((0, 4, 2), np.float32)
+    n = int(_bits_table(dictionary_name).shape[1])
+    prev = np.asarray(prev_px, np.float64)
+    r, ok = refine_corners_edges(gray, np.asarray(start_px, np.float64), cells_across=n + 2, return_ok=True)
+    per0 = np.linalg.norm(prev - np.roll(prev, 1, axis=1), axis=-1).sum(1)
+    per1 = np.linalg.norm(r - np.roll(r, 1, axis=1), axis=-1).sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ok &= np.abs(per1 / per0 - 1) <= max_perimeter_change
+    if ok.any():
+        ok[ok] = cells_match(gray, r[ok], ids[ok], dictionary_name)
+    return ok, r.astype(np.float32)

@@ -29,7 +29,7 @@ whole-frame search on rendered hand video).
 With ``DetectorSettings.edge_tracking`` (not the default) a marker found in the previous
 frame is not searched for by OpenCV at all: the edge fit refits it from its corners there
 moved by its last motion, and it is kept if its cells still show its code
-(:meth:`MarkerTracker._follow_edges`, :mod:`~tensorhand.video.marker_cells`); only the
+(:meth:`MarkerTracker._follow_edges`, :func:`~tensorhand.video.marker_cells.refit_markers`); only the
 others get boxes. Its corners are then the fit's from another start, 0.04–0.1 px (median)
 from the whole-frame search's, as close to the truth (experiments/results/edge_tracking.md),
 and the tracking costs about half as much where markers stay in view.
@@ -50,9 +50,8 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from .corners import refine_corners_edges
 from .detect import DetectorSettings, _shrink, finish_markers_many, make_detector, marker_slots, opencv_markers
-from .marker_cells import cells_match
+from .marker_cells import refit_markers
 from .rois import copy_parameters, crop_parameters, detect_in_rois, roi_boxes, threshold_pad_px
 
 __all__ = ["MarkerTracker", "track_frames", "roi_boxes", "crop_parameters", "detect_in_rois"]
@@ -106,7 +105,6 @@ class MarkerTracker:
         self._scratch = copy_parameters(self.params)  # the boxes' size limits are written into this copy
         self.counts = {"keyframes": 0, "roi_frames": 0, "sweeps": 0, "recovered": 0, "edge_followed": 0,
                        "edge_lost": 0}
-        self.cells = int(detector.getDictionary().markerSize) + 2
         self._prior: tuple[int, np.ndarray] | None = None
         # OpenCV markers to refine (_refine): (corners to fill, grey, detection image, corners, IDs, own frame's)
         self.pending: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]] = []
@@ -125,8 +123,9 @@ class MarkerTracker:
         self.fit_seen = np.full(M, np.iinfo(np.int64).min // 2, np.int64)
         self.fit_shift = np.zeros((M, 4, 2))
         self.last_key: int | None = None
-        # (frame, grey, returned corners, OpenCV corners in detection px (M, 4, 2)) of the last frames
-        self.kept: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
+        # (frame, grey, returned corners, OpenCV corners in detection px (M, 4, 2), (M,) markers OpenCV searched
+        # for there: all on a keyframe, the boxed ones between) of the last frames
+        self.kept: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
 
     def interval(self, gray: np.ndarray) -> int:
         """The keyframe interval (and kept window) used for frames of ``gray``'s size."""
@@ -157,6 +156,7 @@ class MarkerTracker:
                 vis = np.isfinite(raw0).all((1, 2))
                 self.last[vis], self.seen[vis], self.shift[vis] = raw0[vis], f0, 0.0
         key = self.last_key is None or K <= 1 or frame - self.last_key >= K or frame < self.last_key
+        searched = np.ones(len(self.marker_ids), bool)
         if key:
             c, i = self._keyframe(img, frame)
             sweep = np.ones(len(self.marker_ids), bool)
@@ -166,6 +166,8 @@ class MarkerTracker:
             if followed is not None:
                 recent = recent[~np.isin(recent, followed[0])]
             c, i = np.zeros((0, 4, 2), np.float32), np.zeros(0, np.int64)
+            searched[:] = False
+            searched[recent] = True
             if recent.size:
                 dt = np.minimum(frame - self.seen[recent], 3)
                 pred = self.last[recent] + self.shift[recent][:, None, :] * dt[:, None, None]
@@ -179,34 +181,21 @@ class MarkerTracker:
             k, s = marker_slots(i, self.marker_ids)
             sweep = np.zeros(len(self.marker_ids), bool)
             sweep[s[frame - self.seen[s] >= K]] = True  # found, not seen in the window: new here
-            return self._record(gray, img, frame, c, i, sweep, K, followed=followed)
+            return self._record(gray, img, frame, c, i, sweep, K, followed=followed, searched=searched)
         return self._record(gray, img, frame, c, i, sweep, K)
 
     def _follow_edges(self, gray: np.ndarray, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """``edge_tracking``: the markers found in the previous frame, refitted from their corners there (the
         fitted ones, or OpenCV's where OpenCV found them) moved by their last motion
-        (:func:`~tensorhand.video.corners.refine_corners_edges`, no OpenCV search).
-        A fit is kept only if it moved the corners at most ``max_shift_px`` (the fit's own limit), its perimeter
-        is within 15 % of the previous frame's, and its cells show the marker's code clearly
-        (:func:`~tensorhand.video.marker_cells.cells_match`); the others are searched for by OpenCV.
+        (:func:`~tensorhand.video.marker_cells.refit_markers`, no OpenCV search).
 
-        Returns (slots (L,), float32 corners (L, 4, 2) in full-resolution px)."""
+        Returns (slots (L,), float32 corners (L, 4, 2) in full-resolution px) of the markers kept."""
         cont = np.flatnonzero(self.fit_seen == frame - 1)
-        if not cont.size:
-            return cont, np.zeros((0, 4, 2), np.float32)
-        prev = self.fit_last[cont]
-        # one gradient pass before the model pass (from OpenCV's cruder corners the fit makes two): closer to
-        # the truth on the rendered grids, as close on hand video (experiments/results/edge_tracking.md)
-        r, ok = refine_corners_edges(gray, prev + self.fit_shift[cont], cells_across=self.cells, iterations=1,
-                                     return_ok=True)
-        per0 = np.linalg.norm(prev - np.roll(prev, 1, axis=1), axis=-1).sum(1)
-        per1 = np.linalg.norm(r - np.roll(r, 1, axis=1), axis=-1).sum(1)
-        ok &= np.abs(per1 / per0 - 1) <= 0.15
-        if ok.any():
-            ok[ok] = cells_match(gray, r[ok], self.marker_ids[cont[ok]], self.settings.dictionary)
+        ok, r = refit_markers(gray, self.fit_last[cont] + self.fit_shift[cont], self.fit_last[cont],
+                              self.marker_ids[cont], self.settings.dictionary)
         self.counts["edge_followed"] += int(ok.sum())
         self.counts["edge_lost"] += int((~ok).sum())
-        return cont[ok], r[ok].astype(np.float32)
+        return cont[ok], r[ok]
 
     def end_chunk(self) -> None:
         """Finish the chunk: its last frame becomes a keyframe (whole-frame search and backward sweep), then
@@ -215,7 +204,7 @@ class MarkerTracker:
         prior = None
         self._refine()
         if self.kept and self.kept[-1][0] != self.last_key:
-            frame, gray, out, _ = self.kept.pop()
+            frame, gray, out, *_ = self.kept.pop()
             img = _shrink(gray, float(self.settings.downscale))
             c, i = self._keyframe(img, frame)
             self._record(gray, img, frame, c, i, np.ones(len(self.marker_ids), bool), self.interval(gray), out)
@@ -264,10 +253,12 @@ class MarkerTracker:
 
     def _record(self, gray: np.ndarray, img: np.ndarray, frame: int, c: np.ndarray, ids: np.ndarray,
                 sweep: np.ndarray, K: int, out: np.ndarray | None = None,
-                followed: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                followed: tuple[np.ndarray, np.ndarray] | None = None,
+                searched: np.ndarray | None = None) -> np.ndarray:
         """Sweep back for the ``sweep`` (M,) markers found here, update the state, keep the frame; its
         corners go into ``out`` (a new array by default; a frame searched again replaces its corners).
-        ``followed``: (slots, full-resolution corners) of the markers :meth:`_follow_edges` kept."""
+        ``followed``: (slots, full-resolution corners) of the markers :meth:`_follow_edges` kept;
+        ``searched`` (M,): the markers OpenCV searched for here (default: all, a keyframe)."""
         raw = self._scatter(c, ids)
         if followed is not None and followed[0].size:  # in the detection image's px, as OpenCV's corners
             sx, sy = img.shape[1] / gray.shape[1], img.shape[0] / gray.shape[0]
@@ -280,7 +271,8 @@ class MarkerTracker:
             out = np.full((len(self.marker_ids), 4, 2), np.nan, np.float32)
         out[...] = np.nan
         self.pending.append((out, gray, img, c, ids, True))
-        self.kept.append((frame, gray, out, raw))
+        self.kept.append((frame, gray, out, raw, np.ones(len(self.marker_ids), bool) if searched is None
+                          else searched))
         del self.kept[:-K]
         if self.settings.edge_tracking:
             # the next frame follows this one's markers from their corners here: the fitted ones where followed,
@@ -321,14 +313,17 @@ class MarkerTracker:
         (M, 4, 2), for the markers in ``only`` (M,): on kept frame j, a marker not found there but shown by
         one of the ``memory`` frames after it (``min(keyframe_interval, sweep_misses)``) is searched for in a
         box around its corners there (moved by its frame-to-frame shift); what is found is filled into frame
-        j's corners."""
+        j's corners. A marker OpenCV already searched for on frame j (its whole-frame search, or a box on
+        the way forwards) is not searched for there again: a second box almost never finds it (1 of 36,108
+        hand detections, experiments/results/bench_throughput.md), and those searches were a quarter of
+        the detection time on hand video."""
         self.counts["sweeps"] += 1
         last = np.where(only[:, None, None], raw_now, np.nan)
         age = np.where(np.isfinite(last).all((1, 2)), 0, memory + 1)  # frames since a later frame showed it
         shift = np.zeros((len(only), 2))  # px per frame, backwards
-        for _, gray, out, raw in reversed(self.kept):
+        for _, gray, out, raw, searched in reversed(self.kept):
             age = age + 1
-            cand = only & (age <= memory) & ~np.isfinite(raw).all((1, 2))
+            cand = only & (age <= memory) & ~np.isfinite(raw).all((1, 2)) & ~searched
             if cand.any():
                 img = _shrink(gray, float(self.settings.downscale))
                 dt = np.minimum(age[cand], 3)
@@ -336,6 +331,7 @@ class MarkerTracker:
                 cf, idf = self._boxes(img, last[cand] + shift[cand][:, None, :] * dt[:, None, None],
                                       np.linalg.norm(shift[cand], axis=-1) * dt, float(self.settings.roi_margin) * dt,
                                       cs, age[cand] == 1)
+                searched |= cand  # (in place: a later sweep does not search frame j for them again)
                 kf, sf = marker_slots(idf, self.marker_ids)
                 hit = cand[sf]
                 if hit.any():  # refined with the next batch (_refine), filled where frame j has none

@@ -59,3 +59,18 @@ def test_shapes_are_checked():
     with pytest.raises(ShapeError):
         cell_means(img, c[0], 6)
     assert cell_means(img, np.zeros((0, 4, 2)), 6).shape == (0, 6, 6)
+
+
+def test_refit_keeps_a_good_start_and_drops_a_wrong_marker():
+    """From corners 1 px off, the fit comes back to the truth and is kept; with another marker's ID, or a start
+    far off, it is dropped."""
+    from tensorhand.video.marker_cells import refit_markers
+
+    img, c, ids = _scene()
+    ok, r = refit_markers(img, c + [0.8, -0.6], c, ids, "DICT_4X4_50")
+    assert ok.all() and np.abs(r - c).max() < 0.3
+    ok, _ = refit_markers(img, c + [0.8, -0.6], c, (ids + 1) % 50, "DICT_4X4_50")
+    assert not ok.any()
+    ok, _ = refit_markers(img, c + [12.0, 0.0], c, ids, "DICT_4X4_50")
+    assert not ok.any()
+    assert refit_markers(img, np.zeros((0, 4, 2)), np.zeros((0, 4, 2)), [], "DICT_4X4_50")[1].shape == (0, 4, 2)

@@ -162,6 +162,30 @@ def test_edge_tracking_drops_a_marker_whose_code_is_covered(pasted):
     assert tr.counts["edge_lost"] >= 1
 
 
+def test_the_backward_sweep_does_not_search_a_frame_twice_for_a_marker(pasted):
+    """A marker OpenCV already searched for on a frame (whole frame, or a box on the way forwards) is not searched
+    for there again by a backward sweep; the sweeps still fill in marker 5 (frames 5-15, in no box until found)."""
+    frames, _ = pasted
+    st = DetectorSettings(keyframe_interval=16)
+    tr = MarkerTracker(make_detector(st), range(8), st)
+    calls = []
+    boxes = tr._boxes
+
+    def logged(img, corners, motion, margin, slots, fresh):
+        calls.extend((id(img), int(m)) for m in slots)
+        return boxes(img, corners, motion, margin, slots, fresh)
+
+    tr._boxes = logged
+    out = []
+    for i, g in enumerate(frames):
+        if i % 40 == 0 and i:
+            tr.end_chunk()
+        out.append(tr.detect(g, i))
+    tr.end_chunk()
+    assert len(calls) == len(set(calls)) and tr.counts["sweeps"] > 0
+    assert np.isfinite(np.array(out)[5:16, 5]).all()
+
+
 def test_a_chunk_starts_from_the_markers_of_the_frame_before(pasted):
     """Chunks of 16 frames: marker 7 shows on frame 15 (the end of chunk 0), not on 16 or 31 (chunk 1's
     keyframes), and on 17-30, away from every other marker: only the prior (the whole-frame search of frame
