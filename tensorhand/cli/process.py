@@ -39,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="between keyframes, follow each marker seen in the previous frame with the edge fit alone "
                         "(kept while its cells show its code) instead of searching for it with OpenCV: faster, "
                         "corners as close to the truth, but no longer bit-identical to a whole-frame search "
-                        "(experiments/results/edge_tracking.md)")
+                        "(experiments/results/accuracy_video.md, bench_throughput.md)")
     p.add_argument("--subpix-window", type=float_range(0.0, 1.0, low_open=True), default=0.3,
                    help="sub-pixel window as a fraction of a marker cell (OpenCV's default 0.3)")
     p.add_argument("--corner-refinement", choices=("edges", "subpix", "contour", "apriltag", "none"),

@@ -66,7 +66,7 @@ class DetectorSettings:
             (:meth:`~tensorhand.video.tracking.MarkerTracker._follow_edges`); the others are
             searched for as without it. Its corners are then the edge fit's from another start
             than OpenCV's contour, so they are not bit-identical to a whole-frame search's
-            (experiments/results/edge_tracking.md: as close to the truth); needs
+            (experiments/results/accuracy_video.md, bench_throughput.md: as close to the truth); needs
             ``corner_refinement="edges"``.
     """
 

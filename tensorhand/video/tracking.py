@@ -26,13 +26,17 @@ change is *recall*: a marker that shows on no keyframe and in no box while it is
 visible is missed (experiments/bench_throughput.py measures recall against the
 whole-frame search on rendered hand video).
 
-With ``DetectorSettings.edge_tracking`` (not the default) a marker found in the previous
-frame is not searched for by OpenCV at all: the edge fit refits it from its corners there
-moved by its last motion, and it is kept if its cells still show its code
-(:meth:`MarkerTracker._follow_edges`, :func:`~tensorhand.video.marker_cells.refit_markers`); only the
-others get boxes. Its corners are then the fit's from another start, 0.04–0.1 px (median)
-from the whole-frame search's, as close to the truth (experiments/results/edge_tracking.md),
-and the tracking costs about half as much where markers stay in view.
+With ``DetectorSettings.edge_tracking`` (opt-in, ``process --edge-tracking``) a marker
+found in the previous frame is not searched for by OpenCV at all: the edge fit refits it
+from its corners there moved by its last motion, and it is kept if its cells still show
+its code (:meth:`MarkerTracker._follow_edges`,
+:func:`~tensorhand.video.marker_cells.refit_markers`); only the others get boxes. Its
+corners are then the fit's from another start (0.04–0.1 px, median, from the whole-frame
+search's on rendered video) and as close to the truth (the edge-tracking rows of
+experiments/results/accuracy_video.md and bench_throughput.md). It halves detection time
+where markers stay in view from frame to frame (the 2560×1440 grids); on hand video, where
+markers come and go, the boxes for the others, the keyframes and the backward sweeps
+remain, and it saves little.
 
 Why the tracker restarts on every chunk: the detections of a chunk then depend
 only on that chunk's frames and on the whole-frame search of the frame before it
