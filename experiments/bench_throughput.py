@@ -203,7 +203,7 @@ def _pipeline(path: Path, n: int, work: Path, old: bool, jobs: int = 1, ids=None
                                                        decoder=decoder))
         found = res["cam"][0]
         dec, det, wk = tim["cam"]["decode_busy_s"], tim["cam"]["detect_busy_s"], tim["cam"]["worker_s"]
-        label = (f"new: decoder thread + tracked detection{', edge tracking' if s.edge_tracking else ''}, luma "
+        label = (f"new: decoder thread + tracked detection{'' if s.edge_tracking else ' without edge tracking'}, luma "
                  f"plane, {tim['cam']['decoder']}, {jobs} worker(s)"
                  f"{' (frame ranges, spawned processes: start-up included)' if jobs > 1 else ''}")
     # overlap: 0 = decoding and detection in turn (wall = decode + detect busy), 1 = the shorter one hidden
@@ -288,15 +288,15 @@ def bench_one(size: tuple[int, int], n_frames: int, codec: str, work: Path) -> d
     row["detect_whole"] = {"label": "detect_markers (whole frame on every frame, the old default), 1 thread, "
                            "pre-decoded frames", "fps": round(n / wall, 2), "cpu_ms_per_frame": round(cpu / n * 1e3, 1)}
     found_trk, wall, cpu = _timed(lambda: track_frames(exact, ids))
-    row["detect"] = {"label": f"tracked (default: keyframe every 32, ROIs between; chunks of {CHUNK}), 1 thread, "
-                     "pre-decoded frames", "fps": round(n / wall, 2), "cpu_ms_per_frame": round(cpu / n * 1e3, 1)}
+    row["detect"] = {"label": f"tracked (default: keyframe every 32, edge tracking and ROIs between; chunks of "
+                     f"{CHUNK}), 1 thread, pre-decoded frames", "fps": round(n / wall, 2), "cpu_ms_per_frame": round(cpu / n * 1e3, 1)}
     row["tracked_vs_whole"] = tracked_vs_whole(found_trk, found_exact)
-    edge = DetectorSettings(edge_tracking=True)
-    found_edge, wall, cpu = _timed(lambda: track_frames(exact, ids, settings=edge))
-    row["detect_edge"] = {"label": "tracked with edge tracking (`--edge-tracking`, not the default: markers seen in "
-                          "the previous frame refitted by the edge fit, no OpenCV search), 1 thread, pre-decoded frames",
-                          "fps": round(n / wall, 2), "cpu_ms_per_frame": round(cpu / n * 1e3, 1)}
-    row["edge_vs_whole"] = tracked_vs_whole(found_edge, found_exact)
+    noedge = DetectorSettings(edge_tracking=False)
+    found_noedge, wall, cpu = _timed(lambda: track_frames(exact, ids, settings=noedge))
+    row["detect_no_edge"] = {"label": "tracked without edge tracking (`--no-edge-tracking`: every marker between "
+                             "keyframes from an OpenCV search; the default before this run), 1 thread, pre-decoded "
+                             "frames", "fps": round(n / wall, 2), "cpu_ms_per_frame": round(cpu / n * 1e3, 1)}
+    row["no_edge_vs_whole"] = tracked_vs_whole(found_noedge, found_exact)
     _, wall, cpu = _timed(lambda: [det.detectMarkers(g) for g in exact])
     row["detect_opencv_only"] = {"label": "OpenCV detectMarkers alone (no edge-fit corners), 1 thread",
                                  "fps": round(n / wall, 2), "cpu_ms_per_frame": round(cpu / n * 1e3, 1)}
@@ -314,10 +314,10 @@ def bench_one(size: tuple[int, int], n_frames: int, codec: str, work: Path) -> d
     found_n, p_n = _pipeline(path, n, work / "newN", old=False, jobs=1,
                              decoder=DecoderThreading("AUTO", os.cpu_count() or 1))
     p_n["label"] += " (the one-worker rule before session 6)"
-    found_e, p_e = _pipeline(path, n, work / "edge", old=False, jobs=1, settings=edge)
+    found_e, p_e = _pipeline(path, n, work / "noedge", old=False, jobs=1, settings=noedge)
     cv2.setNumThreads(1)
     row["pipeline"] = [p_old, p_new, p_new2, p_n, p_e]
-    row["edge_pipeline_equals_edge_tracked"] = bool(np.array_equal(found_e, found_edge, equal_nan=True))
+    row["no_edge_pipeline_equals_its_detection"] = bool(np.array_equal(found_e, found_noedge, equal_nan=True))
     if HWACCEL:
         found_hw, p_hw = _pipeline(path, n, work / "hw", old=False, jobs=1, hwaccel=HWACCEL)
         cv2.setNumThreads(1)
@@ -326,7 +326,7 @@ def bench_one(size: tuple[int, int], n_frames: int, codec: str, work: Path) -> d
         row["hw_pipeline_equals_tracked"] = bool(np.array_equal(found_hw, found_trk, equal_nan=True))
     row["accuracy"] = {"old (swscale grey, whole frame)": _accuracy(found_old, truth),
                        "new (luma, exact, tracked)": _accuracy(found_new, truth),
-                       "new, edge tracking (opt-in)": _accuracy(found_e, truth),
+                       "new, without edge tracking (--no-edge-tracking)": _accuracy(found_e, truth),
                        "whole frame, pre-decoded luma": _accuracy(found_exact, truth),
                        "new raw luma (limited range)": _accuracy(found_raw, truth),
                        "downscale=2 (not the default)": _accuracy(found_ds2, truth)}
@@ -346,8 +346,8 @@ def bench_one(size: tuple[int, int], n_frames: int, codec: str, work: Path) -> d
         "cpu_bound_ratio": round(dc / (dc + tc), 3),
         "cpu_bound_ratio_whole_frame": round(dc / (dc + row["detect_whole"]["cpu_ms_per_frame"]), 3),
         "cpu_bound_ratio_downscale2": round(dc / (dc + row["detect_downscale2"]["cpu_ms_per_frame"]), 3),
-        "pipeline_edge_1worker_over_best_decode": round(p_e["fps"] / best["fps"], 3),
-        "cpu_bound_ratio_edge": round(dc / (dc + row["detect_edge"]["cpu_ms_per_frame"]), 3),
+        "pipeline_no_edge_1worker_over_best_decode": round(p_e["fps"] / best["fps"], 3),
+        "cpu_bound_ratio_no_edge": round(dc / (dc + row["detect_no_edge"]["cpu_ms_per_frame"]), 3),
     }
     return row
 
@@ -361,8 +361,8 @@ def bench_hand(paths: list[str], work: Path) -> dict:
     from tensorhand.video.media import DecoderThreading, DecodeStats, iter_gray_frames, luma_frame
 
     ids = list(range(50))
-    tot = {k: [0.0, 0.0] for k in ("decode", "whole", "tracked", "tracked_window", "pipeline", "tracked_edge",
-                                   "pipeline_edge")}  # wall s, CPU s
+    tot = {k: [0.0, 0.0] for k in ("decode", "whole", "tracked", "tracked_window", "pipeline", "tracked_no_edge",
+                                   "pipeline_no_edge")}  # wall s, CPU s
     n_all, cmp_all, cmp_window, cmp_edge, per = 0, [], [], [], []
     for path in paths:
         path = Path(path)
@@ -392,15 +392,16 @@ def bench_hand(paths: list[str], work: Path) -> dict:
         tot["tracked_window"][0] += w
         tot["tracked_window"][1] += cp
         cmp_window.append(tracked_vs_whole(trk_w, whole))
-        edge = DetectorSettings(edge_tracking=True)
+        edge = DetectorSettings(edge_tracking=False)
         trk_e, w, cp = _timed(lambda: track_frames(frames, ids, HAND_CHUNK, edge))
-        tot["tracked_edge"][0] += w
-        tot["tracked_edge"][1] += cp
+        tot["tracked_no_edge"][0] += w
+        tot["tracked_no_edge"][1] += cp
         cmp_edge.append(tracked_vs_whole(trk_e, whole))
-        _, p_e = _pipeline(path, n, work / "hand_edge", old=False, jobs=1, ids=ids, chunk=HAND_CHUNK, settings=edge)
+        _, p_e = _pipeline(path, n, work / "hand_noedge", old=False, jobs=1, ids=ids, chunk=HAND_CHUNK,
+                           settings=edge)
         cv2.setNumThreads(1)
-        tot["pipeline_edge"][0] += p_e["wall_s"]
-        tot["pipeline_edge"][1] += p_e["cpu_ms_per_frame"] * n / 1e3
+        tot["pipeline_no_edge"][0] += p_e["wall_s"]
+        tot["pipeline_no_edge"][1] += p_e["cpu_ms_per_frame"] * n / 1e3
         found, p = _pipeline(path, n, work / "hand", old=False, jobs=1, ids=ids, chunk=HAND_CHUNK)
         cv2.setNumThreads(1)
         tot["pipeline"][0] += p["wall_s"]
@@ -422,15 +423,15 @@ def bench_hand(paths: list[str], work: Path) -> dict:
             "common_not_identical": sum(v["common_not_identical"] for v in per),
             "common_max_abs_diff_px": max((v["common_max_abs_diff_px"] or 0) for v in per),
             "pipeline_equals_tracked": all(v["pipeline_equals_tracked"] for v in per),
-            "edge_tracking": {"tracked_detections": sum(c["tracked_detections"] for c in cmp_edge),
+            "no_edge_tracking": {"tracked_detections": sum(c["tracked_detections"] for c in cmp_edge),
                               "common": sum(c["tracked_detections"] - c["extra"] for c in cmp_edge),
                               "extra": sum(c["extra"] for c in cmp_edge)},
             "window_sweep": {"tracked_detections": sum(c["tracked_detections"] for c in cmp_window),
                              "common": sum(c["tracked_detections"] - c["extra"] for c in cmp_window),
                              "common_not_identical": sum(c["common_not_identical"] for c in cmp_window)},
             "ratios": {"pipeline_over_decode": round(rate["pipeline"]["fps"] / rate["decode"]["fps"], 3),
-                       "pipeline_edge_over_decode": round(rate["pipeline_edge"]["fps"] / rate["decode"]["fps"], 3),
-                       "cpu_bound_ratio_edge": round(dc / (dc + rate["tracked_edge"]["cpu_ms_per_frame"]), 3),
+                       "pipeline_no_edge_over_decode": round(rate["pipeline_no_edge"]["fps"] / rate["decode"]["fps"], 3),
+                       "cpu_bound_ratio_no_edge": round(dc / (dc + rate["tracked_no_edge"]["cpu_ms_per_frame"]), 3),
                        "cpu_bound_ratio": round(dc / (dc + rate["tracked"]["cpu_ms_per_frame"]), 3),
                        "cpu_bound_ratio_whole_frame": round(dc / (dc + rate["whole"]["cpu_ms_per_frame"]), 3)}}
 
@@ -448,9 +449,11 @@ def _md(res: dict) -> str:
          "- **detect alone**: on pre-decoded frames, one thread (as in a worker), edge-fit corners: *whole "
          "frame* = `detect_markers`, OpenCV searching the whole frame on every frame (the default before "
          "tracking); *tracked* = the default `MarkerTracker` (whole frame on keyframes, every 32 frames and at "
-         "the end of each chunk; regions around recent markers in between; backward sweeps, each giving up on "
-         "a marker after 8 kept frames without it). A marker found "
-         "by both has the same corners bit for bit; *recall vs whole* = the share of the whole-frame "
+         "the end of each chunk; in between, each marker found in the previous frame followed by the edge fit "
+         "(edge tracking) and regions around the other recent markers; backward sweeps, each giving up on "
+         "a marker after 8 kept frames without it). Without edge tracking (`--no-edge-tracking`, the default "
+         "before this run) a marker found by both has the same corners bit for bit; with it, the followed markers "
+         "have the edge fit's corners from another start; *recall vs whole* = the share of the whole-frame "
          "search's detections the tracked one also finds.",
          "- **decode + detect**: the whole detection of the video as `tensorhand process` runs it: *old* = "
          "the path before this change (decode, then detect, in one thread; swscale grey frames); *new* = luma "
@@ -473,7 +476,7 @@ def _md(res: dict) -> str:
         for d in r["decode"]:
             L.append(f"| decode alone | {d['label']} | {d['fps']} | {d['cpu_ms_per_frame']} | |")
         for d in (r["detect_whole"], r["detect"], r["detect_opencv_only"], r["detect_downscale2"],
-                  *([r["detect_edge"]] if "detect_edge" in r else [])):
+                  *([r["detect_no_edge"]] if "detect_no_edge" in r else [])):
             L.append(f"| detect alone | {d['label']} | {d['fps']} | {d['cpu_ms_per_frame']} | |")
         for p in r["pipeline"]:
             L.append(f"| decode + detect | {p['label']} | {p['fps']} | {p['cpu_ms_per_frame']} | "
@@ -493,14 +496,14 @@ def _md(res: dict) -> str:
                  f"({tv['tracked_detections']} / {tv['whole_frame_detections']}, {tv['extra']} extra); common "
                  f"corners not bit-identical: {tv['common_not_identical']} (max |Δ| {tv['common_max_abs_diff_px']} "
                  f"px).  ")
-        if "edge_vs_whole" in r:
-            ev = r["edge_vs_whole"]
-            L.append(f"Edge tracking (opt-in): 1 worker {q['pipeline_edge_1worker_over_best_decode']} of decode alone, "
-                     f"cpu_bound_ratio {q['cpu_bound_ratio_edge']}; recall vs whole frame {ev['recall_vs_whole']} "
-                     f"({ev['extra']} extra); corners bit-identical to the whole-frame search's for "
-                     f"{ev['common_identical_fraction']} of the common detections (the keyframes'), max |Δ| "
-                     f"{ev['common_max_abs_diff_px']} px; its pipeline = its detection of the pre-decoded frames: "
-                     f"{r['edge_pipeline_equals_edge_tracked']}.")
+        if "no_edge_vs_whole" in r:
+            ev = r["no_edge_vs_whole"]
+            L.append(f"Without edge tracking (`--no-edge-tracking`): 1 worker "
+                     f"{q['pipeline_no_edge_1worker_over_best_decode']} of decode alone, cpu_bound_ratio "
+                     f"{q['cpu_bound_ratio_no_edge']}; recall vs whole frame {ev['recall_vs_whole']} ({ev['extra']} "
+                     f"extra); common corners not bit-identical to the whole-frame search's: "
+                     f"{ev['common_not_identical']} (max |Δ| {ev['common_max_abs_diff_px']} px); its pipeline = its "
+                     f"detection of the pre-decoded frames: {r['no_edge_pipeline_equals_its_detection']}.")
         L.append("")
         if "hw_frames_equal_cpu" in r:
             L.append(f"Hardware decoder: frames bit-identical to the CPU decoder's: {r['hw_frames_equal_cpu']}; its "
@@ -521,8 +524,9 @@ def _md(res: dict) -> str:
                        ("tracked_window", "detect alone, tracked, backward sweep over the whole 32-frame window "
                                           "(`sweep_misses=32`, the default before e6c9fd1)"),
                        ("pipeline", "decode + detect, new pipeline (tracked), 1 worker"),
-                       ("tracked_edge", "detect alone, tracked with edge tracking (opt-in), 1 thread, chunks of 64"),
-                       ("pipeline_edge", "decode + detect, new pipeline, edge tracking (opt-in), 1 worker")):
+                       ("tracked_no_edge", "detect alone, tracked without edge tracking (`--no-edge-tracking`), 1 "
+                                        "thread, chunks of 64"),
+                       ("pipeline_no_edge", "decode + detect, new pipeline without edge tracking, 1 worker")):
             L.append(f"| {lab} | {h['rates'][k]['fps']} | {h['rates'][k]['cpu_ms_per_frame']} |")
         q = h["ratios"]
         L.append(f"\nRatios: decode + detect / decode alone {q['pipeline_over_decode']}; cpu_bound_ratio "
@@ -535,10 +539,10 @@ def _md(res: dict) -> str:
                  f"{round(h['window_sweep']['common'] / max(h['whole_frame_detections'], 1), 5)} "
                  f"({h['window_sweep']['common']} common, {h['window_sweep']['common_not_identical']} not "
                  f"bit-identical).  ")
-        if "edge_tracking" in h:
-            e = h["edge_tracking"]
-            L.append(f"Edge tracking (opt-in): decode + detect / decode alone {q['pipeline_edge_over_decode']}, "
-                     f"cpu_bound_ratio {q['cpu_bound_ratio_edge']}; recall vs whole frame "
+        if "no_edge_tracking" in h:
+            e = h["no_edge_tracking"]
+            L.append(f"Without edge tracking: decode + detect / decode alone {q['pipeline_no_edge_over_decode']}, "
+                     f"cpu_bound_ratio {q['cpu_bound_ratio_no_edge']}; recall vs whole frame "
                      f"{round(e['common'] / max(h['whole_frame_detections'], 1), 5)} ({e['extra']} extra).\n")
     return "\n".join(L)
 

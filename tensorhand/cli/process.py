@@ -33,13 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "frames, hence the detections, are the same as on the CPU (default: decode on the CPU)")
     p.add_argument("--keyframe-interval", type=int_range(1), default=None,
                    help="search the whole frame every N frames and, in between, only regions around the markers "
-                        "seen lately (found markers keep the whole-frame corners; default 32; 1 = the whole frame "
-                        "on every frame, the default with --paper)")
-    p.add_argument("--edge-tracking", action="store_true",
-                   help="between keyframes, follow each marker seen in the previous frame with the edge fit alone "
-                        "(kept while its cells show its code) instead of searching for it with OpenCV: faster, "
-                        "corners as close to the truth, but no longer bit-identical to a whole-frame search "
-                        "(experiments/results/accuracy_video.md, bench_throughput.md)")
+                        "seen lately (default 32; 1 = the whole frame on every frame, the default with --paper)")
+    p.add_argument("--no-edge-tracking", dest="edge_tracking", action="store_false",
+                   help="between keyframes, search for every marker with OpenCV (the whole-frame search's corners "
+                        "bit for bit) instead of following the markers seen in the previous frame with the edge fit "
+                        "(default: follow them; as accurate, up to twice as fast where markers stay in view; "
+                        "experiments/results/accuracy_video.md, bench_throughput.md)")
     p.add_argument("--subpix-window", type=float_range(0.0, 1.0, low_open=True), default=0.3,
                    help="sub-pixel window as a fraction of a marker cell (OpenCV's default 0.3)")
     p.add_argument("--corner-refinement", choices=("edges", "subpix", "contour", "apriltag", "none"),

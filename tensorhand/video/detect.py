@@ -65,9 +65,12 @@ class DetectorSettings:
             for by OpenCV, and kept if its cells still show its code clearly
             (:meth:`~tensorhand.video.tracking.MarkerTracker._follow_edges`); the others are
             searched for as without it. Its corners are then the edge fit's from another start
-            than OpenCV's contour, so they are not bit-identical to a whole-frame search's
-            (experiments/results/accuracy_video.md, bench_throughput.md: as close to the truth); needs
-            ``corner_refinement="edges"``.
+            than OpenCV's contour, so they are not bit-identical to a whole-frame search's, but
+            as close to the truth or closer (experiments/results/accuracy_video.md,
+            bench_throughput.md; on real video it also avoids the edge fit's failures from
+            OpenCV's worst contours). Applies with ``corner_refinement="edges"`` only (the
+            others have no edge fit); ``False`` (``process --no-edge-tracking``): every marker
+            between keyframes from an OpenCV search, the whole-frame search's corners bit for bit.
     """
 
     dictionary: str = "DICT_4X4_50"
@@ -80,7 +83,7 @@ class DetectorSettings:
     roi_margin: float = 0.5
     roi_perimeter_fraction: float = 0.7
     sweep_misses: int = 8
-    edge_tracking: bool = False
+    edge_tracking: bool = True
 
     def __post_init__(self) -> None:
         if int(self.keyframe_interval) < 1:
@@ -91,9 +94,6 @@ class DetectorSettings:
             raise InputError(f"roi_perimeter_fraction {self.roi_perimeter_fraction}: expected in [0, 1)")
         if int(self.sweep_misses) < 1:
             raise InputError(f"sweep_misses {self.sweep_misses}: expected >= 1 (kept frames)")
-        if self.edge_tracking and self.corner_refinement != "edges":
-            raise InputError(f"edge_tracking follows markers with the edge fit: it needs corner_refinement='edges', "
-                             f"not {self.corner_refinement!r}")
 
     def to_dict(self) -> dict:
         return dict(dictionary=self.dictionary, corner_refinement=self.corner_refinement,
@@ -101,7 +101,12 @@ class DetectorSettings:
                     downscale=self.downscale, relative_window=self.relative_window,
                     keyframe_interval=int(self.keyframe_interval), roi_margin=float(self.roi_margin),
                     roi_perimeter_fraction=float(self.roi_perimeter_fraction),
-                    sweep_misses=int(self.sweep_misses), edge_tracking=bool(self.edge_tracking))
+                    sweep_misses=int(self.sweep_misses), edge_tracking=self.follows_edges)
+
+    @property
+    def follows_edges(self) -> bool:
+        """Whether the tracker follows markers by the edge fit: ``edge_tracking`` with edge-fit corners."""
+        return bool(self.edge_tracking) and self.corner_refinement == "edges"
 
 
 def make_detector(settings: DetectorSettings = DetectorSettings()) -> "cv2.aruco.ArucoDetector":

@@ -1,6 +1,6 @@
 """Following a marker by its edges: the edge fit from its last corners, kept if its cells still show its code.
 
-Used by :class:`tensorhand.video.tracking.MarkerTracker` with ``edge_tracking``: a marker
+Used by :class:`tensorhand.video.tracking.MarkerTracker` (``edge_tracking``, the default): a marker
 followed from frame to frame by the edge fit alone (no OpenCV search) is kept only if the
 image inside its fitted corners still shows *its* code, clearly: every border cell dark,
 every code cell on the side of the threshold its ID says, with a margin. OpenCV's own

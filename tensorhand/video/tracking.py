@@ -11,8 +11,8 @@ frames, at their last corners moved by their last frame-to-frame motion, widened
 thresholding window (:func:`~tensorhand.video.rois.roi_boxes`). Overlapping boxes are
 merged (one OpenCV call per merged box, :func:`~tensorhand.video.rois.detect_in_rois`).
 
-Why the corners do not change: a marker found in a box gets the corners a
-whole-frame search gives it. Its pixels and those around it within half a
+Why the corners do not change (without edge tracking, below): a marker found in a box
+gets the corners a whole-frame search gives it. Its pixels and those around it within half a
 thresholding window are the same in the crop (the box keeps that far from the
 marker; a marker found nearer a box edge is searched again in a box of its own);
 OpenCV's size limits, which are relative to the image's larger side, are rescaled
@@ -26,17 +26,18 @@ change is *recall*: a marker that shows on no keyframe and in no box while it is
 visible is missed (experiments/bench_throughput.py measures recall against the
 whole-frame search on rendered hand video).
 
-With ``DetectorSettings.edge_tracking`` (opt-in, ``process --edge-tracking``) a marker
-found in the previous frame is not searched for by OpenCV at all: the edge fit refits it
+With ``DetectorSettings.edge_tracking`` (the default; ``process --no-edge-tracking`` turns
+it off) a marker found in the previous frame is not searched for by OpenCV at all: the edge fit refits it
 from its corners there moved by its last motion, and it is kept if its cells still show
 its code (:meth:`MarkerTracker._follow_edges`,
 :func:`~tensorhand.video.marker_cells.refit_markers`); only the others get boxes. Its
 corners are then the fit's from another start (0.04–0.1 px, median, from the whole-frame
 search's on rendered video) and as close to the truth (the edge-tracking rows of
-experiments/results/accuracy_video.md and bench_throughput.md). It halves detection time
-where markers stay in view from frame to frame (the 2560×1440 grids); on hand video, where
-markers come and go, the boxes for the others, the keyframes and the backward sweeps
-remain, and it saves little.
+experiments/results/accuracy_video.md and bench_throughput.md; on a real marker chessboard
+video it also avoids the 1 % of fits that go 4 px wrong from OpenCV's contour). It halves
+detection time where markers stay in view from frame to frame (the 2560×1440 grids); on
+hand video, where markers come and go, the boxes for the others, the keyframes and the
+backward sweeps remain, and it costs about the same.
 
 Why the tracker restarts on every chunk: the detections of a chunk then depend
 only on that chunk's frames and on the whole-frame search of the frame before it
@@ -165,7 +166,7 @@ class MarkerTracker:
             c, i = self._keyframe(img, frame)
             sweep = np.ones(len(self.marker_ids), bool)
         else:
-            followed = self._follow_edges(gray, frame) if self.settings.edge_tracking else None
+            followed = self._follow_edges(gray, frame) if self.settings.follows_edges else None
             recent = np.flatnonzero(frame - self.seen < K)
             if followed is not None:
                 recent = recent[~np.isin(recent, followed[0])]
@@ -278,7 +279,7 @@ class MarkerTracker:
         self.kept.append((frame, gray, out, raw, np.ones(len(self.marker_ids), bool) if searched is None
                           else searched))
         del self.kept[:-K]
-        if self.settings.edge_tracking:
+        if self.settings.follows_edges:
             # the next frame follows this one's markers from their corners here: the fitted ones where followed,
             # OpenCV's (in full-resolution px; refined later, with the batch) where found by OpenCV
             now = np.full_like(self.fit_last, np.nan)

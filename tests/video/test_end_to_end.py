@@ -113,8 +113,10 @@ def test_resumed_detection_equals_uninterrupted_run(processed, rendered, tmp_pat
     sess = yaml.safe_load((d / "session.yaml").read_text())
     board = BoardSpec(**sess["board"])
     names = rendered["camera_names"]
+    # the same chunks as the processed run (chunk_frames is part of the detection fingerprint: keyframes, and the
+    # markers followed by the edge fit between them, depend on it)
     res = detect_cameras({n: d / "videos" / f"{n}_board.mp4" for n in names}, board.marker_ids, tmp_path,
-                         DetectorSettings(), jobs=1, show_progress=False)
+                         DetectorSettings(), chunk_frames=16, jobs=1, show_progress=False)
     fresh = assemble_detections({n: r[0] for n, r in res.items()}, names, board.marker_ids, 30.0,
                                 rendered["offsets"]["board"], reference_camera=sess["reference_camera"])
     resumed = load_detections(out / "board_detections.npz")

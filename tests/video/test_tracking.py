@@ -86,7 +86,7 @@ def test_interval_one_is_the_whole_frame_search(pasted):
 
 def test_tracked_markers_match_truth_and_the_whole_frame_corners(pasted):
     frames, truth = pasted
-    st = DetectorSettings(keyframe_interval=16)
+    st = DetectorSettings(keyframe_interval=16, edge_tracking=False)
     det = make_detector(st)
     trk, tr = _track(frames, st, range(8), chunk=40)
     whole = np.array([detect_markers(g, det, range(8)) for g in frames])
@@ -114,7 +114,7 @@ def test_refining_several_frames_at_once_changes_nothing(pasted, monkeypatch):
     from tensorhand.video import tracking
 
     frames, _ = pasted
-    st = DetectorSettings(keyframe_interval=16)
+    st = DetectorSettings(keyframe_interval=16, edge_tracking=False)
     batched, tb = _track(frames, st, range(8), chunk=40)
     monkeypatch.setattr(tracking, "REFINE_FRAMES", 1)
     single, ts = _track(frames, st, range(8), chunk=40)
@@ -123,10 +123,10 @@ def test_refining_several_frames_at_once_changes_nothing(pasted, monkeypatch):
 
 
 def test_edge_tracking_follows_markers_to_the_truth(pasted):
-    """With edge_tracking the markers between keyframes come from the edge fit alone: as close to the pasted
+    """With edge tracking (the default) the markers between keyframes come from the edge fit alone: as close to the pasted
     truth as the whole-frame search's, found where it finds them, nothing invented."""
     frames, truth = pasted
-    st = DetectorSettings(keyframe_interval=16, edge_tracking=True)
+    st = DetectorSettings(keyframe_interval=16)
     trk, tr = _track(frames, st, range(8), chunk=40)
     det = make_detector(DetectorSettings())
     whole = np.array([detect_markers(g, det, range(8)) for g in frames])
@@ -155,7 +155,7 @@ def test_edge_tracking_drops_a_marker_whose_code_is_covered(pasted):
         lo, hi = truth[f, 2].min(0), truth[f, 2].max(0)
         (x0, y0), (x1, y1) = np.round(lo + 0.35 * (hi - lo)).astype(int), np.round(lo + 0.65 * (hi - lo)).astype(int)
         frames[f][y0:y1, x0:x1] = 160
-    st = DetectorSettings(keyframe_interval=16, edge_tracking=True)
+    st = DetectorSettings(keyframe_interval=16)
     trk, tr = _track(frames, st, range(8), chunk=40)
     vis = np.isfinite(trk).all((-1, -2))
     assert vis[5:10, 2].all() and not vis[10:15, 2].any() and vis[15:20, 2].all()
@@ -166,7 +166,7 @@ def test_the_backward_sweep_does_not_search_a_frame_twice_for_a_marker(pasted):
     """A marker OpenCV already searched for on a frame (whole frame, or a box on the way forwards) is not searched
     for there again by a backward sweep; the sweeps still fill in marker 5 (frames 5-15, in no box until found)."""
     frames, _ = pasted
-    st = DetectorSettings(keyframe_interval=16)
+    st = DetectorSettings(keyframe_interval=16, edge_tracking=False)
     tr = MarkerTracker(make_detector(st), range(8), st)
     calls = []
     boxes = tr._boxes
@@ -191,7 +191,7 @@ def test_a_chunk_starts_from_the_markers_of_the_frame_before(pasted):
     keyframes), and on 17-30, away from every other marker: only the prior (the whole-frame search of frame
     15) gives it a box in chunk 1. A tracker that starts on chunk 1 seeded from frame 15 gives the same."""
     frames, truth = pasted
-    st = DetectorSettings(keyframe_interval=16)
+    st = DetectorSettings(keyframe_interval=16, edge_tracking=False)
     trk = track_frames(frames, range(8), st, chunk_frames=16)
     vis = np.isfinite(trk).all((-1, -2))
     assert vis[17:31, 7].all() and not vis[[16, 31], 7].any()
@@ -219,7 +219,7 @@ def test_the_backward_sweep_gives_up_after_sweep_misses_frames_without_the_marke
     assert np.array_equal(np.isfinite(whole[:17, 8]).all((-1, -2)), seen[:17])  # found whenever shown up to 16
     vis = {}
     for n in (4, 5, 32):
-        trk, _ = _track(frames, DetectorSettings(keyframe_interval=16, sweep_misses=n), range(9), chunk=40)
+        trk, _ = _track(frames, DetectorSettings(keyframe_interval=16, sweep_misses=n, edge_tracking=False), range(9), chunk=40)
         vis[n] = np.isfinite(trk[:, 8]).all((-1, -2))
         both = vis[n] & seen
         np.testing.assert_array_equal(trk[both, 8], whole[both, 8])
@@ -245,11 +245,18 @@ def test_recall_and_corners_on_real_video():
     MANIFEST's counts; the tracked search keeps >= 99 % of its detections with identical corners."""
     frames, whole, vis_w, _ = _real_video_whole_frame(DATA / "video.avi", 143, 5.4)
     ids = range(1024)
-    trk = track_frames(frames, ids, DetectorSettings(dictionary="DICT_ARUCO_ORIGINAL"), chunk_frames=32)
+    trk = track_frames(frames, ids, DetectorSettings(dictionary="DICT_ARUCO_ORIGINAL", edge_tracking=False),
+                       chunk_frames=32)
     vis_t = np.isfinite(trk).all((-1, -2))
     assert not (vis_t & ~vis_w).any()
     assert (vis_t & vis_w).sum() >= 0.99 * vis_w.sum()
     np.testing.assert_array_equal(trk[vis_t], whole[vis_t])
+    # edge tracking (the default): the same detections but one, corners within 0.3 px of the whole-frame search's
+    edge = track_frames(frames, ids, DetectorSettings(dictionary="DICT_ARUCO_ORIGINAL"), chunk_frames=32)
+    vis_e = np.isfinite(edge).all((-1, -2))
+    assert (vis_e & vis_w).sum() >= 0.99 * vis_w.sum() and (vis_e & ~vis_w).sum() <= 2
+    d = np.linalg.norm(edge[vis_e & vis_w] - whole[vis_e & vis_w], axis=-1)
+    assert np.median(d) < 0.05 and d.max() < 0.5
 
 
 def test_real_chessboard_video_interval_one_and_tracked():
@@ -259,11 +266,43 @@ def test_real_chessboard_video_interval_one_and_tracked():
     frames, whole, vis_w, st1 = _real_video_whole_frame(CHESSBOARD, 147, 13.5)
     ids = range(1024)
     np.testing.assert_array_equal(track_frames(frames, ids, st1, chunk_frames=64), whole)
-    trk = track_frames(frames, ids, DetectorSettings(dictionary="DICT_ARUCO_ORIGINAL"), chunk_frames=64)
+    trk = track_frames(frames, ids, DetectorSettings(dictionary="DICT_ARUCO_ORIGINAL", edge_tracking=False),
+                       chunk_frames=64)
     vis_t = np.isfinite(trk).all((-1, -2))
     assert (vis_t & vis_w).sum() >= 0.99 * vis_w.sum()
     both = vis_t & vis_w
     assert (trk[both] == whole[both]).all((-1, -2)).mean() > 0.999
+
+
+def test_edge_tracking_on_the_real_chessboard_video_keeps_the_marker_borders():
+    """Real marker chessboard: edge tracking (the default) finds every whole-frame detection; where its corners
+    differ most from the whole-frame search's (~4.5 px, 1 % of them), the whole-frame fit started from a poor
+    OpenCV contour and cut into the marker, and the followed corners lie on the border: the image is darker just
+    inside their edges and lighter just outside than along the whole-frame search's edges."""
+    frames, whole, vis_w, _ = _real_video_whole_frame(CHESSBOARD, 147, 13.5)
+    edge = track_frames(frames, range(1024), DetectorSettings(dictionary="DICT_ARUCO_ORIGINAL"), chunk_frames=64)
+    vis_e = np.isfinite(edge).all((-1, -2))
+    both = vis_e & vis_w
+    assert both.sum() >= 0.99 * vis_w.sum()
+    d = np.where(both, np.linalg.norm(edge - whole, axis=-1).max(-1), 0.0)
+    worst = np.argwhere(d > 3.0)
+    assert 0 < len(worst) <= 0.02 * both.sum()
+
+    def step(img, c):  # mean (outside − inside) grey step across the 4 edges, 1.5 px either side of them
+        steps = []
+        for e in range(4):
+            a, b = c[e], c[(e + 1) % 4]
+            t = np.linspace(0.2, 0.8, 15)[:, None]
+            p = a + t * (b - a)
+            n = np.array([(b - a)[1], -(b - a)[0]]) / np.linalg.norm(b - a)
+            n = n if np.dot(n, (a + b) / 2 - c.mean(0)) > 0 else -n
+            val = [cv2.remap(img.astype(np.float32), q[:, 0:1].astype(np.float32), q[:, 1:2].astype(np.float32),
+                             cv2.INTER_LINEAR).ravel() for q in (p + 1.5 * n, p - 1.5 * n)]
+            steps.append(np.mean(val[0] - val[1]))
+        return np.mean(steps)
+
+    better = [step(frames[f], edge[f, m]) > step(frames[f], whole[f, m]) for f, m in worst]
+    assert np.mean(better) >= 0.9
 
 
 def test_bad_settings_are_input_errors():
@@ -275,8 +314,9 @@ def test_bad_settings_are_input_errors():
         DetectorSettings(roi_perimeter_fraction=1.0)
     with pytest.raises(InputError, match="sweep_misses"):
         DetectorSettings(sweep_misses=0)
-    with pytest.raises(InputError, match="edge_tracking"):
-        DetectorSettings(edge_tracking=True, corner_refinement="subpix")
+    # edge tracking needs edge-fit corners: with OpenCV's own refinement it does not apply
+    assert DetectorSettings().follows_edges and not DetectorSettings(corner_refinement="subpix").follows_edges
+    assert DetectorSettings(corner_refinement="subpix").to_dict()["edge_tracking"] is False
 
 
 def test_marker_slots_is_the_definition():
