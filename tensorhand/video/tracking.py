@@ -67,6 +67,11 @@ BUFFER_BYTES = 512 << 20
 #: Frames whose markers the tracker refines in one edge-fit call (its cost is mostly per call:
 #: ~0.30 ms a marker for one 2560×1440 frame's 20 markers, ~0.18 for 8 frames').
 REFINE_FRAMES = 8
+#: With edge tracking, a marker not seen in the previous frame is searched for in a box this many times wider: it
+#: is not where its last motion says (it flickered out of view), and no box of a followed neighbour covers it any
+#: more (without edge tracking, those merged boxes usually did). 15 rendered hand videos, one thread: recall vs the
+#: whole-frame search 0.9896 (×1) → 0.9953 (×3), 14.5 → 16.0 ms a frame; the grids have no such markers.
+GONE_MARGIN = 3.0
 
 
 class MarkerTracker:
@@ -177,8 +182,9 @@ class MarkerTracker:
                 dt = np.minimum(frame - self.seen[recent], 3)
                 pred = self.last[recent] + self.shift[recent][:, None, :] * dt[:, None, None]
                 motion = np.linalg.norm(self.shift[recent], axis=-1) * dt
-                c, i = self._boxes(img, pred, motion, float(self.settings.roi_margin) * dt, recent,
-                                   self.seen[recent] == frame - 1)
+                reach = float(self.settings.roi_margin) * dt * (1.0 if followed is None else
+                                                                np.where(dt > 1, GONE_MARGIN, 1.0))
+                c, i = self._boxes(img, pred, motion, reach, recent, self.seen[recent] == frame - 1)
             if followed is not None and len(i):  # a box may show a followed marker too: the fit's corners stand
                 keep = ~np.isin(i, self.marker_ids[followed[0]])
                 c, i = c[keep], i[keep]
