@@ -37,8 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-edge-tracking", dest="edge_tracking", action="store_false",
                    help="between keyframes, search for every marker with OpenCV (the whole-frame search's corners "
                         "bit for bit) instead of following the markers seen in the previous frame with the edge fit "
-                        "(default: follow them; as accurate, up to twice as fast where markers stay in view; "
-                        "experiments/results/accuracy_video.md, bench_throughput.md)")
+                        "(default: follow them; as accurate or more, up to twice as fast where markers stay in "
+                        "view, ~15 %% slower on hand video where they come and go; experiments/results/"
+                        "accuracy_video.md, bench_throughput.md)")
     p.add_argument("--subpix-window", type=float_range(0.0, 1.0, low_open=True), default=0.3,
                    help="sub-pixel window as a fraction of a marker cell (OpenCV's default 0.3)")
     p.add_argument("--corner-refinement", choices=("edges", "subpix", "contour", "apriltag", "none"),

@@ -36,8 +36,9 @@ search's on rendered video) and as close to the truth (the edge-tracking rows of
 experiments/results/accuracy_video.md and bench_throughput.md; on a real marker chessboard
 video it also avoids the 1 % of fits that go 4 px wrong from OpenCV's contour). It halves
 detection time where markers stay in view from frame to frame (the 2560×1440 grids); on
-hand video, where markers come and go, the boxes for the others, the keyframes and the
-backward sweeps remain, and it costs about the same.
+hand video, where markers come and go, the keyframes, the boxes for the others (wider for
+a marker not seen in the previous frame, :data:`GONE_MARGIN`) and the backward sweeps
+remain, and it costs more (17.6 vs 15.0 ms a frame, experiments/results/bench_throughput.md).
 
 Why the tracker restarts on every chunk: the detections of a chunk then depend
 only on that chunk's frames and on the whole-frame search of the frame before it
@@ -325,9 +326,9 @@ class MarkerTracker:
         one of the ``memory`` frames after it (``min(keyframe_interval, sweep_misses)``) is searched for in a
         box around its corners there (moved by its frame-to-frame shift); what is found is filled into frame
         j's corners. A marker OpenCV already searched for on frame j (its whole-frame search, or a box on
-        the way forwards) is not searched for there again: a second box almost never finds it (1 of 36,108
-        hand detections, experiments/results/bench_throughput.md), and those searches were a quarter of
-        the detection time on hand video."""
+        the way forwards, or an earlier sweep) is not searched for there again: a second box almost never
+        finds it (8 of 38,508 detections of the rendered hand videos and 2560 grids were lost), and those
+        searches were a quarter of the detection time on hand video."""
         self.counts["sweeps"] += 1
         last = np.where(only[:, None, None], raw_now, np.nan)
         age = np.where(np.isfinite(last).all((1, 2)), 0, memory + 1)  # frames since a later frame showed it
