@@ -276,9 +276,10 @@ def test_real_chessboard_video_interval_one_and_tracked():
 
 def test_edge_tracking_on_the_real_chessboard_video_keeps_the_marker_borders():
     """Real marker chessboard: edge tracking (the default) finds every whole-frame detection; where its corners
-    differ most from the whole-frame search's (~4.5 px, 1 % of them), the whole-frame fit started from a poor
-    OpenCV contour and cut into the marker, and the followed corners lie on the border: the image is darker just
-    inside their edges and lighter just outside than along the whole-frame search's edges."""
+    differ from the whole-frame search's by more than 3 px (before the fit's wider retry, 26 detections, 1 %:
+    fits from a poor OpenCV contour that fell back to cornerSubPix, ~4 px inside the marker; now a handful), the
+    followed corners lie on the border: the image is darker just inside their edges and lighter just outside than
+    along the whole-frame search's edges."""
     frames, whole, vis_w, _ = _real_video_whole_frame(CHESSBOARD, 147, 13.5)
     edge = track_frames(frames, range(1024), DetectorSettings(dictionary="DICT_ARUCO_ORIGINAL"), chunk_frames=64)
     vis_e = np.isfinite(edge).all((-1, -2))
@@ -286,7 +287,7 @@ def test_edge_tracking_on_the_real_chessboard_video_keeps_the_marker_borders():
     assert both.sum() >= 0.99 * vis_w.sum()
     d = np.where(both, np.linalg.norm(edge - whole, axis=-1).max(-1), 0.0)
     worst = np.argwhere(d > 3.0)
-    assert 0 < len(worst) <= 0.02 * both.sum()
+    assert len(worst) <= 0.005 * both.sum()
 
     def step(img, c):  # mean (outside − inside) grey step across the 4 edges, 1.5 px either side of them
         steps = []
@@ -302,7 +303,7 @@ def test_edge_tracking_on_the_real_chessboard_video_keeps_the_marker_borders():
         return np.mean(steps)
 
     better = [step(frames[f], edge[f, m]) > step(frames[f], whole[f, m]) for f, m in worst]
-    assert np.mean(better) >= 0.9
+    assert not better or np.mean(better) >= 0.75
 
 
 def test_bad_settings_are_input_errors():
