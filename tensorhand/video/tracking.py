@@ -33,8 +33,7 @@ its code (:meth:`MarkerTracker._follow_edges`,
 :func:`~tensorhand.video.marker_cells.refit_markers`); only the others get boxes. Its
 corners are then the fit's from another start (0.04–0.1 px, median, from the whole-frame
 search's on rendered video) and as close to the truth (the edge-tracking rows of
-experiments/results/accuracy_video.md and bench_throughput.md; on a real marker chessboard
-video it also avoids the 1 % of fits that go 4 px wrong from OpenCV's contour). It halves
+experiments/results/accuracy_video.md and bench_throughput.md). It halves
 detection time where markers stay in view from frame to frame (the 2560×1440 grids); on
 hand video, where markers come and go, the keyframes, the boxes for the others (wider for
 a marker not seen in the previous frame, :data:`GONE_MARGIN`) and the backward sweeps
