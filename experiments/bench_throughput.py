@@ -363,7 +363,7 @@ def bench_hand(paths: list[str], work: Path) -> dict:
     ids = list(range(50))
     tot = {k: [0.0, 0.0] for k in ("decode", "whole", "tracked", "tracked_window", "pipeline", "tracked_no_edge",
                                    "pipeline_no_edge")}  # wall s, CPU s
-    n_all, cmp_all, cmp_window, cmp_edge, per = 0, [], [], [], []
+    n_all, cmp_all, cmp_window, cmp_noedge, per = 0, [], [], [], []
     for path in paths:
         path = Path(path)
         with av.open(str(path)) as c:
@@ -392,13 +392,13 @@ def bench_hand(paths: list[str], work: Path) -> dict:
         tot["tracked_window"][0] += w
         tot["tracked_window"][1] += cp
         cmp_window.append(tracked_vs_whole(trk_w, whole))
-        edge = DetectorSettings(edge_tracking=False)
-        trk_e, w, cp = _timed(lambda: track_frames(frames, ids, HAND_CHUNK, edge))
+        noedge = DetectorSettings(edge_tracking=False)
+        trk_e, w, cp = _timed(lambda: track_frames(frames, ids, HAND_CHUNK, noedge))
         tot["tracked_no_edge"][0] += w
         tot["tracked_no_edge"][1] += cp
-        cmp_edge.append(tracked_vs_whole(trk_e, whole))
+        cmp_noedge.append(tracked_vs_whole(trk_e, whole))
         _, p_e = _pipeline(path, n, work / "hand_noedge", old=False, jobs=1, ids=ids, chunk=HAND_CHUNK,
-                           settings=edge)
+                           settings=noedge)
         cv2.setNumThreads(1)
         tot["pipeline_no_edge"][0] += p_e["wall_s"]
         tot["pipeline_no_edge"][1] += p_e["cpu_ms_per_frame"] * n / 1e3
@@ -423,9 +423,9 @@ def bench_hand(paths: list[str], work: Path) -> dict:
             "common_not_identical": sum(v["common_not_identical"] for v in per),
             "common_max_abs_diff_px": max((v["common_max_abs_diff_px"] or 0) for v in per),
             "pipeline_equals_tracked": all(v["pipeline_equals_tracked"] for v in per),
-            "no_edge_tracking": {"tracked_detections": sum(c["tracked_detections"] for c in cmp_edge),
-                              "common": sum(c["tracked_detections"] - c["extra"] for c in cmp_edge),
-                              "extra": sum(c["extra"] for c in cmp_edge)},
+            "no_edge_tracking": {"tracked_detections": sum(c["tracked_detections"] for c in cmp_noedge),
+                              "common": sum(c["tracked_detections"] - c["extra"] for c in cmp_noedge),
+                              "extra": sum(c["extra"] for c in cmp_noedge)},
             "window_sweep": {"tracked_detections": sum(c["tracked_detections"] for c in cmp_window),
                              "common": sum(c["tracked_detections"] - c["extra"] for c in cmp_window),
                              "common_not_identical": sum(c["common_not_identical"] for c in cmp_window)},

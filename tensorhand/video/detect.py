@@ -203,12 +203,12 @@ def finish_markers(
     return finish_markers_many([(gray, img, c, ids)], detector, marker_ids, corner_refinement)[0]
 
 
-#: The edge fit's reach and largest corner move (px), as ``refine_corners_edges``' defaults; a fit that fails from
-#: OpenCV's corners is tried once more with twice both. On the real marker-chessboard video (tests/data), 1 % of
+#: Reach and largest corner move (px) of the edge fit's second try, twice ``refine_corners_edges``' defaults: a fit
+#: that fails from OpenCV's corners is tried once more with these. On the real marker-chessboard video (tests/data), 1 % of
 #: the whole-frame detections (large markers, OpenCV's contour 3.5–4.4 px off) failed the fit and took
 #: cornerSubPix's corners, ~4 px inside the marker; 85 % of them fit with the wider reach, within 0.5 px of the
 #: corners the edge tracking follows there.
-WIDE_REACH_PX, WIDE_SHIFT_PX = 4.0, 3.0
+WIDE_REACH_PX, WIDE_SHIFT_PX = 8.0, 6.0
 
 
 def finish_markers_many(
@@ -246,7 +246,7 @@ def finish_markers_many(
         if not ok.all():  # OpenCV's contour further off than the fit reaches: once more, reaching twice as far
             bad = np.flatnonzero(~ok)
             r2, ok2 = refine_corners_edges(grays, c[bad], image_index=which[bad], cells_across=cells, return_ok=True,
-                                           reach_px=2 * WIDE_REACH_PX, max_shift_px=2 * WIDE_SHIFT_PX)
+                                           reach_px=WIDE_REACH_PX, max_shift_px=WIDE_SHIFT_PX)
             r[bad[ok2]], ok[bad[ok2]] = r2[ok2], True
         c = r.astype(np.float32)
         for u in np.unique(which[~ok]):  # degenerate edge fits: OpenCV's sub-pixel corners instead

@@ -288,9 +288,8 @@ class MarkerTracker:
         if self.settings.follows_edges:
             # the next frame follows this one's markers from their corners here: the fitted ones where followed,
             # OpenCV's (in full-resolution px; refined later, with the batch) where found by OpenCV
-            now = np.full_like(self.fit_last, np.nan)
             fx, fy = gray.shape[1] / img.shape[1], gray.shape[0] / img.shape[0]
-            now[:] = (raw + 0.5) * [fx, fy] - 0.5
+            now = (raw + 0.5) * [fx, fy] - 0.5
             if followed is not None:
                 out[followed[0]] = followed[1]
                 now[followed[0]] = followed[1]
