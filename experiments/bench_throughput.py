@@ -586,12 +586,17 @@ def main() -> None:
         res["hand"] = bench_hand(hand, RENDERS / "work")
         print(json.dumps({"hand": res["hand"]["ratios"], "recall_vs_whole": res["hand"]["recall_vs_whole"]}),
               flush=True)
+    write_results(res, root / a.out, t0, _md)
+
+
+def write_results(res: dict, out: Path, t0: float, md) -> None:
+    """Finish ``res`` (the load at the end, the total time since ``t0``) and write it to ``out``.json and, by
+    ``md(res)``, ``out``.md."""
     res["load"] += ", {:.1f} at the end".format(os.getloadavg()[0])
     res["total_s"] = round(time.perf_counter() - t0, 1)
-    out = root / a.out
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(res, indent=1))
-    out.with_suffix(".md").write_text(_md(res))
+    out.with_suffix(".md").write_text(md(res))
     print(f"wrote {out}.json/.md in {res['total_s']} s")
 
 

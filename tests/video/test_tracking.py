@@ -108,18 +108,21 @@ def test_tracked_markers_match_truth_and_the_whole_frame_corners(pasted):
     assert tr.counts["roi_frames"] > tr.counts["keyframes"] * 5  # most frames were searched in boxes only
 
 
-def test_refining_several_frames_at_once_changes_nothing(pasted, monkeypatch):
-    """The tracker refines REFINE_FRAMES frames' markers per edge-fit call; one frame per call (the way it ran
-    before) gives the same corners bit for bit, the backward sweeps' fills included."""
+@pytest.mark.parametrize("edge_tracking", [False, True])
+def test_refining_several_frames_at_once_changes_nothing(pasted, monkeypatch, edge_tracking):
+    """The tracker refines REFINE_FRAMES frames' markers per edge-fit call (OpenCV's markers, and with edge tracking
+    the model pass of the followed ones); one frame per call gives the same corners bit for bit, the backward
+    sweeps' fills included."""
     from tensorhand.video import tracking
 
     frames, _ = pasted
-    st = DetectorSettings(keyframe_interval=16, edge_tracking=False)
+    st = DetectorSettings(keyframe_interval=16, edge_tracking=edge_tracking)
     batched, tb = _track(frames, st, range(8), chunk=40)
     monkeypatch.setattr(tracking, "REFINE_FRAMES", 1)
     single, ts = _track(frames, st, range(8), chunk=40)
     np.testing.assert_array_equal(batched, single)
-    assert tb.counts == ts.counts and tb.counts["recovered"] >= 10
+    assert tb.counts == ts.counts and tb.counts["recovered"] >= (0 if edge_tracking else 10)
+    assert tb.counts["edge_followed"] >= (100 if edge_tracking else 0)
 
 
 def test_edge_tracking_follows_markers_to_the_truth(pasted):
