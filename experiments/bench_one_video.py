@@ -14,11 +14,12 @@ alone (the faster of AUTO and SLICE threading) and then the pipeline back to bac
 see the same machine. The ratio of each repeat, their median, and the pipeline's corners
 against the rendered truth (recall, error) are reported.
 
-Also measured here (``--process-decoder``): the decoder in a process of its own, handing
+Also measured here (``--process-decoder 2560x1440``): the decoder in a process of its own, handing
 frames over through shared memory, against the decoder thread ``process`` uses.
 
-Run: ``python experiments/bench_one_video.py`` (about 25 minutes on 2 cores; the 5K videos
-are rendered once into ``$TENSORHAND_RENDERS/throughput``, about 15 minutes more).
+Run: ``python experiments/bench_one_video.py --process-decoder 2560x1440`` (about 30 minutes on
+2 cores; the 300-frame videos are rendered once into ``$TENSORHAND_RENDERS/throughput``, about
+15 minutes more).
 """
 
 from __future__ import annotations
@@ -191,7 +192,7 @@ def _md(res: dict) -> str:
               "slots, copied out; the process's start-up included):", "",
               "| video | thread: ratio per repeat (CPU ms/frame) | process: ratio per repeat (CPU ms/frame) |",
               "| --- | --- | --- |"]
-        for r in res["rows"]:
+        for r in (r for r in res["rows"] if "median_ratio_process_decoder" in r):
             t = ", ".join(f"{x['thread_decoder']['ratio']} ({x['thread_decoder']['cpu_ms_per_frame']})"
                           for x in r["repeats"])
             p = ", ".join(f"{x['process_decoder']['ratio']} ({x['process_decoder']['cpu_ms_per_frame']})"
@@ -211,8 +212,9 @@ def main() -> None:
     ap.add_argument("--codecs", default="h264,hevc")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--process-decoder", action="store_true",
-                    help="also compare a decoder thread with a decoder process feeding the same detection")
+    ap.add_argument("--process-decoder", default="", metavar="SIZES",
+                    help="at these sizes (e.g. 2560x1440), also compare a decoder thread with a decoder process "
+                         "feeding the same detection")
     ap.add_argument("--out", default="experiments/results/bench_one_video")
     a = ap.parse_args()
     root = Path(__file__).resolve().parents[1]
@@ -231,7 +233,7 @@ def main() -> None:
         w, h = (int(x) for x in sz.split("x"))
         for codec in a.codecs.split(","):
             res["rows"].append(bench((w, h), codec, a.frames, a.repeats, chunk, RENDERS / "work_one_video",
-                                     a.process_decoder))
+                                     sz in a.process_decoder.split(",")))
     write_results(res, root / a.out, t0, _md)
 
 
