@@ -518,9 +518,7 @@ def refine_corners_edges(
         quiet_cells: white margin around the printed border, in cells (at least this wide).
         n_along, n_across: profiles per edge, samples per profile.
         trim: fraction of each edge left out at each end.
-        iterations: sampling passes. 0 (with ``model_pass``): the model pass alone, on corners
-            that a call with ``model_pass=False`` gave; where both calls succeed, the corners
-            are those of one call doing both.
+        iterations: sampling passes.
         max_shift_px: largest accepted corner move (OpenCV's unrefined corners of blurred
             small markers are up to ~2.5 px off, experiments/corner_bias.py).
         min_contrast: smallest accepted white − black step (grey levels).
@@ -559,7 +557,7 @@ def refine_corners_edges(
     c = c0[idx]
     good = np.ones(len(idx), bool)
     # a marker that failed a pass keeps its input corners, so later passes leave it out
-    for _ in range(max(int(iterations), 0 if model_pass else 1)):
+    for _ in range(max(int(iterations), 1)):
         live = np.flatnonzero(good)
         if live.size == 0:
             break

@@ -112,8 +112,7 @@ def cells_match(gray: np.ndarray, corners_px: np.ndarray, ids: np.ndarray, dicti
 
 
 def refit_markers(gray: np.ndarray, start_px: np.ndarray, prev_px: np.ndarray, ids: np.ndarray,
-                  dictionary_name: str, max_perimeter_change: float = 0.15,
-                  model_pass: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                  dictionary_name: str, max_perimeter_change: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
     """The edge fit of L markers from corners near their true ones, and whether each fit still is the marker.
 
     Args:
@@ -123,27 +122,23 @@ def refit_markers(gray: np.ndarray, start_px: np.ndarray, prev_px: np.ndarray, i
         ids: (L,) the markers' IDs.
         dictionary_name: their OpenCV dictionary.
         max_perimeter_change: largest accepted relative change of the perimeter from ``prev_px``'s.
-        model_pass: end with the fit's model pass (False: its two gradient passes only; the tracker runs
-            the model pass later on several frames' markers at once,
-            :func:`~tensorhand.video.corners.refine_corners_edges` with ``iterations=0``).
 
     Returns:
-        (L,) bool kept, and float64 (L, 4, 2) fitted corners
+        (L,) bool kept, and float32 (L, 4, 2) fitted corners
         (:func:`~tensorhand.video.corners.refine_corners_edges`, its two gradient passes and model pass). A
         fit is kept when the fit itself succeeded (it moved no corner by more than its ``max_shift_px``), the
         perimeter changed by at most ``max_perimeter_change`` and :func:`cells_match` holds.
     """
     ids = np.asarray(ids, np.intp).reshape(-1)
     if not len(ids):
-        return np.zeros(0, bool), np.zeros((0, 4, 2))
+        return np.zeros(0, bool), np.zeros((0, 4, 2), np.float32)
     n = int(_bits_table(dictionary_name).shape[1])
     prev = np.asarray(prev_px, np.float64)
-    r, ok = refine_corners_edges(gray, np.asarray(start_px, np.float64), cells_across=n + 2, model_pass=model_pass,
-                                 return_ok=True)
+    r, ok = refine_corners_edges(gray, np.asarray(start_px, np.float64), cells_across=n + 2, return_ok=True)
     per0 = np.linalg.norm(prev - np.roll(prev, 1, axis=1), axis=-1).sum(1)
     per1 = np.linalg.norm(r - np.roll(r, 1, axis=1), axis=-1).sum(1)
     with np.errstate(invalid="ignore", divide="ignore"):
         ok &= np.abs(per1 / per0 - 1) <= max_perimeter_change
     if ok.any():
         ok[ok] = cells_match(gray, r[ok], ids[ok], dictionary_name)
-    return ok, r
+    return ok, r.astype(np.float32)

@@ -30,10 +30,7 @@ With ``DetectorSettings.edge_tracking`` (the default; ``process --no-edge-tracki
 it off) a marker found in the previous frame is not searched for by OpenCV at all: the edge fit refits it
 from its corners there moved by its last motion, and it is kept if its cells still show
 its code (:meth:`MarkerTracker._follow_edges`,
-:func:`~tensorhand.video.marker_cells.refit_markers`); only the others get boxes. The fit's
-gradient passes run frame by frame (they decide whether the marker is kept, and the next
-frame starts from their corners); its model pass runs later, on several frames' followed
-markers in one call, as the OpenCV markers' fit does (its cost is mostly per call). Its
+:func:`~tensorhand.video.marker_cells.refit_markers`); only the others get boxes. Its
 corners are then the fit's from another start (0.04–0.1 px, median, from the whole-frame
 search's on rendered video) and as close to the truth (the edge-tracking rows of
 experiments/results/accuracy_video.md and bench_throughput.md). It halves
@@ -59,7 +56,6 @@ import cv2
 import numpy as np
 
 from .detect import DetectorSettings, _shrink, finish_markers_many, make_detector, marker_slots, opencv_markers
-from .corners import refine_corners_edges
 from .marker_cells import refit_markers
 from .rois import copy_parameters, crop_parameters, detect_in_rois, roi_boxes, threshold_pad_px
 
@@ -97,8 +93,7 @@ class MarkerTracker:
     (M,), their last frame-to-frame shift (M, 2) px, the kept frames (grey image, the
     corners returned for it, OpenCV's corners of it), and the OpenCV markers not yet refined
     (the edge fit runs on :data:`REFINE_FRAMES` frames' markers at once, :meth:`_refine`;
-    tracking itself follows OpenCV's corners, so it does not wait for the fit), and the
-    followed markers awaiting the model pass of their fit (same batches).
+    tracking itself follows OpenCV's corners, so it does not wait for the fit).
 
     Convention: frames are indexed as in the video; a frame is a keyframe when it is the
     first after a :meth:`reset`, ``keyframe_interval`` (capped so that the kept frames fit
@@ -119,13 +114,10 @@ class MarkerTracker:
         self.pad_px = threshold_pad_px(self.params)
         self._scratch = copy_parameters(self.params)  # the boxes' size limits are written into this copy
         self.counts = {"keyframes": 0, "roi_frames": 0, "sweeps": 0, "recovered": 0, "edge_followed": 0,
-                       "edge_lost": 0, "edge_model_failed": 0}
-        self._cells = int(detector.getDictionary().markerSize) + 2  # cells across a marker, border included
+                       "edge_lost": 0}
         self._prior: tuple[int, np.ndarray] | None = None
         # OpenCV markers to refine (_refine): (corners to fill, grey, detection image, corners, IDs, own frame's)
         self.pending: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]] = []
-        # followed markers awaiting the fit's model pass (_refine): (corners to fill, grey, slots, corners (L, 4, 2))
-        self.pending_fit: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self.reset()
 
     def reset(self) -> None:
@@ -208,14 +200,10 @@ class MarkerTracker:
         fitted ones, or OpenCV's where OpenCV found them) moved by their last motion
         (:func:`~tensorhand.video.marker_cells.refit_markers`, no OpenCV search).
 
-        The fit here is its two gradient passes, which decide whether the marker is kept and where the next
-        frame starts from; its model pass runs later on :data:`REFINE_FRAMES` frames' followed markers at once
-        (:meth:`_refine`: where it succeeds, the corners one call doing both would give).
-
-        Returns (slots (L,), float64 corners (L, 4, 2) in full-resolution px) of the markers kept."""
+        Returns (slots (L,), float32 corners (L, 4, 2) in full-resolution px) of the markers kept."""
         cont = np.flatnonzero(self.fit_seen == frame - 1)
         ok, r = refit_markers(gray, self.fit_last[cont] + self.fit_shift[cont], self.fit_last[cont],
-                              self.marker_ids[cont], self.settings.dictionary, model_pass=False)
+                              self.marker_ids[cont], self.settings.dictionary)
         self.counts["edge_followed"] += int(ok.sum())
         self.counts["edge_lost"] += int((~ok).sum())
         return cont[ok], r[ok]
@@ -303,10 +291,8 @@ class MarkerTracker:
             fx, fy = gray.shape[1] / img.shape[1], gray.shape[0] / img.shape[0]
             now = (raw + 0.5) * [fx, fy] - 0.5
             if followed is not None:
-                out[followed[0]] = followed[1]  # the gradient passes' corners until the model pass (_refine)
+                out[followed[0]] = followed[1]
                 now[followed[0]] = followed[1]
-                if followed[0].size:
-                    self.pending_fit.append((out, gray, followed[0], followed[1]))
             vis = np.isfinite(now).all((1, 2))
             step = (self.fit_seen == frame - 1) & vis
             self.fit_shift = np.where(step[:, None, None], now - self.fit_last, 0.0)
@@ -319,16 +305,6 @@ class MarkerTracker:
         """Edge-fit the pending OpenCV markers in one call and fill them into their frames' corners, in the
         order they were found: a frame's own markers, then what later sweeps recovered there where it has
         none (each set is scattered as :func:`~tensorhand.video.detect.finish_markers` of it alone would)."""
-        if self.pending_fit:  # the followed markers' model pass; a marker it fails keeps its gradient corners
-            fit, self.pending_fit = self.pending_fit, []
-            which = np.repeat(np.arange(len(fit)), [len(p[2]) for p in fit])
-            r, ok = refine_corners_edges([p[1] for p in fit], np.concatenate([p[3] for p in fit]), image_index=which,
-                                         iterations=0, cells_across=self._cells, return_ok=True)
-            self.counts["edge_model_failed"] += int((~ok).sum())
-            at = np.cumsum([0] + [len(p[2]) for p in fit])
-            for j, (out, _, slots, _) in enumerate(fit):
-                sel = ok[at[j]:at[j + 1]]
-                out[slots[sel]] = r[at[j]:at[j + 1]][sel]
         if not self.pending:
             return
         res = finish_markers_many([p[1:5] for p in self.pending], self.detector, self.marker_ids, self.refinement)

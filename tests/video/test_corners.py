@@ -285,22 +285,6 @@ def test_several_images_refine_as_each_alone(rendered_markers):
     assert ok.sum() >= 20
 
 
-def test_model_pass_alone_after_the_gradient_passes_is_one_call(rendered_markers):
-    """``model_pass=False`` then ``iterations=0`` (the tracker's split of a followed marker's fit) gives bit for
-    bit the corners of one call doing both, wherever both calls succeed."""
-    det = make_detector(DetectorSettings())
-    for img, _ in rendered_markers:
-        corners, _, _ = det.detectMarkers(img)
-        c = np.stack([np.asarray(x, np.float64).reshape(4, 2) for x in corners])
-        one, ok_one = refine_corners_edges(img, c, return_ok=True)
-        grad, ok_grad = refine_corners_edges(img, c, model_pass=False, return_ok=True)
-        two, ok_two = refine_corners_edges(img, grad[ok_grad], iterations=0, return_ok=True)
-        assert ok_grad.sum() >= 10 and ok_two.all()
-        np.testing.assert_array_equal(two, one[ok_grad])
-        np.testing.assert_array_equal(ok_one[ok_grad], ok_two)
-        assert not np.array_equal(grad[ok_grad], one[ok_grad])  # the model pass moved them
-
-
 def test_several_images_need_an_image_index_of_one_size():
     imgs = [np.zeros((40, 50), np.uint8), np.zeros((40, 50), np.uint8)]
     quads = np.tile(np.array([[10, 10], [30, 10], [30, 30], [10, 30]], np.float64), (3, 1, 1))

@@ -110,9 +110,9 @@ def test_tracked_markers_match_truth_and_the_whole_frame_corners(pasted):
 
 @pytest.mark.parametrize("edge_tracking", [False, True])
 def test_refining_several_frames_at_once_changes_nothing(pasted, monkeypatch, edge_tracking):
-    """The tracker refines REFINE_FRAMES frames' markers per edge-fit call (OpenCV's markers, and with edge tracking
-    the model pass of the followed ones); one frame per call gives the same corners bit for bit, the backward
-    sweeps' fills included."""
+    """The tracker refines REFINE_FRAMES frames' OpenCV markers per edge-fit call; one frame per call gives the same
+    corners bit for bit, the backward sweeps' fills included, with and without edge tracking (whose followed
+    markers are fitted frame by frame, in place before the batch fills the others)."""
     from tensorhand.video import tracking
 
     frames, _ = pasted
