@@ -121,8 +121,8 @@ def test_refining_several_frames_at_once_changes_nothing(pasted, monkeypatch, ed
     monkeypatch.setattr(tracking, "REFINE_FRAMES", 1)
     single, ts = _track(frames, st, range(8), chunk=40)
     np.testing.assert_array_equal(batched, single)
-    assert tb.counts == ts.counts and tb.counts["recovered"] >= (0 if edge_tracking else 10)
-    assert tb.counts["edge_followed"] >= (100 if edge_tracking else 0)
+    assert tb.counts == ts.counts and tb.counts["recovered"] >= 10
+    assert tb.counts["edge_followed"] >= 100 if edge_tracking else tb.counts["edge_followed"] == 0
 
 
 def test_edge_tracking_follows_markers_to_the_truth(pasted):
