@@ -17,7 +17,7 @@ against the rendered truth (recall, error) are reported.
 Also measured here (``--process-decoder 2560x1440``): the decoder in a process of its own, handing
 frames over through shared memory, against the decoder thread ``process`` uses.
 
-Run: ``python experiments/bench_one_video.py --process-decoder 2560x1440`` (about 30 minutes on
+Run: ``python experiments/bench_one_video.py --process-decoder 2560x1440`` (about 25 minutes on
 2 cores; the 300-frame videos are rendered once into ``$TENSORHAND_RENDERS/throughput``, about
 15 minutes more).
 """
@@ -82,7 +82,7 @@ def _process_decoder_frames(path: Path, slots: int = 6):
     p = ctx.Process(target=_decoder_process, args=(str(path), shm.name, shape, slots, free_q, data_q), daemon=True)
     p.start()
     try:
-        while (m := data_q.get()) is not None:
+        while (m := data_q.get(timeout=300)) is not None:  # a decoder that died raises queue.Empty here
             idx, s = m
             img = buf[s].copy()
             free_q.put(s)
