@@ -111,27 +111,16 @@ def _decoder_process(path: str, name: str, shape: tuple[int, int], slots: int, f
 
 
 def _tracked(frames, chunk: int) -> tuple[int, float, float]:
-    """Tracked detection, in ``chunk``-frame chunks, of the frames an iterator yields (decoded meanwhile)."""
+    """Tracked detection (``track_frames``, in ``chunk``-frame chunks) of the consecutive ``(index, image)`` frames
+    that ``frames()`` yields, decoded meanwhile."""
     import cv2
 
-    from tensorhand.video.detect import DetectorSettings, make_detector
-    from tensorhand.video.tracking import MarkerTracker
+    from tensorhand.video.detect import DetectorSettings
+    from tensorhand.video.tracking import track_frames
 
     cv2.setNumThreads(1)
-    s = DetectorSettings()
-
-    def run() -> int:
-        tr = MarkerTracker(make_detector(s), list(range(N_MARKERS)), s)
-        n = 0
-        for idx, img in frames():
-            if idx and idx % chunk == 0:
-                tr.end_chunk()
-            tr.detect(img, idx)
-            n += 1
-        tr.end_chunk()
-        return n
-
-    return _timed(run)
+    return _timed(lambda: len(track_frames((img for _, img in frames()), list(range(N_MARKERS)), DetectorSettings(),
+                                           chunk)))
 
 
 def bench(size: tuple[int, int], codec: str, frames: int, repeats: int, chunk: int, work: Path,
