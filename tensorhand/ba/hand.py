@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import torch
@@ -89,7 +90,7 @@ def hand_start_poses(corners: np.ndarray, vis: np.ndarray, K: np.ndarray, dist: 
     Y = np.einsum("cij,fmkcpj->fmkcpi", Rc0, Xc) + tc0[None, None, None, :, None, :]
     Kb = np.broadcast_to(K, Y.shape[:4] + (3, 3))
     db = np.broadcast_to(pad_dist(dist), Y.shape[:4] + (14,))
-    uv = np.asarray(project_opencv(jnp.asarray(Y), jnp.asarray(Kb[..., 0, 0]), jnp.asarray(Kb[..., 1, 1]),
+    uv = np.asarray(jax.jit(project_opencv)(jnp.asarray(Y), jnp.asarray(Kb[..., 0, 0]), jnp.asarray(Kb[..., 1, 1]),
                                    jnp.asarray(Kb[..., 0, 2]), jnp.asarray(Kb[..., 1, 2]), jnp.asarray(db)))
     obs_uv = np.moveaxis(corners, 1, 2)[:, :, None]                     # (F, M, 1, C, 4, 2)
     e2 = np.minimum(np.nansum((uv - obs_uv) ** 2, axis=-1), _SCORE_CLIP_PX2).sum(-1)   # (F, M, 2C, C)

@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .linearize import ObsConst, cam_obs, linearize, materialised, mT, obj_obs, obs_constants, pose_chart
-from .model import mm, mv
-from .problem import BAArrays, BAConfig, prior_residuals
+from .model import hat, mm, mv
+from .problem import BAArrays, BAConfig, object_poses
 
 __all__ = ["GroupSystem", "coupled_slots", "group_system", "inner_system", "solve_inner", "solve_blocks",
            "merge_objects", "spd_solve"]
@@ -95,15 +95,34 @@ class GroupSystem(NamedTuple):
 
 
 def prior_lin(xi: jnp.ndarray, a: BAArrays, cfg: BAConfig, cs: tuple[int, ...]) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Plug-in residuals (G, n) and their Jacobian (G, n, 6Pc) wrt the coupled objects' increments."""
-    P, Pc = xi.shape[1], len(cs)
+    """Plug-in residuals (G, n) and their Jacobian (G, n, 6Pc) wrt the coupled objects' increments.
+
+    Forward mode, one direction per coupled parameter (6Pc), but differentiated
+    at the current poses in their local chart (``R ← exp(φ) R``, ``t ← t + dt``:
+    the tangent of R is ``[φ]× R``) and mapped to ``xi`` by the pose chart
+    (:func:`~tensorhand.ba.linearize.pose_chart`), so that the exponential map of
+    every object is evaluated once instead of once per direction (the plug-in's
+    Jacobian is the costliest piece of an inner iteration with the joint-limit prior).
+    """
+    G, P, Pc = xi.shape[0], xi.shape[1], len(cs)
     idx = jnp.asarray(cs)
+    R, t = object_poses(xi, a.Ro0, a.to0)
+
+    def residuals(R: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:
+        out = [p.weight * p.fn(R, t, d) for p, d in zip(cfg.priors, a.prior_data)]
+        return jnp.concatenate([o.reshape(G, -1) for o in out], axis=1)
+
+    Rc = R[:, idx]
 
     def jv(v: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-        dx = jnp.zeros((P, 6), xi.dtype).at[idx].set(v.reshape(Pc, 6))
-        return jax.jvp(lambda x: prior_residuals(x, a, cfg), (xi,), (jnp.broadcast_to(dx, xi.shape),))
+        v = v.reshape(Pc, 6)
+        dR = jnp.zeros_like(R).at[:, idx].set(mm(jnp.broadcast_to(hat(v[:, :3]), Rc.shape), Rc))
+        dt = jnp.zeros_like(t).at[:, idx].set(jnp.broadcast_to(v[:, 3:], (G, Pc, 3)))
+        return jax.jvp(residuals, (R, t), (dR, dt))
 
-    rp, Jp = jax.vmap(jv, out_axes=(None, -1))(jnp.eye(6 * Pc, dtype=xi.dtype))
+    rp, J_loc = jax.vmap(jv, out_axes=(None, -1))(jnp.eye(6 * Pc, dtype=xi.dtype))     # (G, n), (G, n, 6Pc)
+    chart = pose_chart(xi[:, idx].reshape(-1, 6)).reshape(G, Pc, 6, 6)
+    Jp = jnp.einsum("gnpk,gpkj->gnpj", J_loc.reshape(G, -1, Pc, 6), chart).reshape(G, -1, 6 * Pc)
     return rp, Jp
 
 
@@ -202,7 +221,8 @@ class _InnerState(NamedTuple):
     """Loop state of :func:`solve_inner` (G groups).
 
     Attributes:
-        it: iterations done. xi: (G, P, 6) current increments. lam: (G,) LM damping.
+        it: loop passes done (pass 0 linearises at the start: ``it − 1`` LM iterations).
+        xi: (G, P, 6) current increments. lam: (G,) LM damping.
         sys: the normal equations and cost at ``xi`` (:class:`GroupSystem`, no cross terms).
         delta: (G, P, 6) the next trial step (0 for finished groups). done: bool (G,).
     """
@@ -263,20 +283,26 @@ def solve_inner(theta: jnp.ndarray, xi0: jnp.ndarray, a: BAArrays, cfg: BAConfig
         return GroupSystem(*(pick(n, o) for n, o in zip(new[:5], old[:5])))
 
     def cond(s: _InnerState) -> jnp.ndarray:
-        return (s.it < cfg.inner_max_iters) & ~jnp.all(s.done)
+        return (s.it <= cfg.inner_max_iters) & ~jnp.all(s.done)
 
     def body(s: _InnerState) -> _InnerState:
+        # iteration 0 linearises at the start (delta = 0) and takes that system whatever its cost:
+        # the loop holds the only copy of the linearisation (half the compiled program of a solve)
+        first = s.it == 0
         xi_new = s.xi + s.delta
         sys_n = system(xi_new)
-        acc = (sys_n.cost <= s.sys.cost) & jnp.isfinite(sys_n.cost) & ~s.done
+        acc = ((sys_n.cost <= s.sys.cost) & jnp.isfinite(sys_n.cost) & ~s.done) | first
         xi = jnp.where(acc[:, None, None], xi_new, s.xi)
         sys = keep(acc, sys_n, s.sys)
-        lam = jnp.where(acc, jnp.maximum(s.lam / 3.0, 1e-9), s.lam * 5.0)
+        lam = jnp.where(first, s.lam, jnp.where(acc, jnp.maximum(s.lam / 3.0, 1e-9), s.lam * 5.0))
         delta, done = step(sys, lam, s.done)
         return _InnerState(s.it + 1, xi, lam, sys, delta, done)
 
-    sys0 = system(xi0)
+    Pc = len(coupled_slots(cfg, P)[0])
+    z = lambda *shape: jnp.zeros(shape, xi0.dtype)                     # noqa: E731  (replaced at iteration 0)
+    sys0 = GroupSystem(z(G, 6 * Pc, 6 * Pc), z(G, 6 * Pc), z(G * (P - Pc), 6, 6), z(G * (P - Pc), 6), z(G))
     lam = jnp.full((G,), lam0, xi0.dtype)
-    d0, done0 = step(sys0, lam, jnp.zeros((G,), bool))
-    out = jax.lax.while_loop(cond, body, _InnerState(jnp.asarray(0), xi0, lam, sys0, d0, done0))
-    return out.xi, out.it, out.done
+    zeros = jnp.zeros_like(xi0)
+    out = jax.lax.while_loop(cond, body, _InnerState(jnp.asarray(0), xi0, lam, sys0, zeros,
+                                                     jnp.zeros((G,), bool)))
+    return out.xi, out.it - 1, out.done

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -61,7 +62,8 @@ def camera_extrinsics(rig: Rig, names: Sequence[str]) -> tuple[np.ndarray, np.nd
 def rig_from_theta(rig: Rig, names: Sequence[str], theta: np.ndarray, a: BAArrays,
                    refined: Sequence[bool], sized: Sequence[bool]) -> Rig:
     """A copy of ``rig`` with the extrinsics / sizes of the refined cameras replaced (others untouched)."""
-    R_c, t_c, sigma = (np.asarray(v) for v in cameras(jnp.asarray(theta), a))
+    # jitted: one small program instead of an XLA compilation per eager op (seconds in a fresh process)
+    R_c, t_c, sigma = (np.asarray(v) for v in jax.jit(cameras)(jnp.asarray(theta), a))
     cams = dict(rig.cameras)
     for j, n in enumerate(names):
         c = rig.cameras[n]
@@ -105,7 +107,7 @@ def finite_or_raise(sol: BASolution, what: str) -> None:
 
 def object_poses_np(xi: np.ndarray, a: BAArrays) -> tuple[np.ndarray, np.ndarray]:
     """(G, P, 6) increments → NumPy object→reference R (G, P, 3, 3), t (G, P, 3) mm."""
-    R, t = object_poses(jnp.asarray(xi), a.Ro0, a.to0)
+    R, t = jax.jit(object_poses)(jnp.asarray(xi), a.Ro0, a.to0)
     return np.asarray(R), np.asarray(t)
 
 

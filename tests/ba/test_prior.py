@@ -65,3 +65,27 @@ def test_joint_limit_prior_pulls_angle_into_range():
     # evaluations on this 24-parameter problem), so only ask for a decrease of the cost
     assert pri.solution.cost < pri.solution.cost0
     assert 0.0 <= pri.report["solver"]["inner_converged"] <= 1.0
+
+
+def test_plug_in_jacobian_in_the_local_chart_equals_forward_mode_in_xi():
+    """``prior_lin`` differentiates the plug-ins at the current poses and maps through the pose chart;
+    it must equal forward-mode AD of the plug-in residuals in the increments ``xi`` themselves."""
+    import jax
+
+    from tensorhand.ba.hand import hand_problem
+    from tensorhand.ba.inner import coupled_slots, prior_lin
+    from tensorhand.ba.problem import prior_residuals
+
+    det, rig = _session(flex_deg=30.0)
+    a, cfg, _ = hand_problem(det, rig, layout_from_dict(LAYOUT), joint_limits=True, joint_limit_scale_deg=0.5)
+    G, P = a.Ro0.shape[:2]
+    cs, _ = coupled_slots(cfg, P)
+    assert len(cs) == 2                                    # the joint's two proximal markers
+    # away from zero, so that the chart (the SO(3) left Jacobian) is not the identity
+    xi = jnp.asarray(np.random.default_rng(2).normal(scale=0.3, size=(G, P, 6)))
+    rp, Jp = prior_lin(xi, a, cfg, cs)
+    J_ref = jax.jacfwd(lambda x: prior_residuals(x, a, cfg))(xi)          # (G, n, G, P, 6)
+    J_ref = jnp.stack([J_ref[g, :, g][:, jnp.asarray(cs)].reshape(J_ref.shape[1], -1) for g in range(G)])
+    assert float(jnp.max(jnp.abs(rp - prior_residuals(xi, a, cfg)))) == 0.0
+    assert float(jnp.max(jnp.abs(J_ref))) > 1.0            # the limit is active: the test can fail
+    np.testing.assert_allclose(np.asarray(Jp), np.asarray(J_ref), rtol=1e-9, atol=1e-9)
