@@ -19,8 +19,8 @@ from .linearize import ObsConst, cam_obs, linearize, materialised, mT, obj_obs, 
 from .model import hat, mm, mv
 from .problem import BAArrays, BAConfig, object_poses
 
-__all__ = ["GroupSystem", "coupled_slots", "group_system", "inner_system", "solve_inner", "solve_blocks",
-           "merge_objects", "spd_solve"]
+__all__ = ["GroupSystem", "coupled_slots", "plug_in_colours", "prior_lin", "group_system", "inner_system",
+           "solve_inner", "solve_blocks", "merge_objects", "spd_solve"]
 
 
 def spd_solve(A: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
@@ -94,15 +94,42 @@ class GroupSystem(NamedTuple):
     Bf: jnp.ndarray | None = None
 
 
+def plug_in_colours(cfg: BAConfig, cs: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Static sparsity of the plug-ins' Jacobian wrt the coupled slots, or None (dense).
+
+    Returns ``(reads, colour)``: bool (n, Pc) which coupled slots each residual reads, and int (Pc,)
+    a greedy colouring of the slots in which no residual reads two slots of one colour (the
+    joint-limit prior reads pairs along the hand's segment tree: 2 colours for 20 slots). None when
+    a term does not declare ``PriorTerm.reads``.
+    """
+    if not cfg.priors or any(p.reads is None for p in cfg.priors):
+        return None
+    pos = {o: i for i, o in enumerate(cs)}
+    rows = [r for p in cfg.priors for r in p.reads]
+    reads = np.zeros((len(rows), len(cs)), bool)
+    for n, r in enumerate(rows):
+        reads[n, [pos[o] for o in r]] = True
+    conflict = (reads.T.astype(np.int64) @ reads.astype(np.int64)) > 0          # (Pc, Pc) read together
+    colour = np.full(len(cs), -1, np.int64)
+    for i in range(len(cs)):
+        used = set(colour[conflict[i] & (colour >= 0)].tolist())
+        colour[i] = min(c for c in range(len(cs) + 1) if c not in used)
+    return reads, colour
+
+
 def prior_lin(xi: jnp.ndarray, a: BAArrays, cfg: BAConfig, cs: tuple[int, ...]) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Plug-in residuals (G, n) and their Jacobian (G, n, 6Pc) wrt the coupled objects' increments.
 
-    Forward mode, one direction per coupled parameter (6Pc), but differentiated
-    at the current poses in their local chart (``R ← exp(φ) R``, ``t ← t + dt``:
-    the tangent of R is ``[φ]× R``) and mapped to ``xi`` by the pose chart
-    (:func:`~tensorhand.ba.linearize.pose_chart`), so that the exponential map of
-    every object is evaluated once instead of once per direction (the plug-in's
-    Jacobian is the costliest piece of an inner iteration with the joint-limit prior).
+    Forward mode, differentiated at the current poses in their local chart
+    (``R ← exp(φ) R``, ``t ← t + dt``: the tangent of R is ``[φ]× R``) and mapped to
+    ``xi`` by the pose chart (:func:`~tensorhand.ba.linearize.pose_chart`), so that the
+    exponential map of every object is evaluated once, not once per direction. The
+    directions: one per coupled parameter (6Pc), or, where every term declares which
+    slots each residual reads (``PriorTerm.reads``), 6 per colour of
+    :func:`plug_in_colours` — each direction moves all slots of one colour at once, and
+    a residual's derivative along it is its derivative wrt the one slot of that colour
+    it reads (exact, not an approximation). The plug-ins' Jacobian is the costliest
+    piece of an inner iteration with the joint-limit prior: 120 directions → 12.
     """
     G, P, Pc = xi.shape[0], xi.shape[1], len(cs)
     idx = jnp.asarray(cs)
@@ -120,9 +147,19 @@ def prior_lin(xi: jnp.ndarray, a: BAArrays, cfg: BAConfig, cs: tuple[int, ...]) 
         dt = jnp.zeros_like(t).at[:, idx].set(jnp.broadcast_to(v[:, 3:], (G, Pc, 3)))
         return jax.jvp(residuals, (R, t), (dR, dt))
 
-    rp, J_loc = jax.vmap(jv, out_axes=(None, -1))(jnp.eye(6 * Pc, dtype=xi.dtype))     # (G, n), (G, n, 6Pc)
+    sparsity = plug_in_colours(cfg, cs)
+    if sparsity is None:
+        rp, J_loc = jax.vmap(jv, out_axes=(None, -1))(jnp.eye(6 * Pc, dtype=xi.dtype))    # (G, n), (G, n, 6Pc)
+        J_loc = J_loc.reshape(G, -1, Pc, 6)
+    else:
+        reads, colour = sparsity
+        k = int(colour.max()) + 1
+        # direction (c, j): component j of every slot of colour c
+        V = np.einsum("pc,jl->cjpl", np.eye(k)[colour], np.eye(6)).reshape(6 * k, 6 * Pc)
+        rp, J_col = jax.vmap(jv, out_axes=(None, -1))(jnp.asarray(V, xi.dtype))          # (G, n, 6k)
+        J_loc = J_col.reshape(G, -1, k, 6)[:, :, jnp.asarray(colour)] * jnp.asarray(reads, xi.dtype)[None, :, :, None]
     chart = pose_chart(xi[:, idx].reshape(-1, 6)).reshape(G, Pc, 6, 6)
-    Jp = jnp.einsum("gnpk,gpkj->gnpj", J_loc.reshape(G, -1, Pc, 6), chart).reshape(G, -1, 6 * Pc)
+    Jp = jnp.einsum("gnpk,gpkj->gnpj", J_loc, chart).reshape(G, -1, 6 * Pc)
     return rp, Jp
 
 

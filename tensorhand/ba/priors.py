@@ -126,4 +126,7 @@ def joint_limit_prior(
             r = r * (d["seen"][:, prx_j] * d["seen"][:, dis_j])[..., None]
         return r.reshape(R.shape[0], -1)
 
-    return PriorTerm("joint_limits", fn, float(weight), data, objects=tuple(sorted({int(i) for i in (*prx, *dis)})))
+    # residual (joint k, DOF d) is column 3k + d of fn's output and reads the joint's two proximal markers
+    reads = tuple((int(prx[k]), int(dis[k])) for k in range(J) for _ in range(3))
+    return PriorTerm("joint_limits", fn, float(weight), data, objects=tuple(sorted({int(i) for i in (*prx, *dis)})),
+                     reads=reads)

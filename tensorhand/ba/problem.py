@@ -86,6 +86,12 @@ class PriorTerm:
         objects: the object slots (0 … P−1) ``fn`` reads, or None for all. The
             solver couples only these in a dense block per group; the others keep
             independent 6×6 blocks (cheaper: the block solve is cubic in its size).
+        reads: optional sparsity of ``fn``: for each of its n residuals per group (``len(reads) == n``),
+            the object slots that residual reads. With it the solver takes the plug-in's Jacobian along
+            6 combined directions per colour of a colouring of the slots in which no residual reads two
+            slots of one colour, instead of 6 per coupled slot (:func:`tensorhand.ba.inner.prior_lin`).
+            A slot missing from a residual's entry makes that derivative zero: list every slot it reads.
+            None: dense (always correct).
     """
 
     name: str
@@ -93,6 +99,7 @@ class PriorTerm:
     weight: float = 1.0
     data: Any = None
     objects: tuple[int, ...] | None = None
+    reads: tuple[tuple[int, ...], ...] | None = None
 
 
 @jax.tree_util.register_dataclass

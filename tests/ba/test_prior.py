@@ -89,3 +89,35 @@ def test_plug_in_jacobian_in_the_local_chart_equals_forward_mode_in_xi():
     assert float(jnp.max(jnp.abs(rp - prior_residuals(xi, a, cfg)))) == 0.0
     assert float(jnp.max(jnp.abs(J_ref))) > 1.0            # the limit is active: the test can fail
     np.testing.assert_allclose(np.asarray(Jp), np.asarray(J_ref), rtol=1e-9, atol=1e-9)
+
+
+def test_joint_limit_jacobian_by_colours_equals_the_dense_one():
+    """The joint-limit prior declares which two markers each residual reads; the solver then takes its
+    Jacobian along 6 directions per colour (2 colours on the hand's segment tree) instead of 6 per coupled
+    marker. Pinned against the dense directions (themselves pinned against forward mode in ``xi`` above), on
+    the 40-marker hand."""
+    import dataclasses
+
+    from tensorhand.ba.hand import hand_problem
+    from tensorhand.ba.inner import coupled_slots, plug_in_colours, prior_lin
+    from tensorhand.synth import SimConfig, simulate_session
+
+    sim = simulate_session(SimConfig(n_frames=3, n_cameras=3, seed=5, ease_s=0.0))
+    a, cfg, _ = hand_problem(sim.detections, sim.rig, sim.layout, joint_limits=True, joint_limit_scale_deg=0.5)
+    G, P = a.Ro0.shape[:2]
+    cs, _ = coupled_slots(cfg, P)
+    reads, colour = plug_in_colours(cfg, cs)
+    assert len(cs) == 20 and colour.max() + 1 == 2
+    assert not (reads[:, colour == 0].sum(1) > 1).any() and not (reads[:, colour == 1].sum(1) > 1).any()
+    dense = dataclasses.replace(cfg, priors=tuple(dataclasses.replace(p, reads=None) for p in cfg.priors))
+    assert plug_in_colours(dense, cs) is None
+    # large increments: many angles beyond their limits, so that most of the Jacobian is not zero
+    xi = jnp.asarray(np.random.default_rng(4).normal(scale=1.5, size=(G, P, 6)))
+    rp, J = prior_lin(xi, a, cfg, cs)
+    rp_d, J_d = prior_lin(xi, a, dense, cs)
+    assert float(jnp.max(jnp.abs(rp - rp_d))) == 0.0
+    nz = np.abs(np.asarray(J_d)) > 1e-9
+    assert nz.sum() > 200                                   # 276 here: the test can fail
+    slots_moved = nz.reshape(G, -1, len(cs), 6).any(axis=(0, 1, 3))
+    assert slots_moved[colour == 0].sum() >= 3 and slots_moved[colour == 1].sum() >= 3
+    np.testing.assert_allclose(np.asarray(J), np.asarray(J_d), rtol=1e-12, atol=1e-12)
