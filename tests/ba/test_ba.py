@@ -36,10 +36,11 @@ def test_residual_gradient_matches_finite_differences():
     th = jnp.asarray(rng.normal(scale=1e-3, size=nt))
     xi = jnp.asarray(rng.normal(scale=1e-3, size=(G, 1, 6)))
 
+    @jax.jit                                    # one program instead of ~60 eager passes (op by op)
     def cost(th, xi):
         return 0.5 * jnp.sum(full_residuals(th, xi, a, cfg) ** 2)
 
-    g_th, g_xi = jax.grad(cost, argnums=(0, 1))(th, xi)
+    g_th, g_xi = jax.jit(jax.grad(cost, argnums=(0, 1)))(th, xi)
     h = 1e-6
     for k in range(nt):
         e = jnp.zeros(nt).at[k].set(h)
