@@ -24,6 +24,9 @@ Usage::
 
     .venv/bin/python experiments/bench_throughput.py [--sizes 2560x1440,5120x2880] [--codecs h264,hevc]
         [--frames 90] [--out experiments/results/bench_throughput]
+    # the hand videos alone, encoded again as a camera would (see reencode_like_camera):
+    .venv/bin/python experiments/bench_throughput.py --sizes "" --hand-reencode \
+        --out experiments/results/bench_throughput_hand_reencoded
 """
 
 from __future__ import annotations
@@ -352,6 +355,34 @@ def bench_one(size: tuple[int, int], n_frames: int, codec: str, work: Path) -> d
     return row
 
 
+def reencode_like_camera(src: Path, dst: Path) -> Path:
+    """``src`` decoded and encoded again as the grid videos are (libx264 ``veryfast``: High profile, CABAC, B-frames;
+    :data:`BITS_PER_PIXEL`, i.e. 85 Mbit/s at 2560×1440, a GOP of 30), cached at ``dst``.
+
+    Why: the rendered hand videos are written with ``ultrafast`` at crf 12 (Constrained Baseline, CAVLC), which
+    decodes ~3× cheaper per frame than a camera's stream of the same size (17 vs ~48 CPU ms at 2560×1440), so
+    decode + detect / decode alone on them understates what a user's hand footage reaches."""
+    import av
+
+    if dst.exists():
+        return dst
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_suffix(".tmp" + dst.suffix)
+    with av.open(str(src)) as inp, av.open(str(tmp), "w") as out:
+        vin = inp.streams.video[0]
+        st = out.add_stream("libx264", rate=30, options={"preset": "veryfast"})
+        st.width, st.height, st.pix_fmt = vin.width, vin.height, "yuv420p"
+        st.bit_rate = int(BITS_PER_PIXEL * vin.width * vin.height * 30)
+        st.gop_size = 30
+        for fr in inp.decode(vin):
+            for pkt in st.encode(fr.reformat(format="yuv420p")):
+                out.mux(pkt)
+        for pkt in st.encode():
+            out.mux(pkt)
+    tmp.rename(dst)
+    return dst
+
+
 def bench_hand(paths: list[str], work: Path) -> dict:
     """Rendered hand videos (the accuracy_video sessions): decode alone, detect alone (whole frame / tracked),
     the new pipeline (1 worker), and the tracked detection's recall relative to the whole-frame search."""
@@ -516,7 +547,9 @@ def _md(res: dict) -> str:
     h = res.get("hand")
     if h:
         L.append(f"## Rendered hand videos ({h['videos']} videos, {h['frames']} frames, 2560x1440 H.264, the "
-                 "accuracy_video sessions)\n")
+                 "accuracy_video sessions" + (", encoded again as a camera would: libx264 veryfast (High profile), "
+                 "85 Mbit/s, GOP 30, as the grids above" if res.get("hand_reencoded") else
+                 ", as rendered: libx264 ultrafast (Constrained Baseline), crf 12") + ")\n")
         L.append("| stage | frames/s | CPU ms/frame |\n| --- | ---: | ---: |")
         for k, lab in (("decode", "decode alone (luma plane, AUTO/auto)"),
                        ("whole", "detect alone, whole frame every frame, 1 thread"),
@@ -560,6 +593,8 @@ def main() -> None:
     ap.add_argument("--hwaccel", default=None, metavar="DEVICE",
                     help="also decode on this hardware decoder (cuda = NVDEC): decode-alone and decode + detect rows, "
                          "and whether its frames equal the CPU's")
+    ap.add_argument("--hand-reencode", action="store_true",
+                    help="encode the hand videos again as a camera would (veryfast, 85 Mbit/s at 2560x1440) first")
     a = ap.parse_args()
     global HWACCEL
     HWACCEL = a.hwaccel
@@ -573,7 +608,7 @@ def main() -> None:
            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
            "load": "load average {:.1f} / {:.1f} / {:.1f} at the start".format(*os.getloadavg()), "rows": []}
     t0 = time.perf_counter()
-    for sz in a.sizes.split(","):
+    for sz in filter(None, a.sizes.split(",")):
         w, h = (int(x) for x in sz.split("x"))
         for codec in a.codecs.split(","):
             r = bench_one((w, h), a.frames, codec, RENDERS / "work")
@@ -582,6 +617,10 @@ def main() -> None:
     import glob as _glob
 
     hand = sorted(_glob.glob(a.hand)) if a.hand else []
+    if hand and a.hand_reencode:
+        hand = [str(reencode_like_camera(Path(p), RENDERS / "hand_reencoded" / Path(p).parent.parent.name
+                                         / Path(p).name)) for p in hand]
+        res["hand_reencoded"] = True
     if hand:
         res["hand"] = bench_hand(hand, RENDERS / "work")
         print(json.dumps({"hand": res["hand"]["ratios"], "recall_vs_whole": res["hand"]["recall_vs_whole"]}),
