@@ -360,7 +360,8 @@ def reencode_like_camera(src: Path, dst: Path) -> Path:
     :data:`BITS_PER_PIXEL`, i.e. 85 Mbit/s at 2560×1440, a GOP of 30), cached at ``dst``.
 
     Why: the rendered hand videos are written with ``ultrafast`` at crf 12 (Constrained Baseline, CAVLC), which
-    decodes ~3× cheaper per frame than a camera's stream of the same size (17 vs ~48 CPU ms at 2560×1440), so
+    decodes ~2.3× cheaper per frame than this encoding of the same frames (25.4 vs 58.3 CPU ms at 2560×1440,
+    ``experiments/results/bench_throughput_hand_*.md``), so
     decode + detect / decode alone on them understates what a user's hand footage reaches."""
     import av
 
@@ -398,6 +399,8 @@ def bench_hand(paths: list[str], work: Path) -> dict:
     for path in paths:
         path = Path(path)
         with av.open(str(path)) as c:
+            vs = c.streams.video[0]
+            enc = {"profile": vs.codec_context.profile, "fps": float(vs.average_rate or 30)}
             frames = [np.ascontiguousarray(luma_frame(fr, "exact")[0]) for fr in c.decode(video=0)]
         n = len(frames)
 
@@ -439,7 +442,8 @@ def bench_hand(paths: list[str], work: Path) -> dict:
         tot["pipeline"][1] += p["cpu_ms_per_frame"] * n / 1e3
         cmp = tracked_vs_whole(trk, whole)
         cmp["pipeline_equals_tracked"] = bool(np.array_equal(found, trk, equal_nan=True))
-        per.append({"video": str(path), "frames": n, **cmp})
+        per.append({"video": str(path), "frames": n, "profile": enc["profile"],
+                    "mbit_s": round(path.stat().st_size * 8 * enc["fps"] / max(n, 1) / 1e6, 1), **cmp})
         cmp_all.append((trk, whole))
         n_all += n
         print(json.dumps(per[-1]), flush=True)
@@ -451,6 +455,8 @@ def bench_hand(paths: list[str], work: Path) -> dict:
     return {"videos": len(paths), "frames": n_all, "rates": rate, "per_video": per,
             "recall_vs_whole": round(both / max(vw, 1), 5), "whole_frame_detections": vw, "tracked_detections": vt,
             "extra": vt - both, "common_corners_identical": all(v["common_corners_identical"] for v in per),
+            "profiles": sorted({str(v["profile"]) for v in per}),
+            "mbit_s_mean": round(float(np.mean([v["mbit_s"] for v in per])), 1),
             "common_not_identical": sum(v["common_not_identical"] for v in per),
             "common_max_abs_diff_px": max((v["common_max_abs_diff_px"] or 0) for v in per),
             "pipeline_equals_tracked": all(v["pipeline_equals_tracked"] for v in per),
@@ -547,9 +553,9 @@ def _md(res: dict) -> str:
     h = res.get("hand")
     if h:
         L.append(f"## Rendered hand videos ({h['videos']} videos, {h['frames']} frames, 2560x1440 H.264, the "
-                 "accuracy_video sessions" + (", encoded again as a camera would: libx264 veryfast (High profile), "
-                 "85 Mbit/s, GOP 30, as the grids above" if res.get("hand_reencoded") else
-                 ", as rendered: libx264 ultrafast (Constrained Baseline), crf 12") + ")\n")
+                 "accuracy_video sessions" + (", encoded again as a camera would: libx264 veryfast, GOP 30, as the "
+                 "grids" if res.get("hand_reencoded") else "") + (f"; profile {', '.join(h['profiles'])}, "
+                 f"{h['mbit_s_mean']} Mbit/s on average" if "profiles" in h else "") + ")\n")
         L.append("| stage | frames/s | CPU ms/frame |\n| --- | ---: | ---: |")
         for k, lab in (("decode", "decode alone (luma plane, AUTO/auto)"),
                        ("whole", "detect alone, whole frame every frame, 1 thread"),
