@@ -57,6 +57,19 @@ HAND_GLOB = str(Path(os.environ.get("TENSORHAND_RENDERS", "/work/renders")) / "a
                 / "cam*_hand.mp4")
 
 
+def _camera_stream(out, codec: str, W: int, H: int):
+    """A 30 fps output stream of ``out`` encoded about as an action camera does: yuv420p at :data:`BITS_PER_PIXEL`,
+    a GOP of 30; H.264 by libx264 ``veryfast`` (High profile), HEVC by libx265 ``ultrafast`` (8-bit)."""
+    if codec == "h264":
+        st = out.add_stream("libx264", rate=30, options={"preset": "veryfast"})
+    else:
+        st = out.add_stream("libx265", rate=30, options={"preset": "ultrafast", "x265-params": "log-level=error"})
+    st.width, st.height, st.pix_fmt = W, H, "yuv420p"
+    st.bit_rate = int(BITS_PER_PIXEL * W * H * 30)
+    st.gop_size = 30
+    return st
+
+
 def _marker_images(side: int) -> list[np.ndarray]:
     d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, DICTIONARY))
     return [cv2.aruco.generateImageMarker(d, i, side) for i in range(N_MARKERS)]
@@ -92,13 +105,7 @@ def make_video(path: Path, size: tuple[int, int], n_frames: int, codec: str, see
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp" + path.suffix)
     out = av.open(str(tmp), "w")
-    if codec == "h264":
-        st = out.add_stream("libx264", rate=30, options={"preset": "veryfast"})
-    else:
-        st = out.add_stream("libx265", rate=30, options={"preset": "ultrafast", "x265-params": "log-level=error"})
-    st.width, st.height, st.pix_fmt = W, H, "yuv420p"
-    st.bit_rate = int(BITS_PER_PIXEL * W * H * 30)
-    st.gop_size = 30
+    st = _camera_stream(out, codec, W, H)
     for f in range(n_frames):
         dx = int(round(pad * 0.8 * np.sin(0.03 * f)))
         dy = int(round(pad * 0.5 * np.cos(0.02 * f)))
@@ -371,10 +378,7 @@ def reencode_like_camera(src: Path, dst: Path) -> Path:
     tmp = dst.with_suffix(".tmp" + dst.suffix)
     with av.open(str(src)) as inp, av.open(str(tmp), "w") as out:
         vin = inp.streams.video[0]
-        st = out.add_stream("libx264", rate=30, options={"preset": "veryfast"})
-        st.width, st.height, st.pix_fmt = vin.width, vin.height, "yuv420p"
-        st.bit_rate = int(BITS_PER_PIXEL * vin.width * vin.height * 30)
-        st.gop_size = 30
+        st = _camera_stream(out, "h264", vin.width, vin.height)
         for fr in inp.decode(vin):
             for pkt in st.encode(fr.reformat(format="yuv420p")):
                 out.mux(pkt)

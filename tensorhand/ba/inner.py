@@ -105,6 +105,10 @@ def plug_in_colours(cfg: BAConfig, cs: tuple[int, ...]) -> tuple[np.ndarray, np.
     if not cfg.priors or any(p.reads is None for p in cfg.priors):
         return None
     pos = {o: i for i, o in enumerate(cs)}
+    for p in cfg.priors:
+        bad = sorted({int(o) for r in p.reads for o in r} - set(p.objects if p.objects is not None else pos))
+        if bad:
+            raise ValueError(f"plug-in {p.name!r}: reads names object slots {bad} outside its objects")
     rows = [r for p in cfg.priors for r in p.reads]
     reads = np.zeros((len(rows), len(cs)), bool)
     for n, r in enumerate(rows):
@@ -136,8 +140,12 @@ def prior_lin(xi: jnp.ndarray, a: BAArrays, cfg: BAConfig, cs: tuple[int, ...]) 
     R, t = object_poses(xi, a.Ro0, a.to0)
 
     def residuals(R: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:
-        out = [p.weight * p.fn(R, t, d) for p, d in zip(cfg.priors, a.prior_data)]
-        return jnp.concatenate([o.reshape(G, -1) for o in out], axis=1)
+        out = [(p.weight * p.fn(R, t, d)).reshape(G, -1) for p, d in zip(cfg.priors, a.prior_data)]
+        for p, o in zip(cfg.priors, out):   # static shapes: checked while tracing
+            if p.reads is not None and len(p.reads) != o.shape[1]:
+                raise ValueError(f"plug-in {p.name!r}: reads has {len(p.reads)} entries for {o.shape[1]} "
+                                 "residuals per group (one entry per residual)")
+        return jnp.concatenate(out, axis=1)
 
     Rc = R[:, idx]
 

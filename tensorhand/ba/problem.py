@@ -90,7 +90,8 @@ class PriorTerm:
             the object slots that residual reads. With it the solver takes the plug-in's Jacobian along
             6 combined directions per colour of a colouring of the slots in which no residual reads two
             slots of one colour, instead of 6 per coupled slot (:func:`tensorhand.ba.inner.prior_lin`).
-            A slot missing from a residual's entry makes that derivative zero: list every slot it reads.
+            A slot missing from a residual's entry makes that derivative zero: list every slot it reads
+            (a length other than n, or a slot outside ``objects``, is a ValueError).
             None: dense (always correct).
     """
 

@@ -121,3 +121,28 @@ def test_joint_limit_jacobian_by_colours_equals_the_dense_one():
     slots_moved = nz.reshape(G, -1, len(cs), 6).any(axis=(0, 1, 3))
     assert slots_moved[colour == 0].sum() >= 3 and slots_moved[colour == 1].sum() >= 3
     np.testing.assert_allclose(np.asarray(J), np.asarray(J_d), rtol=1e-12, atol=1e-12)
+
+
+def test_a_misdeclared_reads_is_an_error_naming_the_plug_in():
+    """A ``reads`` that does not match the residuals would silently zero derivatives: it is refused instead."""
+    import dataclasses
+
+    import pytest
+
+    from tensorhand.ba.hand import hand_problem
+    from tensorhand.ba.inner import coupled_slots, prior_lin
+    from tensorhand.synth import SimConfig, simulate_session
+
+    sim = simulate_session(SimConfig(n_frames=2, n_cameras=3, seed=5, ease_s=0.0))
+    a, cfg, _ = hand_problem(sim.detections, sim.rig, sim.layout, joint_limits=True)
+    G, P = a.Ro0.shape[:2]
+    cs, _ = coupled_slots(cfg, P)
+    xi = jnp.zeros((G, P, 6))
+    (term,) = cfg.priors
+    short = dataclasses.replace(cfg, priors=(dataclasses.replace(term, reads=term.reads[:-1]),))
+    with pytest.raises(ValueError, match=r"plug-in 'joint_limits': reads has \d+ entries for \d+ residuals"):
+        prior_lin(xi, a, short, cs)
+    outside = max(set(range(P)) - set(term.objects))
+    stray = dataclasses.replace(cfg, priors=(dataclasses.replace(term, reads=((outside,),) + term.reads[1:]),))
+    with pytest.raises(ValueError, match=rf"plug-in 'joint_limits': reads names object slots \[{outside}\]"):
+        prior_lin(xi, a, stray, cs)
